@@ -1,0 +1,1 @@
+"""Geometry helpers: transforms, projection, boxes, mesh sampling, Procrustes."""

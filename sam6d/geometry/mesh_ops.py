@@ -1,0 +1,44 @@
+"""Mesh-level helpers: diameter and seeded surface sampling (numpy, metres)."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def mesh_diameter(vertices: np.ndarray, max_exact: int = 4000) -> float:
+    """Largest distance between two vertices (m). Exact on the convex hull's vertices."""
+    v = np.asarray(vertices, dtype=np.float64)
+    if len(v) > max_exact:
+        try:
+            from scipy.spatial import ConvexHull
+            v = v[ConvexHull(v).vertices]
+        except Exception:  # degenerate (flat) point sets: fall back to a subsample
+            v = v[np.random.default_rng(0).choice(len(v), max_exact, replace=False)]
+    best = 0.0
+    for start in range(0, len(v), 1024):
+        d = ((v[start:start + 1024, None, :] - v[None, :, :]) ** 2).sum(-1)
+        best = max(best, float(d.max()))
+    return float(np.sqrt(best))
+
+
+def face_normals_areas(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit face normals (F, 3) and areas (F,)."""
+    tri = vertices[faces].astype(np.float64)
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(cross, axis=1)
+    return (cross / np.maximum(norm, 1e-20)[:, None]).astype(np.float32), 0.5 * norm
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted random surface points (n, 3) and their face normals (n, 3), seeded."""
+    normals, areas = face_normals_areas(vertices, faces)
+    rng = np.random.default_rng(seed)
+    total = areas.sum()
+    p = areas / total if total > 0 else None
+    fi = rng.choice(len(faces), size=n, p=p)
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    w = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    tri = vertices[faces[fi]].astype(np.float64)
+    pts = (w[:, :, None] * tri).sum(1)
+    return pts.astype(np.float32), normals[fi]

@@ -1,0 +1,67 @@
+"""Rotations, rigid transforms and pinhole projection (numpy and torch agnostic where cheap)."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def look_at_rotation(view_dir: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
+    """Camera->world rotation (3, 3) whose OpenCV z axis points along ``view_dir``."""
+    z = np.asarray(view_dir, np.float64)
+    z = z / np.linalg.norm(z)
+    up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, np.float64)
+    if abs(np.dot(up, z)) > 0.999:
+        up = np.array([0.0, 1.0, 0.0])
+    x = np.cross(z, -up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], 1)
+
+
+def rotation_about_axis(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues rotation (3, 3) by ``angle`` radians about ``axis``."""
+    a = np.asarray(axis, np.float64)
+    a = a / np.linalg.norm(a)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
+    """Uniform random rotations (n, 3, 3) from unit quaternions."""
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return quaternion_to_matrix(q)
+
+
+def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(…, 4) wxyz quaternions to (…, 3, 3) rotations."""
+    w, x, y, z = np.moveaxis(np.asarray(q, np.float64), -1, 0)
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(q.shape[:-1] + (3, 3))
+
+
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """Geodesic angle between rotations (…, 3, 3) in degrees."""
+    c = (np.einsum("...ij,...ij->...", R_a, R_b) - 1) / 2
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame points (…, 3) to pixel coordinates (…, 2) with the OpenCV convention."""
+    p = points @ np.asarray(K, points.dtype).T
+    return p[..., :2] / np.maximum(p[..., 2:3], 1e-12)
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Depth (H, W) m to camera points: (H, W, 3), or (M, 3) at ``mask`` pixels."""
+    H, W = depth.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if mask is not None:
+        v, u = np.nonzero(mask)
+        z = depth[v, u]
+        return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], 1).astype(np.float32)
+    u = np.arange(W, dtype=np.float32)[None, :]
+    v = np.arange(H, dtype=np.float32)[:, None]
+    z = depth.astype(np.float32)
+    return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], -1).astype(np.float32)
