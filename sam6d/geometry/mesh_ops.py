@@ -28,17 +28,45 @@ def face_normals_areas(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndar
     return (cross / np.maximum(norm, 1e-20)[:, None]).astype(np.float32), 0.5 * norm
 
 
+def sample_surface_barycentric(faces_areas: np.ndarray, n: int, seed: int = 0
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted face indices (n,) and barycentric weights (n, 3), seeded."""
+    rng = np.random.default_rng(seed)
+    total = faces_areas.sum()
+    p = faces_areas / total if total > 0 else None
+    fi = rng.choice(len(faces_areas), size=n, p=p)
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    return fi, np.stack([1 - s, s * (1 - r2), s * r2], 1)
+
+
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Area-weighted random surface points (n, 3) and their face normals (n, 3), seeded."""
     normals, areas = face_normals_areas(vertices, faces)
-    rng = np.random.default_rng(seed)
-    total = areas.sum()
-    p = areas / total if total > 0 else None
-    fi = rng.choice(len(faces), size=n, p=p)
-    r1, r2 = rng.random(n), rng.random(n)
-    s = np.sqrt(r1)
-    w = np.stack([1 - s, s * (1 - r2), s * r2], 1)
+    fi, w = sample_surface_barycentric(areas, n, seed)
     tri = vertices[faces[fi]].astype(np.float64)
     pts = (w[:, :, None] * tri).sum(1)
     return pts.astype(np.float32), normals[fi]
+
+
+def sample_surface_colored(model, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Surface points (n, 3) m, face normals (n, 3) and albedo colours (n, 3) float in [0, 1].
+
+    Colours come from vertex colours, or the texture at the interpolated uv, or mid grey.
+    """
+    normals, areas = face_normals_areas(model.vertices, model.faces)
+    fi, w = sample_surface_barycentric(areas, n, seed)
+    f = model.faces[fi]
+    pts = (w[:, :, None] * model.vertices[f].astype(np.float64)).sum(1).astype(np.float32)
+    if model.vertex_colors is not None:
+        col = (w[:, :, None] * model.vertex_colors[f].astype(np.float64)).sum(1) / 255.0
+    elif model.texture is not None:
+        uv = (w[:, :, None] * model.uv[f].astype(np.float64)).sum(1)
+        th, tw = model.texture.shape[:2]
+        x = np.clip((uv[:, 0] % 1.0) * (tw - 1), 0, tw - 1).round().astype(int)
+        y = np.clip((1 - uv[:, 1] % 1.0) * (th - 1), 0, th - 1).round().astype(int)
+        col = model.texture[y, x].astype(np.float64) / 255.0
+    else:
+        col = np.full((n, 3), 0.6)
+    return pts, normals[fi], col.astype(np.float32)

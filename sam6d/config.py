@@ -1,0 +1,39 @@
+"""Pipeline configuration and named presets.
+
+A preset names one backend per stage plus the settings that glue them together. Stage configs
+live next to their stages; this module only assembles them.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from .errors import InputError
+from .onboarding.templates import OnboardingConfig
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    segmenter: str = "builtin"
+    descriptor: str = "handcrafted"
+    pose: str = "builtin"
+    refiner: str | None = None            # "icp" or None
+    renderer: str = "auto"                 # "auto" | "moderngl" | "torch"
+    onboarding: OnboardingConfig = field(default_factory=OnboardingConfig)
+    detection_threshold: float = 0.2       # ISM score a detection needs to reach the pose stage
+    max_instances_per_object: int = 8      # best detections per object sent to the pose stage
+    pose_threshold: float = 0.15           # final score (pose x detection) a pose needs to be kept
+    duplicate_distance: float = 0.3        # poses of one object closer than this x diameter are merged
+    device: str = "cpu"
+
+
+PRESETS: dict[str, PipelineConfig] = {
+    "builtin": PipelineConfig(),
+    "builtin-refined": PipelineConfig(refiner="icp"),
+}
+
+
+def preset(name: str, **overrides) -> PipelineConfig:
+    """The named preset, with any field overridden (``preset("builtin", device="cuda")``)."""
+    if name not in PRESETS:
+        raise InputError(f"unknown preset '{name}'; available presets: {', '.join(sorted(PRESETS))}")
+    return replace(PRESETS[name], **overrides)

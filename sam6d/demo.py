@@ -1,0 +1,83 @@
+"""The bundled demo: make a cluttered RGB-D scene, onboard its objects, find and pose them, score.
+
+Prints per-instance rotation/translation errors and, last, the line
+``demo: instances=<N> found=<M> mssd_recall=<x.xx> mean_time_per_image=<s.ss>s`` where an instance
+(visible fraction >= 0.3) is found when the estimate of its object with the lowest MSSD is below
+0.1 x the object diameter.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images: int = 3,
+             min_visib: float = 0.3, echo=print) -> dict:
+    from .data.demo_scene import DemoSceneConfig, make_demo_images, write_bop_scene
+    from .eval.metrics import mssd
+    from .geometry.transforms import rotation_angle_deg
+    from .io.bop import pose_rows, write_bop_results_csv, write_detection_ism_json, write_detection_pem_json
+    from .io.camera import read_camera
+    from .io.images import write_rgb
+    from .pipeline import SAM6D
+    from .types import ObjectModel, Observation
+    from .viz import draw_detections, draw_poses
+
+    out = Path(out_dir)
+    t0 = time.perf_counter()
+    model = SAM6D.from_preset(preset)
+    objects, images = make_demo_images(DemoSceneConfig(n_images=n_images), renderer=model.renderer)
+    scene_dir = write_bop_scene(out / "data", objects, images)
+    echo(f"scene: {len(images)} images with {sum(len(i.gt) for i in images)} object instances written to "
+         f"{scene_dir} ({time.perf_counter() - t0:.2f}s)")
+
+    templates = []
+    for o in objects:   # read back through the public I/O, as a user would
+        t1 = time.perf_counter()
+        obj = ObjectModel.from_mesh(out / "data" / "models" / f"obj_{o.object_id:06d}.ply", units="mm",
+                                    object_id=o.object_id, label=o.label)
+        templates.append(model.onboard(obj, cache_dir=out / "cache"))
+        echo(f"onboard {obj.label}: {templates[-1].n_views} views, diameter {obj.diameter * 1000:.0f} mm "
+             f"({time.perf_counter() - t1:.2f}s)")
+    by_id = {t.object_id: t for t in templates}
+    labels = {t.object_id: t.object.label for t in templates}
+
+    rows, times, n_inst, n_found = [], [], 0, 0
+    for i in range(len(images)):
+        K, depth_scale = read_camera(scene_dir / "scene_camera.json", image_id=i)
+        obs = Observation.from_files(scene_dir / "rgb" / f"{i:06d}.png", scene_dir / "depth" / f"{i:06d}.png",
+                                     K=K, depth_scale=depth_scale, image_id=i)
+        res = model.run(obs, templates)
+        times.append(res.total_time)
+        stages = " ".join(f"{k}={v:.2f}s" for k, v in res.timings.items())
+        echo(f"image {i}: {len(res.proposals)} proposals, {len(res.detections)} detections, "
+             f"{len(res.poses)} poses ({stages})")
+        for g in images[i].gt:
+            if g.visib_fract < min_visib:
+                continue
+            n_inst += 1
+            obj = by_id[g.object_id].object
+            cand = np.nonzero(res.poses.object_ids == g.object_id)[0]
+            if len(cand) == 0:
+                echo(f"  {obj.label:8s} visib {g.visib_fract:.2f}: not found")
+                continue
+            errs = [mssd(res.poses.R[j], res.poses.t[j], g.R, g.t, obj.points) for j in cand]
+            j = cand[int(np.argmin(errs))]
+            ok = min(errs) < 0.1 * obj.diameter
+            n_found += ok
+            echo(f"  {obj.label:8s} visib {g.visib_fract:.2f}: rot err {float(rotation_angle_deg(res.poses.R[j], g.R)):6.2f} deg, "
+                 f"trans err {np.linalg.norm(res.poses.t[j] - g.t) * 1000:6.1f} mm, "
+                 f"mssd {min(errs) / obj.diameter:.3f} x diam, score {res.poses.scores[j]:.2f} {'ok' if ok else 'MISS'}")
+        rows += pose_rows(res.poses, scene_id=0, im_id=i, time_s=res.total_time)
+        write_detection_ism_json(out / f"detection_ism_{i:06d}.json", res.detections, 0, i, res.timings.get("matching", 0.0))
+        write_detection_pem_json(out / f"detection_pem_{i:06d}.json", res.poses, res.detections, 0, i, res.total_time)
+        write_rgb(out / f"vis_ism_{i:06d}.png", draw_detections(obs.rgb, res.detections, labels))
+        write_rgb(out / f"vis_pem_{i:06d}.png", draw_poses(obs.rgb, res.poses, by_id, obs.K))
+    write_bop_results_csv(out / "sam6d_demo-test.csv", rows)
+    recall = n_found / max(n_inst, 1)
+    mean_t = float(np.mean(times)) if times else 0.0
+    echo(f"outputs in {out}/ (sam6d_demo-test.csv, detection_*.json, vis_*.png)")
+    echo(f"demo: instances={n_inst} found={n_found} mssd_recall={recall:.2f} mean_time_per_image={mean_t:.2f}s")
+    return {"instances": n_inst, "found": n_found, "mssd_recall": recall, "mean_time_per_image": mean_t}

@@ -1,0 +1,135 @@
+"""Onboarding: render an object's template views, describe them, cache everything on disk.
+
+The cache key is the mesh content hash plus the onboarding config and the descriptor's name and
+config, so a changed mesh or setting never reuses stale templates.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..types import Descriptors, ObjectModel, ObjectTemplates
+from .viewpoints import object_poses
+
+log = logging.getLogger(__name__)
+CACHE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class OnboardingConfig:
+    """Template camera as the official renderer: 512 px, fx 711.1, camera at 4 x the object radius."""
+
+    level: int = 0              # icosphere level: 0/1/2 = 42/162/642 views
+    image_size: int = 512
+    focal: float = 711.1
+    distance_factor: float = 4.0
+
+
+def template_camera(model: ObjectModel, config: OnboardingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rotations (V, 3, 3), translations (V, 3) m and K (3, 3) of the template views."""
+    poses = object_poses(config.level)
+    R = poses[:, :3, :3].astype(np.float64)
+    centre = model.center.astype(np.float64)
+    radius = float(np.linalg.norm(model.vertices - centre, axis=1).max())
+    dist = config.distance_factor * radius
+    t = np.array([0.0, 0.0, dist])[None] - R @ centre
+    s = config.image_size
+    K = np.array([[config.focal, 0, (s - 1) / 2], [0, config.focal, (s - 1) / 2], [0, 0, 1]])
+    return R.astype(np.float32), t.astype(np.float32), K
+
+
+def _mask_boxes(mask: np.ndarray) -> np.ndarray:
+    """(V, H, W) bool -> (V, 4) xyxy boxes, exclusive max (zeros for empty masks)."""
+    boxes = np.zeros((len(mask), 4), np.float32)
+    for i, m in enumerate(mask):
+        ys, xs = np.nonzero(m)
+        if len(xs):
+            boxes[i] = [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
+    return boxes
+
+
+def render_templates(model: ObjectModel, renderer, config: OnboardingConfig = OnboardingConfig()) -> ObjectTemplates:
+    """Render the template views (no descriptors yet)."""
+    from .renderer import render_views
+    R, t, K = template_camera(model, config)
+    out = render_views(renderer, model, R, t, K, config.image_size, config.image_size)
+    if not out.mask.any(axis=(1, 2)).all():
+        raise RuntimeError(f"object '{model.label}' is not visible in some template views; "
+                           "this is a bug in the template camera, please report it")
+    return ObjectTemplates(object=model, rotations=R, translations=t, K=K, rgb=out.rgb, mask=out.mask,
+                           xyz=out.xyz, depth=out.depth, boxes=_mask_boxes(out.mask))
+
+
+def cache_key(model: ObjectModel, config: OnboardingConfig, descriptor) -> str:
+    desc_cfg = repr(getattr(descriptor, "config", None))
+    text = f"v{CACHE_VERSION}|{model.content_hash()}|{asdict(config)}|{descriptor.name}|{desc_cfg}"
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def onboard(model: ObjectModel, renderer, descriptor, config: OnboardingConfig = OnboardingConfig(),
+            cache_dir: str | Path | None = None, prepare=()) -> ObjectTemplates:
+    """Templates of ``model`` with descriptors, loaded from ``cache_dir`` when present.
+
+    ``prepare`` is a sequence of callables run on the templates before caching (e.g. a pose
+    estimator's per-object precomputation, which stores arrays in ``templates.extras``).
+    """
+    from ..scoring.describe import describe_templates
+    path = None
+    if cache_dir is not None:
+        path = Path(cache_dir) / f"{model.label}-{cache_key(model, config, descriptor)}.npz"
+        if path.exists():
+            try:
+                return load_templates(path, model)
+            except Exception as exc:  # a corrupt cache is rebuilt, never trusted
+                log.warning("ignoring unreadable template cache %s (%s)", path, exc)
+    tpl = render_templates(model, renderer, config)
+    tpl.descriptors = describe_templates(descriptor, tpl.rgb, tpl.mask, tpl.boxes)
+    tpl.descriptor_name = descriptor.name
+    for fn in prepare:
+        fn(tpl)
+    if path is not None:
+        save_templates(path, tpl)
+    return tpl
+
+
+def save_templates(path: str | Path, tpl: ObjectTemplates) -> None:
+    """Write templates atomically as one compressed .npz (xyz/depth stored as float16)."""
+    import io as _io
+
+    from ..io.atomic import atomic_write_bytes
+    arrays = {"rotations": tpl.rotations, "translations": tpl.translations, "K": tpl.K, "rgb": tpl.rgb,
+              "mask": tpl.mask, "xyz": tpl.xyz.astype(np.float16), "depth": tpl.depth.astype(np.float16),
+              "boxes": tpl.boxes, "descriptor_name": np.array(tpl.descriptor_name)}
+    if tpl.descriptors is not None:
+        d = tpl.descriptors
+        arrays.update({"desc_global": d.global_.cpu().numpy(), "desc_patches": d.patches.cpu().numpy(),
+                       "desc_valid": d.patch_valid.cpu().numpy()})
+    for name, sub in tpl.extras.items():
+        for k, v in sub.items():
+            arrays[f"extra/{name}/{k}"] = np.asarray(v)
+    buf = _io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_templates(path: str | Path, model: ObjectModel) -> ObjectTemplates:
+    import torch
+    with np.load(path, allow_pickle=False) as z:
+        a = {k: z[k] for k in z.files}
+    desc = None
+    if "desc_global" in a:
+        desc = Descriptors(torch.from_numpy(a["desc_global"]), torch.from_numpy(a["desc_patches"]),
+                           torch.from_numpy(a["desc_valid"]))
+    extras: dict = {}
+    for k, v in a.items():
+        if k.startswith("extra/"):
+            _, name, key = k.split("/", 2)
+            extras.setdefault(name, {})[key] = v
+    return ObjectTemplates(object=model, rotations=a["rotations"], translations=a["translations"], K=a["K"],
+                           rgb=a["rgb"], mask=a["mask"], xyz=a["xyz"].astype(np.float32),
+                           depth=a["depth"].astype(np.float32), boxes=a["boxes"], descriptors=desc,
+                           descriptor_name=str(a["descriptor_name"]), extras=extras)

@@ -1,0 +1,163 @@
+"""Weight-free pose estimator: template-initialised rotations, robust ICP on depth, fitness selection.
+
+For each detection: back-project its masked depth; start from every template rotation turned to
+look along the ray to the observed points and spun in-plane; place each so its camera-facing
+surface meets the observed centroid; then a coarse-to-fine pyramid of batched point-to-plane ICP
+and fitness pruning (e.g. 504 -> 24 -> 4 -> 1 hypotheses).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..geometry.mesh_ops import sample_surface_colored
+from ..types import Detections, ObjectTemplates, Observation, PoseEstimates
+from .icp import FitnessWeights, IcpSchedule, fitness_to_score, icp_point_to_plane, pose_fitness, rotation_from_z
+from .nn_grid import ModelPointGrid
+
+GRID_KEY = "builtin_pose_grid"
+
+
+@dataclass(frozen=True)
+class PyramidStage:
+    keep: int          # hypotheses kept after this stage
+    points: int        # observed points used
+    icp: IcpSchedule
+
+
+@dataclass(frozen=True)
+class BuiltinPoseConfig:
+    in_plane_steps: int = 12
+    model_points: int = 3000
+    grid_resolution: int = 48
+    min_points: int = 30
+    mask_erosion_px: int = 1
+    outlier_radius: float = 0.6       # fraction of the diameter around the median observed point
+    stages: tuple[PyramidStage, ...] = field(default_factory=lambda: (
+        PyramidStage(24, 96, IcpSchedule(iterations=3, start=0.2, end=0.08)),
+        PyramidStage(4, 400, IcpSchedule(iterations=6, start=0.08, end=0.03)),
+        PyramidStage(1, 1500, IcpSchedule(iterations=12, start=0.04, end=0.01)),
+    ))
+    fitness: FitnessWeights = FitnessWeights()
+    seed: int = 0
+
+
+def prepare_pose_grid(templates: ObjectTemplates, config: BuiltinPoseConfig = BuiltinPoseConfig()) -> ModelPointGrid:
+    """Build (once) and store in ``templates.extras`` the model point grid the estimator needs."""
+    if GRID_KEY in templates.extras:
+        return ModelPointGrid.from_arrays(templates.extras[GRID_KEY])
+    obj = templates.object
+    pts, nrm, col = sample_surface_colored(obj, config.model_points, seed=config.seed)
+    grid = ModelPointGrid.build(pts, nrm, col, obj.diameter, resolution=config.grid_resolution)
+    templates.extras[GRID_KEY] = grid.to_arrays()
+    return grid
+
+
+def observed_points(obs: Observation, mask: np.ndarray, diameter: float, config: BuiltinPoseConfig,
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Camera points (N, 3) m and colours (N, 3) in [0, 1] of a detection, outliers removed."""
+    import cv2
+    m = mask & (obs.depth > 0)
+    if config.mask_erosion_px > 0:
+        k = np.ones((2 * config.mask_erosion_px + 1,) * 2, np.uint8)
+        eroded = cv2.erode(m.astype(np.uint8), k).astype(bool)
+        if eroded.sum() >= config.min_points:
+            m = eroded
+    v, u = np.nonzero(m)
+    z = obs.depth[v, u]
+    K = obs.K
+    pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], 1).astype(np.float32)
+    rgb = obs.rgb[v, u].astype(np.float32) / 255.0
+    if len(pts) == 0:
+        return pts, rgb
+    keep = np.linalg.norm(pts - np.median(pts, 0), axis=1) < config.outlier_radius * diameter
+    return pts[keep], rgb[keep]
+
+
+class BuiltinPoseEstimator:
+    """Pose stage of the ``builtin`` preset. Call with (observation, detections, {object_id: templates})."""
+
+    name = "builtin"
+
+    def __init__(self, config: BuiltinPoseConfig = BuiltinPoseConfig(), device: str | torch.device = "cpu"):
+        self.config = config
+        self.device = torch.device(device)
+        self._grids: dict[int, ModelPointGrid] = {}
+
+    def prepare(self, templates: ObjectTemplates) -> None:
+        self._grids[id(templates)] = prepare_pose_grid(templates, self.config)
+
+    def _grid(self, templates: ObjectTemplates) -> ModelPointGrid:
+        if id(templates) not in self._grids:
+            self.prepare(templates)
+        return self._grids[id(templates)]
+
+    def __call__(self, obs: Observation, detections: Detections,
+                 templates: dict[int, ObjectTemplates]) -> PoseEstimates:
+        H, W = obs.depth.shape
+        depth = torch.from_numpy(obs.depth).to(self.device)
+        K = torch.from_numpy(obs.K.astype(np.float32)).to(self.device)
+        rows = []
+        for i in range(len(detections)):
+            tpl = templates[int(detections.object_ids[i])]
+            res = self.estimate_one(obs, detections.masks[i], tpl, depth, K)
+            if res is not None:
+                R, t, score = res
+                rows.append((i, R, t, score))
+        if not rows:
+            return PoseEstimates.empty(H, W)
+        idx = np.array([r[0] for r in rows])
+        pose_scores = np.array([r[3] for r in rows], np.float32)
+        return PoseEstimates(
+            object_ids=detections.object_ids[idx].astype(np.int64),
+            R=np.stack([r[1] for r in rows]).astype(np.float32),
+            t=np.stack([r[2] for r in rows]).astype(np.float32),
+            scores=(pose_scores * detections.scores[idx]).astype(np.float32),
+            pose_scores=pose_scores, detection_index=idx.astype(np.int64), masks=detections.masks[idx])
+
+    def estimate_one(self, obs: Observation, mask: np.ndarray, tpl: ObjectTemplates,
+                     depth: torch.Tensor, K: torch.Tensor) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """Best pose (R (3,3), t (3,) m, score in [0, 1]) for one mask, or None if too few points."""
+        cfg = self.config
+        diameter = tpl.object.diameter
+        pts, rgb = observed_points(obs, mask, diameter, cfg)
+        if len(pts) < cfg.min_points:
+            return None
+        grid = self._grid(tpl)
+        gen = torch.Generator().manual_seed(cfg.seed)
+        obs_all = torch.from_numpy(pts).to(self.device)
+        rgb_all = torch.from_numpy(rgb).to(self.device)
+        R, t = self.initial_hypotheses(obs_all, tpl, grid)
+        for stage in cfg.stages:
+            n = min(stage.points, len(obs_all))
+            sel = torch.randperm(len(obs_all), generator=gen)[:n].to(self.device)
+            o, c = obs_all[sel], rgb_all[sel]
+            R, t = icp_point_to_plane(R, t, o, grid, diameter, stage.icp)
+            fit = pose_fitness(R, t, o, c, grid, diameter, depth, K, cfg.fitness)
+            order = torch.argsort(fit["fitness"], descending=True)[: stage.keep]
+            R, t = R[order], t[order]
+            best = {k: v[order[0]] for k, v in fit.items()}
+        score = float(fitness_to_score(best))
+        return R[0].cpu().numpy(), t[0].cpu().numpy(), score
+
+    def initial_hypotheses(self, obs: torch.Tensor, tpl: ObjectTemplates, grid: ModelPointGrid
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Template rotations x in-plane turns, aimed along the observed ray: R (H, 3, 3), t (H, 3)."""
+        centroid = obs.mean(0)
+        ray = centroid / centroid.norm()
+        align = rotation_from_z(ray)
+        angles = torch.arange(self.config.in_plane_steps, dtype=obs.dtype) * (2 * math.pi / self.config.in_plane_steps)
+        c, s = torch.cos(angles), torch.sin(angles)
+        Rz = torch.zeros(len(angles), 3, 3, dtype=obs.dtype)
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1
+        Rv = torch.from_numpy(np.asarray(tpl.rotations, np.float32))
+        R = (align.cpu()[None, None] @ Rz[None] @ Rv[:, None]).reshape(-1, 3, 3).to(obs)
+        # place each hypothesis so that the mean of its camera-facing surface meets the centroid
+        nc = torch.einsum("hij,pj->hpi", R, grid.normals.to(obs))
+        facing = ((nc @ ray) < 0).float()
+        m_vis = (facing[..., None] * grid.points.to(obs)[None]).sum(1) / facing.sum(1, keepdim=True).clamp_min(1)
+        t = centroid[None] - torch.einsum("hij,hj->hi", R, m_vis)
+        return R, t

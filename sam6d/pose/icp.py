@@ -1,0 +1,158 @@
+"""Batched robust point-to-plane ICP and a render-free pose fitness, in torch.
+
+Everything is batched over H pose hypotheses that share one observed point set, so a whole
+hypothesis pyramid runs as a few tensor ops. Poses map model to camera: p = R m + t (metres).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .nn_grid import ModelPointGrid
+
+_EXACT_NN_BUDGET = 24_000_000  # H*N*P entries below which exact nearest neighbours are used
+
+
+def nearest_model_points(q: torch.Tensor, grid: ModelPointGrid) -> torch.Tensor:
+    """Model-frame queries (H, N, 3) -> index (H, N) of the nearest model point (exact when cheap)."""
+    H, N, _ = q.shape
+    P = grid.points.shape[0]
+    if H * N * P <= _EXACT_NN_BUDGET:
+        return torch.cdist(q, grid.points.to(q)[None].expand(H, P, 3)).argmin(-1)
+    return grid.lookup(q)
+
+
+def skew_exp(w: torch.Tensor) -> torch.Tensor:
+    """Rotation vectors (H, 3) -> rotations (H, 3, 3) (Rodrigues)."""
+    theta = w.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    k = w / theta
+    K = torch.zeros(w.shape[0], 3, 3, dtype=w.dtype, device=w.device)
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K = K - K.transpose(1, 2)
+    s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
+    return torch.eye(3, dtype=w.dtype, device=w.device) + s * K + (1 - c) * (K @ K)
+
+
+@dataclass(frozen=True)
+class IcpSchedule:
+    """Trimming distances shrink geometrically from ``start`` to ``end`` (fractions of the diameter)."""
+
+    iterations: int = 10
+    start: float = 0.15
+    end: float = 0.02
+    huber: float = 0.01  # fraction of the diameter
+    damping: float = 1e-6
+
+
+def icp_point_to_plane(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, grid: ModelPointGrid,
+                       diameter: float, schedule: IcpSchedule = IcpSchedule()) -> tuple[torch.Tensor, torch.Tensor]:
+    """Refine poses R (H, 3, 3), t (H, 3) so the model fits observed camera points obs (N, 3).
+
+    Correspondences: observed point -> nearest model point; residual along the model normal;
+    back-facing model points and points beyond the trimming distance get weight 0; Huber weights.
+    """
+    H = R.shape[0]
+    normals, points = grid.normals.to(obs), grid.points.to(obs)
+    o = obs[None].expand(H, -1, 3)
+    n_iter = max(schedule.iterations, 1)
+    for k in range(n_iter):
+        frac = k / max(n_iter - 1, 1)
+        thr = diameter * schedule.start * (schedule.end / schedule.start) ** frac
+        q = torch.einsum("hij,hni->hnj", R, o - t[:, None])            # R^T (o - t), model frame
+        idx = nearest_model_points(q, grid)
+        m, nm = points[idx], normals[idx]
+        p = torch.einsum("hij,hnj->hni", R, m) + t[:, None]             # model point, camera frame
+        nc = torch.einsum("hij,hnj->hni", R, nm)
+        r = ((p - o) * nc).sum(-1)
+        dist = (q - m).norm(dim=-1)
+        facing = (nc * o).sum(-1) < 0
+        w = ((dist < thr) & facing).to(obs.dtype)
+        hub = diameter * schedule.huber
+        w = w * torch.where(r.abs() <= hub, torch.ones_like(r), hub / r.abs().clamp_min(1e-12))
+        J = torch.cat([torch.cross(p, nc, dim=-1), nc], -1)             # (H, N, 6)
+        A = torch.einsum("hn,hni,hnj->hij", w, J, J) + schedule.damping * torch.eye(6, dtype=obs.dtype, device=obs.device)
+        b = -torch.einsum("hn,hni,hn->hi", w, J, r)
+        ok = w.sum(-1) >= 6
+        delta = torch.linalg.solve(A, b[..., None])[..., 0] * ok[:, None]
+        dR = skew_exp(delta[:, :3])
+        R = dR @ R
+        t = torch.einsum("hij,hj->hi", dR, t) + delta[:, 3:]
+    return R, t
+
+
+@dataclass(frozen=True)
+class FitnessWeights:
+    inlier_distance: float = 0.02   # fraction of the diameter (and at least min_inlier_m)
+    min_inlier_m: float = 0.003
+    free_space_margin: float = 0.05  # fraction of the diameter (and at least min_margin_m)
+    min_margin_m: float = 0.01
+    violation: float = 1.0
+    color: float = 0.5
+
+
+def pose_fitness(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, obs_rgb: torch.Tensor,
+                 grid: ModelPointGrid, diameter: float, depth: torch.Tensor, K: torch.Tensor,
+                 weights: FitnessWeights = FitnessWeights()) -> dict[str, torch.Tensor]:
+    """Score poses (H,) by agreement with the observation; higher is better.
+
+    inlier: fraction of observed points within the inlier distance of the posed model;
+    violation: fraction of camera-facing model points lying clearly in front of the observed depth
+    (free-space violation); color: lighting-robust colour agreement on inliers in [0, 1].
+    ``fitness = inlier - violation_w * violation + color_w * color * inlier``.
+    """
+    H = R.shape[0]
+    o = obs[None].expand(H, -1, 3)
+    q = torch.einsum("hij,hni->hnj", R, o - t[:, None])
+    idx = nearest_model_points(q, grid)
+    dist = (q - grid.points.to(obs)[idx]).norm(dim=-1)
+    inl = dist < max(weights.inlier_distance * diameter, weights.min_inlier_m)
+    inlier = inl.float().mean(-1)
+
+    # free-space violation of the camera-facing model surface
+    pm = torch.einsum("hij,pj->hpi", R, grid.points.to(obs)) + t[:, None]
+    nc = torch.einsum("hij,pj->hpi", R, grid.normals.to(obs))
+    facing = (nc * pm).sum(-1) < 0
+    z = pm[..., 2].clamp_min(1e-6)
+    u = (K[0, 0] * pm[..., 0] / z + K[0, 2]).round().long()
+    v = (K[1, 1] * pm[..., 1] / z + K[1, 2]).round().long()
+    Hh, Ww = depth.shape
+    inside = (u >= 0) & (u < Ww) & (v >= 0) & (v < Hh) & facing
+    d_obs = depth[v.clamp(0, Hh - 1), u.clamp(0, Ww - 1)]
+    valid = inside & (d_obs > 0)
+    margin = max(weights.free_space_margin * diameter, weights.min_margin_m)
+    viol = (valid & (pm[..., 2] < d_obs - margin)).float().sum(-1) / valid.float().sum(-1).clamp_min(1.0)
+
+    color = _color_agreement(obs_rgb, grid.colors.to(obs)[idx], inl)
+    fitness = inlier - weights.violation * viol + weights.color * color * inlier
+    return {"fitness": fitness, "inlier": inlier, "violation": viol, "color": color}
+
+
+def fitness_to_score(fit: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Pose score in [0, 1] from :func:`pose_fitness` parts: inliers x (1 - violation) x colour."""
+    return (fit["inlier"] * (1 - fit["violation"]) * (0.5 + 0.5 * fit["color"])).clamp(0, 1)
+
+
+def _color_agreement(obs_rgb: torch.Tensor, model_rgb: torch.Tensor, inl: torch.Tensor) -> torch.Tensor:
+    """Chromaticity + gain-normalised intensity agreement on inliers: obs (N, 3), model (H, N, 3)."""
+    eps = 1e-3
+    o = obs_rgb[None].expand_as(model_rgb)
+    io, im = o.sum(-1) + eps, model_rgb.sum(-1) + eps
+    chroma = (o / io[..., None] - model_rgb / im[..., None]).abs().sum(-1)
+    w = inl.float()
+    n = w.sum(-1).clamp_min(1.0)
+    gain = (w * io).sum(-1) / (w * im).sum(-1).clamp_min(eps)        # global brightness ratio
+    inten = ((io - gain[:, None] * im).abs() / (io + gain[:, None] * im)).clamp(max=1.0)
+    agree = 0.5 * torch.exp(-chroma / 0.15) + 0.5 * (1 - inten)
+    return (w * agree).sum(-1) / n
+
+
+def rotation_from_z(d: torch.Tensor) -> torch.Tensor:
+    """Rotation (3, 3) taking the unit z axis onto unit direction d (3,)."""
+    z = torch.tensor([0.0, 0.0, 1.0], dtype=d.dtype, device=d.device)
+    axis = torch.cross(z, d, dim=0)
+    s, c = axis.norm(), torch.dot(z, d)
+    if s < 1e-9:
+        return torch.eye(3, dtype=d.dtype, device=d.device) if c > 0 else torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=d.dtype, device=d.device))
+    return skew_exp((axis / s * math.atan2(float(s), float(c)))[None])[0]

@@ -1,0 +1,60 @@
+"""Depth ICP refiner: a stage usable after any pose estimator (built-in or PEM)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..types import ObjectTemplates, Observation, PoseEstimates
+from .builtin import BuiltinPoseConfig, observed_points, prepare_pose_grid
+from .icp import FitnessWeights, IcpSchedule, fitness_to_score, icp_point_to_plane, pose_fitness
+
+
+@dataclass(frozen=True)
+class IcpRefinerConfig:
+    points: int = 1500
+    icp: IcpSchedule = IcpSchedule(iterations=10, start=0.05, end=0.01)
+    fitness: FitnessWeights = FitnessWeights()
+    keep_if_worse: bool = False   # keep the input pose when ICP lowers the fitness
+    seed: int = 0
+
+
+class DepthIcpRefiner:
+    """Refine each pose on the back-projected depth inside its detection mask."""
+
+    name = "icp"
+
+    def __init__(self, config: IcpRefinerConfig = IcpRefinerConfig(), device: str | torch.device = "cpu"):
+        self.config = config
+        self.device = torch.device(device)
+        self._points_config = BuiltinPoseConfig()
+
+    def __call__(self, obs: Observation, poses: PoseEstimates, templates: dict[int, ObjectTemplates]) -> PoseEstimates:
+        if len(poses) == 0:
+            return poses
+        cfg = self.config
+        depth = torch.from_numpy(obs.depth).to(self.device)
+        K = torch.from_numpy(obs.K.astype(np.float32)).to(self.device)
+        R_out, t_out, s_out = poses.R.copy(), poses.t.copy(), poses.pose_scores.copy()
+        for i in range(len(poses)):
+            tpl = templates[int(poses.object_ids[i])]
+            grid = prepare_pose_grid(tpl)
+            diameter = tpl.object.diameter
+            pts, rgb = observed_points(obs, poses.masks[i], diameter, self._points_config)
+            if len(pts) < self._points_config.min_points:
+                continue
+            sel = torch.randperm(len(pts), generator=torch.Generator().manual_seed(cfg.seed))[: cfg.points]
+            o = torch.from_numpy(pts)[sel].to(self.device)
+            c = torch.from_numpy(rgb)[sel].to(self.device)
+            R0 = torch.from_numpy(poses.R[i : i + 1]).to(o)
+            t0 = torch.from_numpy(poses.t[i : i + 1]).to(o)
+            R1, t1 = icp_point_to_plane(R0, t0, o, grid, diameter, cfg.icp)
+            both_R, both_t = torch.cat([R0, R1]), torch.cat([t0, t1])
+            fit = pose_fitness(both_R, both_t, o, c, grid, diameter, depth, K, cfg.fitness)
+            j = 1 if (not cfg.keep_if_worse or fit["fitness"][1] >= fit["fitness"][0]) else 0
+            R_out[i], t_out[i] = both_R[j].cpu().numpy(), both_t[j].cpu().numpy()
+            s_out[i] = float(fitness_to_score(fit)[j])
+        det_scores = poses.scores / np.maximum(poses.pose_scores, 1e-12)
+        return PoseEstimates(poses.object_ids, R_out, t_out, (s_out * det_scores).astype(np.float32),
+                             s_out.astype(np.float32), poses.detection_index, poses.masks)
