@@ -91,8 +91,10 @@ class SAM6D:
         from .onboarding.templates import onboard
         if not isinstance(obj, ObjectModel):
             obj = ObjectModel.from_mesh(obj, units=units, object_id=object_id)
-        prepare = [self.pose_estimator.prepare] if hasattr(self.pose_estimator, "prepare") else []
-        return onboard(obj, self.renderer, self.descriptor, self.config.onboarding, cache_dir, prepare)
+        pose = self.pose_estimator
+        prepare = [pose.prepare] if hasattr(pose, "prepare") else []
+        key = f"{pose.name}:{getattr(pose, 'config', None)!r}"
+        return onboard(obj, self.renderer, self.descriptor, self.config.onboarding, cache_dir, prepare, key)
 
     def __call__(self, observation: Observation, templates: list[ObjectTemplates]) -> PoseEstimates:
         return self.run(observation, templates).poses
@@ -139,12 +141,27 @@ class SAM6D:
         return PipelineResult(proposals, detections, poses, timings)
 
     def _select_for_pose(self, det: Detections) -> np.ndarray:
-        """Indices of the best detections per object above the detection threshold."""
+        """Indices of detections sent to the pose stage, best first.
+
+        Visible instances do not overlap in the image, so greedily by score a detection is dropped
+        when more than ``max_overlap`` of its mask is already claimed by a better one (of any
+        object): this removes object parts and duplicates that box NMS cannot see. At most
+        ``max_instances_per_object`` per object, each scoring >= ``detection_threshold``.
+        """
+        cfg = self.config
+        claimed = np.zeros(det.masks.shape[1:], bool)
+        per_object: dict[int, int] = {}
         keep = []
-        for oid in np.unique(det.object_ids):
-            idx = np.nonzero((det.object_ids == oid) & (det.scores >= self.config.detection_threshold))[0]
-            idx = idx[np.argsort(-det.scores[idx])][: self.config.max_instances_per_object]
-            keep.extend(idx.tolist())
+        for i in np.argsort(-det.scores, kind="stable"):
+            oid = int(det.object_ids[i])
+            if det.scores[i] < cfg.detection_threshold or per_object.get(oid, 0) >= cfg.max_instances_per_object:
+                continue
+            area = det.masks[i].sum()
+            if area == 0 or (det.masks[i] & claimed).sum() > cfg.max_overlap * area:
+                continue
+            claimed |= det.masks[i]
+            per_object[oid] = per_object.get(oid, 0) + 1
+            keep.append(i)
         return np.array(sorted(keep), dtype=np.int64)
 
     def _filter_poses(self, poses: PoseEstimates, by_id: dict[int, ObjectTemplates]) -> PoseEstimates:

@@ -85,7 +85,7 @@ def make_demo_images(config: DemoSceneConfig = DemoSceneConfig(), renderer=None,
         targets = [by_id[i] for i in config.instances]
         clutter = [procedural.distractor(rng, 100 + k) for k in range(config.n_distractors)]
         placed = targets + clutter
-        foot = [0.5 * float(np.linalg.norm(np.ptp(m.vertices[:, :2], 0))) for m in placed]
+        foot = [float(np.linalg.norm(m.vertices[:, :2], axis=1).max()) for m in placed]
         xy = _place(rng, foot)
         world = [_upright_pose(m, p, rng.uniform(0, 2 * np.pi)) for m, p in zip(placed, xy)]
         azim, elev, dist = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(40, 60)), rng.uniform(0.6, 0.75)

@@ -50,19 +50,20 @@ def toolbox(object_id: int = 1) -> ObjectModel:
 
 
 def mug(object_id: int = 2) -> ObjectModel:
-    """A 9 cm tall mug (r 4 cm) with a handle; red with a white band and a yellow dot pattern."""
+    """A 9 cm tall mug (r 4 cm) with a handle set high; red, white band, navy base, a yellow dot."""
     cyl = trimesh.creation.cylinder(radius=0.04, height=0.09, sections=48)
 
     def cup_color(c, n):
         col = np.tile([200, 30, 40], (len(c), 1))
-        col[np.abs(c[:, 2]) < 0.012] = [245, 245, 245]
+        col[np.abs(c[:, 2] - 0.01) < 0.01] = [245, 245, 245]
+        col[c[:, 2] < -0.025] = [30, 40, 120]
         ang = np.arctan2(c[:, 1], c[:, 0])
         col[(np.abs(ang - 1.2) < 0.35) & (c[:, 2] > 0.02)] = [250, 210, 40]
         return col
     cup = _paint(cyl, cup_color)
     ring = trimesh.creation.annulus(r_min=0.018, r_max=0.026, height=0.012, sections=24)
     ring.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
-    ring.apply_translation([0.052, 0.0, 0.0])
+    ring.apply_translation([0.052, 0.0, 0.012])
     handle = _paint(ring, lambda c, n: np.tile([60, 60, 200], (len(c), 1)), max_edge=0.006)
     v, f, c = _stack([cup, handle])
     return ObjectModel(v, f, object_id=object_id, label="mug", vertex_colors=c)

@@ -4,20 +4,31 @@ from __future__ import annotations
 import numpy as np
 
 
-def mesh_diameter(vertices: np.ndarray, max_exact: int = 4000) -> float:
-    """Largest distance between two vertices (m). Exact on the convex hull's vertices."""
+def mesh_diameter(vertices: np.ndarray, max_exact: int = 1500) -> float:
+    """Largest distance between two vertices (m).
+
+    Exact when the convex hull has at most ``max_exact`` vertices; beyond that, the best of an
+    exact pass on a subsample and alternating farthest-point walks (a tight lower bound).
+    """
     v = np.asarray(vertices, dtype=np.float64)
     if len(v) > max_exact:
         try:
             from scipy.spatial import ConvexHull
             v = v[ConvexHull(v).vertices]
-        except Exception:  # degenerate (flat) point sets: fall back to a subsample
-            v = v[np.random.default_rng(0).choice(len(v), max_exact, replace=False)]
-    best = 0.0
-    for start in range(0, len(v), 1024):
-        d = ((v[start:start + 1024, None, :] - v[None, :, :]) ** 2).sum(-1)
-        best = max(best, float(d.max()))
-    return float(np.sqrt(best))
+        except Exception:  # degenerate (flat) point sets keep every vertex
+            pass
+    if len(v) <= max_exact:
+        d = ((v[:, None, :] - v[None, :, :]) ** 2).sum(-1)
+        return float(np.sqrt(d.max()))
+    rng = np.random.default_rng(0)
+    best = mesh_diameter(v[rng.choice(len(v), max_exact, replace=False)], max_exact)
+    for start in rng.choice(len(v), 4, replace=False):
+        p = v[start]
+        for _ in range(6):
+            dist = np.linalg.norm(v - p, axis=1)
+            best = max(best, float(dist.max()))
+            p = v[dist.argmax()]
+    return best
 
 
 def face_normals_areas(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

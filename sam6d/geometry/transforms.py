@@ -11,7 +11,7 @@ def look_at_rotation(view_dir: np.ndarray, up: np.ndarray | None = None) -> np.n
     up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, np.float64)
     if abs(np.dot(up, z)) > 0.999:
         up = np.array([0.0, 1.0, 0.0])
-    x = np.cross(z, -up)
+    x = np.cross(z, up)
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return np.stack([x, y, z], 1)

@@ -64,23 +64,24 @@ def render_templates(model: ObjectModel, renderer, config: OnboardingConfig = On
                            xyz=out.xyz, depth=out.depth, boxes=_mask_boxes(out.mask))
 
 
-def cache_key(model: ObjectModel, config: OnboardingConfig, descriptor) -> str:
+def cache_key(model: ObjectModel, config: OnboardingConfig, descriptor, extra_key: str = "") -> str:
     desc_cfg = repr(getattr(descriptor, "config", None))
-    text = f"v{CACHE_VERSION}|{model.content_hash()}|{asdict(config)}|{descriptor.name}|{desc_cfg}"
+    text = f"v{CACHE_VERSION}|{model.content_hash()}|{asdict(config)}|{descriptor.name}|{desc_cfg}|{extra_key}"
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
 def onboard(model: ObjectModel, renderer, descriptor, config: OnboardingConfig = OnboardingConfig(),
-            cache_dir: str | Path | None = None, prepare=()) -> ObjectTemplates:
+            cache_dir: str | Path | None = None, prepare=(), extra_key: str = "") -> ObjectTemplates:
     """Templates of ``model`` with descriptors, loaded from ``cache_dir`` when present.
 
     ``prepare`` is a sequence of callables run on the templates before caching (e.g. a pose
-    estimator's per-object precomputation, which stores arrays in ``templates.extras``).
+    estimator's per-object precomputation, which stores arrays in ``templates.extras``);
+    ``extra_key`` must change whenever what they compute changes (e.g. their config's repr).
     """
     from ..scoring.describe import describe_templates
     path = None
     if cache_dir is not None:
-        path = Path(cache_dir) / f"{model.label}-{cache_key(model, config, descriptor)}.npz"
+        path = Path(cache_dir) / f"{model.label}-{cache_key(model, config, descriptor, extra_key)}.npz"
         if path.exists():
             try:
                 return load_templates(path, model)

@@ -32,13 +32,13 @@ class PyramidStage:
 class BuiltinPoseConfig:
     in_plane_steps: int = 12
     model_points: int = 3000
-    grid_resolution: int = 48
+    grid_resolution: int = 64
     min_points: int = 30
     mask_erosion_px: int = 1
     outlier_radius: float = 0.6       # fraction of the diameter around the median observed point
     stages: tuple[PyramidStage, ...] = field(default_factory=lambda: (
-        PyramidStage(24, 96, IcpSchedule(iterations=3, start=0.2, end=0.08)),
-        PyramidStage(4, 400, IcpSchedule(iterations=6, start=0.08, end=0.03)),
+        PyramidStage(48, 128, IcpSchedule(iterations=3, start=0.2, end=0.08)),
+        PyramidStage(8, 400, IcpSchedule(iterations=6, start=0.08, end=0.03)),
         PyramidStage(1, 1500, IcpSchedule(iterations=12, start=0.04, end=0.01)),
     ))
     fitness: FitnessWeights = FitnessWeights()

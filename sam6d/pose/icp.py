@@ -12,15 +12,8 @@ import torch
 
 from .nn_grid import ModelPointGrid
 
-_EXACT_NN_BUDGET = 24_000_000  # H*N*P entries below which exact nearest neighbours are used
-
-
 def nearest_model_points(q: torch.Tensor, grid: ModelPointGrid) -> torch.Tensor:
-    """Model-frame queries (H, N, 3) -> index (H, N) of the nearest model point (exact when cheap)."""
-    H, N, _ = q.shape
-    P = grid.points.shape[0]
-    if H * N * P <= _EXACT_NN_BUDGET:
-        return torch.cdist(q, grid.points.to(q)[None].expand(H, P, 3)).argmin(-1)
+    """Model-frame queries (H, N, 3) -> index (H, N) of a nearest model point (voxel-grid lookup)."""
     return grid.lookup(q)
 
 
@@ -90,6 +83,7 @@ class FitnessWeights:
     min_margin_m: float = 0.01
     violation: float = 1.0
     color: float = 0.5
+    free_space_points: int = 1000
 
 
 def pose_fitness(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, obs_rgb: torch.Tensor,
@@ -110,9 +104,10 @@ def pose_fitness(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, obs_rgb: t
     inl = dist < max(weights.inlier_distance * diameter, weights.min_inlier_m)
     inlier = inl.float().mean(-1)
 
-    # free-space violation of the camera-facing model surface
-    pm = torch.einsum("hij,pj->hpi", R, grid.points.to(obs)) + t[:, None]
-    nc = torch.einsum("hij,pj->hpi", R, grid.normals.to(obs))
+    # free-space violation of the camera-facing model surface (a fixed subset of model points)
+    step = max(1, grid.points.shape[0] // weights.free_space_points)
+    pm = torch.einsum("hij,pj->hpi", R, grid.points[::step].to(obs)) + t[:, None]
+    nc = torch.einsum("hij,pj->hpi", R, grid.normals[::step].to(obs))
     facing = (nc * pm).sum(-1) < 0
     z = pm[..., 2].clamp_min(1e-6)
     u = (K[0, 0] * pm[..., 0] / z + K[0, 2]).round().long()

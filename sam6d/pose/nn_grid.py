@@ -1,9 +1,10 @@
 """Nearest-model-point lookup on a voxel grid: O(1) per query, built once per object.
 
-The grid covers the model's bounding box plus a margin; each cell stores the index of the model
-point nearest to the cell centre. Queries outside the grid clamp to the border cell, and callers
-always compute the true distance to the returned point, so far-away queries are never mistaken
-for close ones.
+The grid covers the model's bounding box plus a margin; each cell stores the indices of the
+``candidates`` model points nearest to the cell centre, and a query takes the closest of its
+cell's candidates (exact in practice for queries near the surface). Queries outside the grid
+clamp to the border cell, and callers always compute the true distance to the returned point, so
+far-away queries are never mistaken for close ones.
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import torch
 
 @dataclass
 class ModelPointGrid:
-    """points (P, 3) m, normals (P, 3), colors (P, 3) in [0, 1]; index (D, D, D) int64 cell -> point."""
+    """points (P, 3) m, normals (P, 3), colors (P, 3) in [0, 1]; index (D, D, D, C) cell -> point ids."""
 
     points: torch.Tensor
     normals: torch.Tensor
@@ -26,17 +27,17 @@ class ModelPointGrid:
 
     @classmethod
     def build(cls, points: np.ndarray, normals: np.ndarray, colors: np.ndarray,
-              diameter: float, resolution: int = 48, margin: float = 0.35) -> "ModelPointGrid":
+              diameter: float, resolution: int = 48, margin: float = 0.35, candidates: int = 6) -> "ModelPointGrid":
         from scipy.spatial import cKDTree
         lo = points.min(0) - margin * diameter
         hi = points.max(0) + margin * diameter
         cell = float((hi - lo).max() / resolution)
         axes = [lo[i] + cell * (np.arange(resolution) + 0.5) for i in range(3)]
         centres = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        _, idx = cKDTree(points).query(centres, workers=1)
+        _, idx = cKDTree(points).query(centres, k=candidates, workers=1)
+        idx = idx.reshape(resolution, resolution, resolution, candidates).astype(np.int32)
         return cls(torch.from_numpy(points.astype(np.float32)), torch.from_numpy(normals.astype(np.float32)),
-                   torch.from_numpy(colors.astype(np.float32)),
-                   torch.from_numpy(idx.reshape(resolution, resolution, resolution).astype(np.int64)),
+                   torch.from_numpy(colors.astype(np.float32)), torch.from_numpy(idx),
                    torch.from_numpy(lo.astype(np.float32)), cell)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -49,8 +50,10 @@ class ModelPointGrid:
                    float(a["cell"]))
 
     def lookup(self, q: torch.Tensor) -> torch.Tensor:
-        """Model-frame queries (..., 3) -> index (...,) of a nearby model point."""
-        d = self.index.shape[0]
+        """Model-frame queries (..., 3) -> index (...,) of the nearest of the cell's candidate points."""
+        d, c = self.index.shape[0], self.index.shape[-1]
         ijk = ((q - self.origin.to(q)) / self.cell).floor().long().clamp_(0, d - 1)
         flat = (ijk[..., 0] * d + ijk[..., 1]) * d + ijk[..., 2]
-        return self.index.to(q.device).reshape(-1)[flat]
+        cand = self.index.to(q.device).reshape(-1, c)[flat].long()             # (..., C)
+        dist = ((self.points.to(q)[cand] - q[..., None, :]) ** 2).sum(-1)
+        return cand.gather(-1, dist.argmin(-1, keepdim=True))[..., 0]

@@ -1,0 +1,169 @@
+"""Renderers: exact depth and pixel coverage, xyz consistency, occlusion, colour, backend agreement."""
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from sam6d.errors import InputError, RendererUnavailable
+from sam6d.onboarding.renderer import make_renderer, render_views
+from sam6d.types import ObjectModel
+
+torch.set_num_threads(1)
+
+
+def _moderngl():
+    r = make_renderer("moderngl")
+    try:
+        r._context()
+    except RendererUnavailable as e:
+        pytest.skip(f"moderngl/EGL not available here: {e}")
+    return r
+
+
+@pytest.fixture(params=["moderngl", "torch"])
+def renderer(request):
+    return _moderngl() if request.param == "moderngl" else make_renderer("torch")
+
+
+def quad(half: float, **kw) -> ObjectModel:
+    """Square of side 2*half in the object z = 0 plane; uv with v up (top-left corner = uv (0, 1))."""
+    v = np.array([[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]], np.float32)
+    uv = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], np.float32)
+    if "texture" in kw:
+        kw["uv"] = uv
+    return ObjectModel(v, np.array([[0, 1, 2], [0, 2, 3]]), n_points=64, **kw)
+
+
+def K_of(f=100.0, cx=32.0, cy=32.0):
+    return np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+
+
+def rot_x(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def test_plane_depth_exact(renderer):
+    out = render_views(renderer, quad(5.0), np.eye(3)[None], np.array([[0, 0, 1.0]]), K_of(), 64, 48)
+    assert out.mask.all() and (out.instance == 0).all()
+    assert np.array_equal(out.depth, np.ones((1, 48, 64), np.float32))
+    assert out.rgb.dtype == np.uint8 and out.xyz.dtype == np.float32 and out.depth.dtype == np.float32
+
+
+def test_tilted_plane_analytic_depth(renderer):
+    R, t, K = rot_x(np.radians(35)), np.array([0.02, -0.01, 0.8]), K_of(90.0, 31.3, 30.6)
+    out = render_views(renderer, quad(3.0), R[None], t[None], K, 64, 64)
+    n = R[:, 2]
+    u, v = np.meshgrid(np.arange(64), np.arange(64))
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+    z = (n @ t) / (rays @ n)
+    assert out.mask.all()
+    assert np.abs(out.depth[0] - z).max() < 2e-6
+
+
+def test_xyz_matches_backprojected_depth(renderer):
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    model = ObjectModel(mesh.vertices + [0.01, 0.0, -0.02], mesh.faces, n_points=64)
+    R, t, K = rot_x(0.7) @ rot_x(0.2).T, np.array([0.01, 0.02, 0.3]), K_of(150.0, 40.2, 33.7)
+    out = render_views(renderer, model, R[None], t[None], K, 80, 72)
+    m = out.mask[0]
+    assert 1500 < m.sum() < 3000
+    v, u = np.nonzero(m)
+    z = out.depth[0][m].astype(np.float64)
+    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    obj = (cam - t) @ R
+    assert np.abs(obj - out.xyz[0][m]).max() < 1e-4
+    assert np.abs(np.linalg.norm(out.xyz[0][m] - [0.01, 0, -0.02], axis=1) - 0.05).max() < 2e-3
+    assert (out.depth[0][~m] == 0).all() and (out.xyz[0][~m] == 0).all() and (out.instance[0][~m] == -1).all()
+
+
+@pytest.mark.parametrize("cx,cy", [(32.0, 32.0), (31.5, 30.25), (27.9, 33.6)])
+def test_pixel_centre_convention(renderer, cx, cy):
+    """A square whose corners project to the pixel boundaries u = 9.5 / 19.5, v = 29.5 / 39.5 covers
+    exactly columns 10..19 and rows 30..39, whatever the principal point."""
+    f = 100.0
+    X0, X1, Y0, Y1 = (9.5 - cx) / f, (19.5 - cx) / f, (29.5 - cy) / f, (39.5 - cy) / f
+    v = np.array([[X0, Y0, 0], [X1, Y0, 0], [X1, Y1, 0], [X0, Y1, 0]], np.float32)
+    model = ObjectModel(v, np.array([[0, 1, 2], [0, 2, 3]]), n_points=16)
+    out = render_views(renderer, model, np.eye(3)[None], np.array([[0, 0, 1.0]]), K_of(f, cx, cy), 64, 64)
+    expected = np.zeros((64, 64), bool)
+    expected[30:40, 10:20] = True
+    assert np.array_equal(out.mask[0], expected)
+    # the same square 2 m away and twice as large covers the same pixels
+    big = ObjectModel(v * 2, model.faces, n_points=16)
+    out2 = render_views(renderer, big, np.eye(3)[None], np.array([[0, 0, 2.0]]), K_of(f, cx, cy), 64, 64)
+    assert np.array_equal(out2.mask[0], expected)
+
+
+def test_two_model_occlusion(renderer):
+    back = quad(2.0, label="wall")
+    box = ObjectModel(trimesh.creation.box((0.1, 0.1, 0.1)).vertices, trimesh.creation.box((0.1, 0.1, 0.1)).faces,
+                      n_points=64, label="box")
+    K, W, H = K_of(100.0, 31.5, 31.5), 64, 64
+    R = np.stack([np.eye(3), rot_x(0.3)])[None]
+    t = np.array([[[0, 0, 2.0], [0.0, 0.0, 1.0]]])
+    out = renderer.render([back, box], R, t, K, W, H)
+    inst = out.instance[0]
+    assert out.mask[0].all() and set(np.unique(inst)) == {0, 1}
+    assert inst[31, 31] == 1 and inst[0, 0] == 0 and inst[63, 63] == 0
+    assert 100 <= (inst == 1).sum() <= 140
+    assert np.all(out.depth[0][inst == 1] < 1.1) and np.allclose(out.depth[0][inst == 0], 2.0)
+    # box coordinates are in the box's own frame, wall coordinates in the wall's
+    assert np.abs(out.xyz[0][inst == 1]).max() <= 0.0501
+    assert np.allclose(out.xyz[0][inst == 0][:, 2], 0.0, atol=1e-6)
+    swapped = renderer.render([box, back], R[:, ::-1], t[:, ::-1], K, W, H)
+    assert np.array_equal(swapped.instance[0], 1 - inst)
+
+
+def test_vertex_colour_texture_and_lighting(renderer):
+    K, eye, t = K_of(100.0, 31.5, 31.5), np.eye(3)[None], np.array([[0, 0, 1.0]])
+    red = quad(0.1, vertex_colors=np.tile([[255, 0, 0]], (4, 1)).astype(np.uint8))
+    lit = render_views(renderer, red, eye, t, K, 64, 64, light_dir=np.array([0, 0, 1.0]), background=(0, 0, 255))
+    assert np.array_equal(lit.rgb[0, 32, 32], [255, 0, 0]) and np.array_equal(lit.rgb[0, 0, 0], [0, 0, 255])
+    side = render_views(renderer, red, eye, t, K, 64, 64, light_dir=np.array([1.0, 0, 0]), ambient=0.45)
+    assert abs(int(side.rgb[0, 32, 32, 0]) - 115) <= 1 and side.rgb[0, 32, 32, 1] == 0
+    grey = render_views(renderer, quad(0.1), eye, t, K, 64, 64, light_dir=np.array([0, 0, 1.0]))
+    assert np.array_equal(grey.rgb[0, 32, 32], [200, 200, 200])
+    tex = np.zeros((16, 16, 3), np.uint8)
+    tex[:8, :8], tex[:8, 8:], tex[8:, :8], tex[8:, 8:] = [255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 0]
+    out = render_views(renderer, quad(0.1, texture=tex), eye, t, K, 64, 64, light_dir=np.array([0, 0, 1.0]))
+    # image top-left shows the texture's top-left quadrant, and so on
+    for (r, c), colour in {(25, 25): [255, 0, 0], (25, 38): [0, 255, 0], (38, 25): [0, 0, 255],
+                           (38, 38): [255, 255, 0]}.items():
+        assert np.abs(out.rgb[0, r, c].astype(int) - colour).max() <= 2
+
+
+def test_backends_agree():
+    gl, th = _moderngl(), make_renderer("torch")
+    mesh = trimesh.creation.capsule(height=0.06, radius=0.03, count=[24, 24])
+    obj = ObjectModel(mesh.vertices, mesh.faces, n_points=64)
+    floor = ObjectModel(np.array([[-3, 0, -3], [3, 0, -3], [3, 0, 3], [-3, 0, 3]], np.float32),
+                        np.array([[0, 1, 2], [0, 2, 3]]), n_points=16)   # plane through the camera: near clipping
+    rng = np.random.default_rng(0)
+    V = 4
+    R = np.stack([[rot_x(a), np.eye(3)] for a in rng.uniform(0, np.pi, V)])
+    t = np.stack([[[rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), 0.3], [0, 0.04, 0.0]] for _ in range(V)])
+    K = K_of(180.0, 63.3, 62.8)
+    a = gl.render([obj, floor], R, t, K, 128, 128)
+    b = th.render([obj, floor], R, t, K, 128, 128)
+    assert (a.instance == b.instance).mean() > 0.995
+    assert (a.mask == b.mask).mean() > 0.995 and a.mask.mean() > 0.3
+    both = a.mask & b.mask
+    err = np.abs(a.depth - b.depth)[both]
+    assert np.mean(err < 1e-4) > 0.995 and np.median(err) < 1e-6
+    assert np.mean(np.abs(a.xyz - b.xyz).max(-1)[both] < 1e-4) > 0.995
+    assert np.mean(np.abs(a.rgb.astype(int) - b.rgb)[both].max(-1) <= 2) > 0.99
+
+
+def test_bad_inputs_and_auto():
+    r = make_renderer("torch")
+    with pytest.raises(InputError, match="R \\(V, M, 3, 3\\)"):
+        r.render([quad(1.0)], np.eye(3)[None], np.zeros((1, 3)), K_of(), 8, 8)
+    with pytest.raises(InputError, match="K must be"):
+        render_views(r, quad(1.0), np.eye(3)[None], np.zeros((1, 3)), np.eye(3) * 0, 8, 8)
+    with pytest.raises(InputError, match="backend"):
+        make_renderer("vulkan")
+    assert make_renderer("auto").name in ("moderngl", "torch")
+    # object behind the camera: empty output, no error
+    out = render_views(r, quad(0.1), np.eye(3)[None], np.array([[0, 0, -1.0]]), K_of(), 16, 16)
+    assert not out.mask.any() and (out.instance == -1).all()
