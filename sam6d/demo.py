@@ -52,7 +52,7 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
         res = model.run(obs, templates)
         times.append(res.total_time)
         stages = " ".join(f"{k}={v:.2f}s" for k, v in res.timings.items())
-        echo(f"image {i}: {len(res.proposals)} proposals, {len(res.detections)} detections, "
+        echo(f"image {i}: {len(res.proposals)} proposals, {len(res.instances)} instances, "
              f"{len(res.poses)} poses ({stages})")
         for g in images[i].gt:
             if g.visib_fract < min_visib:
@@ -71,9 +71,9 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
                  f"trans err {np.linalg.norm(res.poses.t[j] - g.t) * 1000:6.1f} mm, "
                  f"mssd {min(errs) / obj.diameter:.3f} x diam, score {res.poses.scores[j]:.2f} {'ok' if ok else 'MISS'}")
         rows += pose_rows(res.poses, scene_id=0, im_id=i, time_s=res.total_time)
-        write_detection_ism_json(out / f"detection_ism_{i:06d}.json", res.detections, 0, i, res.timings.get("matching", 0.0))
+        write_detection_ism_json(out / f"detection_ism_{i:06d}.json", res.instance_detections, 0, i, res.timings.get("matching", 0.0))
         write_detection_pem_json(out / f"detection_pem_{i:06d}.json", res.poses, res.detections, 0, i, res.total_time)
-        write_rgb(out / f"vis_ism_{i:06d}.png", draw_detections(obs.rgb, res.detections, labels))
+        write_rgb(out / f"vis_ism_{i:06d}.png", draw_detections(obs.rgb, res.instance_detections, labels))
         write_rgb(out / f"vis_pem_{i:06d}.png", draw_poses(obs.rgb, res.poses, by_id, obs.K))
     write_bop_results_csv(out / "sam6d_demo-test.csv", rows)
     recall = n_found / max(n_inst, 1)

@@ -19,12 +19,21 @@ from .types import Detections, ObjectModel, ObjectTemplates, Observation, PoseEs
 
 @dataclass
 class PipelineResult:
-    """Everything one call produced: the stage outputs and per-stage wall times (s)."""
+    """Everything one call produced: the stage outputs and per-stage wall times (s).
+
+    ``detections`` are all scored proposals; ``instances`` indexes the ones taken as distinct
+    object instances (what ``vis_ism.png`` shows); ``poses.detection_index`` indexes ``detections``.
+    """
 
     proposals: Proposals
     detections: Detections
     poses: PoseEstimates
+    instances: np.ndarray
     timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def instance_detections(self) -> Detections:
+        return self.detections.select(self.instances)
 
     @property
     def total_time(self) -> float:
@@ -71,7 +80,9 @@ class SAM6D:
         self.descriptor = _build_descriptor(config.descriptor, config)
         self.pose_estimator = _build_pose(config.pose, config)
         self.refiner = _build_refiner(config.refiner, config)
-        self.score_config = IsmScoreConfig()
+        # box NMS would drop a whole object in favour of a higher-scoring part of it; the mask-
+        # disjointness selection in _select_for_pose replaces it and keeps such segments as alternatives
+        self.score_config = IsmScoreConfig(nms_iou=None)
         self._renderer = None
 
     @classmethod
@@ -128,9 +139,11 @@ class SAM6D:
         timings["matching"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        selected = self._select_for_pose(detections)
-        poses = self.pose_estimator(observation, detections.select(selected), by_id)
-        poses.detection_index = selected[poses.detection_index] if len(poses) else poses.detection_index
+        groups = self._select_for_pose(detections)
+        flat = np.array([i for g in groups for i in g], dtype=np.int64)
+        poses = self.pose_estimator(observation, detections.select(flat), by_id)
+        poses.detection_index = flat[poses.detection_index] if len(poses) else poses.detection_index
+        poses = self._best_per_group(observation, poses, groups, detections, by_id)
         timings["pose"] = time.perf_counter() - t0
 
         if self.refiner is not None:
@@ -138,31 +151,57 @@ class SAM6D:
             poses = self.refiner(observation, poses, by_id)
             timings["refine"] = time.perf_counter() - t0
         poses = self._filter_poses(poses, by_id)
-        return PipelineResult(proposals, detections, poses, timings)
+        instances = np.array([g[0] for g in groups], dtype=np.int64)
+        return PipelineResult(proposals, detections, poses, instances, timings)
 
-    def _select_for_pose(self, det: Detections) -> np.ndarray:
-        """Indices of detections sent to the pose stage, best first.
+    def _select_for_pose(self, det: Detections) -> list[list[int]]:
+        """Groups of detection indices for the pose stage: a primary first, then its alternatives.
 
-        Visible instances do not overlap in the image, so greedily by score a detection is dropped
-        when more than ``max_overlap`` of its mask is already claimed by a better one (of any
-        object): this removes object parts and duplicates that box NMS cannot see. At most
-        ``max_instances_per_object`` per object, each scoring >= ``detection_threshold``.
+        Visible instances do not overlap in the image, so greedily by score a detection is not a
+        new instance when more than ``max_overlap`` of its mask is already claimed by a better one
+        (of any object): this removes object parts and duplicates that box NMS cannot see. Such a
+        detection of the *same* object scoring >= ``alternative_ratio`` x the primary becomes one of
+        its (at most ``max_alternatives``) alternatives: a segment that is larger or smaller than
+        the primary (a mug with or without its handle) and may support a better pose.
         """
         cfg = self.config
         claimed = np.zeros(det.masks.shape[1:], bool)
-        per_object: dict[int, int] = {}
-        keep = []
+        groups: list[list[int]] = []
         for i in np.argsort(-det.scores, kind="stable"):
             oid = int(det.object_ids[i])
-            if det.scores[i] < cfg.detection_threshold or per_object.get(oid, 0) >= cfg.max_instances_per_object:
-                continue
             area = det.masks[i].sum()
-            if area == 0 or (det.masks[i] & claimed).sum() > cfg.max_overlap * area:
+            if det.scores[i] < cfg.detection_threshold or area == 0:
                 continue
-            claimed |= det.masks[i]
-            per_object[oid] = per_object.get(oid, 0) + 1
-            keep.append(i)
-        return np.array(sorted(keep), dtype=np.int64)
+            if (det.masks[i] & claimed).sum() <= cfg.max_overlap * area:
+                if sum(int(det.object_ids[g[0]]) == oid for g in groups) < cfg.max_instances_per_object:
+                    claimed |= det.masks[i]
+                    groups.append([int(i)])
+                continue
+            for g in groups:
+                p = g[0]
+                inter = (det.masks[i] & det.masks[p]).sum()
+                if (int(det.object_ids[p]) == oid and len(g) <= cfg.max_alternatives and
+                        det.scores[i] >= cfg.alternative_ratio * det.scores[p] and
+                        inter > cfg.max_overlap * min(area, det.masks[p].sum())):
+                    g.append(int(i))
+                    break
+        return groups
+
+    def _best_per_group(self, obs: Observation, poses: PoseEstimates, groups: list[list[int]],
+                        det: Detections, by_id: dict[int, ObjectTemplates]) -> PoseEstimates:
+        """One pose per group: the estimator's ``select_best`` on the union of the group's masks."""
+        keep = []
+        for g in groups:
+            cand = np.nonzero(np.isin(poses.detection_index, g))[0]
+            if len(cand) == 0:
+                continue
+            if len(cand) > 1 and hasattr(self.pose_estimator, "select_best"):
+                union = np.logical_or.reduce(det.masks[g])
+                tpl = by_id[int(det.object_ids[g[0]])]
+                keep.append(cand[self.pose_estimator.select_best(obs, poses.select(cand), union, tpl)])
+            else:
+                keep.append(cand[int(np.argmax(poses.scores[cand]))])
+        return poses.select(np.array(keep, dtype=np.int64))
 
     def _filter_poses(self, poses: PoseEstimates, by_id: dict[int, ObjectTemplates]) -> PoseEstimates:
         """Drop low scores, merge duplicates of one instance, sort by score."""

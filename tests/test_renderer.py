@@ -167,3 +167,41 @@ def test_bad_inputs_and_auto():
     # object behind the camera: empty output, no error
     out = render_views(r, quad(0.1), np.eye(3)[None], np.array([[0, 0, -1.0]]), K_of(), 16, 16)
     assert not out.mask.any() and (out.instance == -1).all()
+
+
+def test_flat_faces_shade_uniformly(renderer):
+    """Cube faces meet at 90 degrees (> the 45 degree crease): each face is shaded flat."""
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    cube = ObjectModel(box.vertices, box.faces, n_points=64)
+    R = rot_x(0.5)
+    out = render_views(renderer, cube, R[None], np.array([[0, 0, 0.6]]), K_of(150.0, 31.5, 31.5), 64, 64,
+                       light_dir=np.array([0.3, 0.5, 1.0]))
+    assert out.mask[0].sum() > 400
+    shades = np.unique(out.rgb[0][out.mask[0]][:, 0])
+    assert len(shades) == 2 and shades.min() > 90   # two visible faces, each one uniform grey
+
+
+def test_auto_falls_back_to_torch_without_egl(monkeypatch):
+    import moderngl
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("eglGetDisplay failed")
+    monkeypatch.setattr(moderngl, "create_standalone_context", broken)
+    r = make_renderer("moderngl")
+    with pytest.raises(RendererUnavailable, match="libegl1 libgl1-mesa-dri.*torch"):
+        render_views(r, quad(0.1), np.eye(3)[None], np.array([[0, 0, 1.0]]), K_of(), 8, 8)
+    assert make_renderer("auto").name == "torch"
+
+
+@pytest.mark.parametrize("scale", [0.05, 1.0, 300.0])
+def test_scale_invariance(renderer, scale):
+    """A 1 cm object 2 cm away ... a 60 m object 120 m away: same mask, depth and xyz scaled."""
+    mesh = trimesh.creation.capsule(height=0.1, radius=0.05, count=[12, 12])
+    R, t, K = rot_x(1.1), np.array([0.01, -0.02, 0.4]), K_of(120.0, 31.5, 31.5)
+    ref = render_views(renderer, ObjectModel(mesh.vertices, mesh.faces, n_points=16), R[None], t[None], K, 64, 64)
+    out = render_views(renderer, ObjectModel(mesh.vertices * scale, mesh.faces, n_points=16), R[None],
+                       t[None] * scale, K, 64, 64)
+    assert (out.mask == ref.mask).mean() > 0.998 and ref.mask.sum() > 500
+    both = out.mask & ref.mask
+    assert np.abs(out.depth[both] / scale - ref.depth[both]).max() < 1e-5
+    assert np.abs(out.xyz[both] / scale - ref.xyz[both]).max() < 1e-5

@@ -95,7 +95,7 @@ def make_demo_images(config: DemoSceneConfig = DemoSceneConfig(), renderer=None,
         poses = [(np.eye(3), np.zeros(3))] + world
         R_cam = np.stack([R_wc.T @ R for R, _ in poses])[None]
         t_cam = np.stack([R_wc.T @ (t - eye) for _, t in poses])[None]
-        light = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-1, -0.3), 1.0])
+        light = np.array([rng.uniform(-0.5, 0.5), rng.uniform(0.3, 1.0), 1.0])  # travelling down: lit from above
         scene = renderer.render(models, R_cam, t_cam, K, config.width, config.height,
                                 ambient=rng.uniform(0.35, 0.5), light_dir=light, background=(90, 90, 100))
         gt = []

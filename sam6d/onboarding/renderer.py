@@ -9,7 +9,7 @@ Conventions shared by both backends:
 * Pose per (view, model): ``p_cam = R p_obj + t`` in metres. Depth is camera z (0 where empty).
 * Shading: albedo x (ambient + (1 - ambient) max(0, n . -light_dir)), clamped to 255. ``light_dir``
   is the direction the light *travels*, in camera coordinates (default: a headlight slightly from
-  above, (0, 0.3, 1)). Normals are smooth (area-weighted) except at creases > 45 degrees, and are
+  above, (0, 0.3, 1)). Normals are smooth (angle-weighted) except at creases > 45 degrees, and are
   turned towards the camera, so open or inverted meshes are lit too.
 * Albedo: texture (uv with v up, bilinear, repeat) if given, else vertex colours, else grey 200.
 * Clipping planes per view come from the models' bounding spheres (near >= 0.1 mm); depth testing
@@ -84,22 +84,28 @@ def model_key(model: ObjectModel) -> str:
     if entry is not None and entry[0]() is model:
         return entry[1]
     key = model.content_hash()
+    if len(_HASHES) > 1024:   # forget models that no longer exist
+        for k in [k for k, (ref, _) in _HASHES.items() if ref() is None]:
+            del _HASHES[k]
     _HASHES[id(model)] = (weakref.ref(model), key)
     return key
 
 
 def _corner_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """(F, 3, 3) unit normals: area-weighted vertex normals, face normals across creases."""
+    """(F, 3, 3) unit normals: angle-weighted vertex normals, face normals across creases > 45 deg."""
     tri = v[f].astype(np.float64)
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = np.zeros_like(v, dtype=np.float64)
+    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
+    vn = np.zeros((len(v), 3))
     for k in range(3):
-        np.add.at(vn, f[:, k], fn)
-    fn_u = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)
-    vn_u = vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
-    cn = vn_u[f]
-    crease = np.einsum("fkc,fc->fk", cn, fn_u) < CREASE_COS
-    cn[crease] = np.broadcast_to(fn_u[:, None], cn.shape)[crease]
+        e1, e2 = tri[:, (k + 1) % 3] - tri[:, k], tri[:, (k + 2) % 3] - tri[:, k]
+        lens = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+        cos = np.einsum("fc,fc->f", e1, e2) / np.maximum(lens, 1e-300)
+        np.add.at(vn, f[:, k], fn * np.arccos(np.clip(cos, -1, 1))[:, None])
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+    cn = vn[f]
+    crease = np.einsum("fkc,fc->fk", cn, fn) < CREASE_COS
+    cn[crease] = np.broadcast_to(fn[:, None], cn.shape)[crease]
     return cn.astype(np.float32)
 
 
@@ -221,7 +227,7 @@ def gl_projection(K: np.ndarray, width: int, height: int, near: float, far: floa
 
 
 class ModernGLRenderer:
-    """OpenGL 3.3 renderer through EGL (one pass, three render targets, no MSAA)."""
+    """OpenGL 3.3 renderer through EGL (one pass, four render targets, no MSAA; meshes cached on the GPU)."""
 
     name = "moderngl"
 
@@ -317,7 +323,8 @@ class ModernGLRenderer:
                     prog["use_tex"].value = tex is not None
                     (tex or self._white).use(0)
                     vao.render(moderngl.TRIANGLES, vertices=n)
-                for k, (arr, comp, dt) in enumerate(((rgb, 3, "f1"), (xyz, 3, "f4"), (depth, 1, "f4"), (inst, 1, "f4"))):
+                for k, (arr, comp, dt) in enumerate(((rgb, 3, "f1"), (xyz, 3, "f4"), (depth, 1, "f4"),
+                                                     (inst, 1, "f4"))):
                     fbo.read_into(arr[v], components=comp, attachment=k, dtype=dt)
         instance = inst.astype(np.int32)
         instance -= 1
@@ -343,9 +350,9 @@ def make_renderer(backend: str = "auto") -> Renderer:
         chosen: Renderer = r
     except RendererUnavailable as e:
         from .raster_torch import TorchRenderer
-        chosen, reason = TorchRenderer(), str(e)
-        if "torch" not in _LOGGED:
-            log.warning("renderer: moderngl unavailable, using the PyTorch rasteriser (%s)", reason)
+        chosen = TorchRenderer()
+        if chosen.name not in _LOGGED:
+            log.warning("renderer: moderngl unavailable (%s); using the PyTorch rasteriser", e)
     if chosen.name not in _LOGGED:
         _LOGGED.add(chosen.name)
         log.info("renderer: using the %s backend", chosen.name)

@@ -8,7 +8,7 @@ and fitness pruning (e.g. 504 -> 24 -> 4 -> 1 hypotheses).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -42,7 +42,29 @@ class BuiltinPoseConfig:
         PyramidStage(1, 1500, IcpSchedule(iterations=12, start=0.04, end=0.01)),
     ))
     fitness: FitnessWeights = FitnessWeights()
+    distinct_deg: float = 10.0        # kept hypotheses differ by this rotation ...
+    distinct_trans: float = 0.05      # ... or this translation (x diameter)
     seed: int = 0
+
+
+def diverse_top(R: torch.Tensor, t: torch.Tensor, score: torch.Tensor, k: int, min_deg: float,
+                min_trans: float) -> torch.Tensor:
+    """Indices of up to k best hypotheses, skipping near-duplicates of better ones (pose NMS)."""
+    order = torch.argsort(score, descending=True)
+    cos_min = math.cos(math.radians(min_deg))
+    Ro, to = R[order], t[order]
+    cos = ((torch.einsum("aij,bij->ab", Ro, Ro) - 1) / 2)              # cos of relative angle
+    near = (cos > cos_min) & (torch.cdist(to, to) < min_trans)
+    keep: list[int] = []
+    suppressed = torch.zeros(len(order), dtype=torch.bool)
+    for i in range(len(order)):
+        if suppressed[i]:
+            continue
+        keep.append(i)
+        if len(keep) == k:
+            break
+        suppressed |= near[i]
+    return order[torch.tensor(keep, dtype=torch.long)]
 
 
 def prepare_pose_grid(templates: ObjectTemplates, config: BuiltinPoseConfig = BuiltinPoseConfig()) -> ModelPointGrid:
@@ -136,12 +158,27 @@ class BuiltinPoseEstimator:
             sel = torch.randperm(len(obs_all), generator=gen)[:n].to(self.device)
             o, c = obs_all[sel], rgb_all[sel]
             R, t = icp_point_to_plane(R, t, o, grid, diameter, stage.icp)
-            fit = pose_fitness(R, t, o, c, grid, diameter, depth, K, cfg.fitness)
-            order = torch.argsort(fit["fitness"], descending=True)[: stage.keep]
+            # an unconverged stage is judged with an inlier distance no tighter than its trimming
+            weights = replace(cfg.fitness, inlier_distance=max(cfg.fitness.inlier_distance, stage.icp.end))
+            fit = pose_fitness(R, t, o, c, grid, diameter, depth, K, weights)
+            order = diverse_top(R, t, fit["fitness"], stage.keep, cfg.distinct_deg, cfg.distinct_trans * diameter)
             R, t = R[order], t[order]
             best = {k: v[order[0]] for k, v in fit.items()}
         score = float(fitness_to_score(best))
         return R[0].cpu().numpy(), t[0].cpu().numpy(), score
+
+    def select_best(self, obs: Observation, poses: PoseEstimates, mask: np.ndarray, tpl: ObjectTemplates) -> int:
+        """Index of the pose (of one object) that best explains the depth inside ``mask``."""
+        pts, rgb = observed_points(obs, mask, tpl.object.diameter, self.config)
+        if len(pts) < self.config.min_points:
+            return int(np.argmax(poses.scores))
+        n = self.config.stages[-1].points
+        sel = torch.randperm(len(pts), generator=torch.Generator().manual_seed(self.config.seed))[:n]
+        fit = pose_fitness(torch.from_numpy(poses.R).to(self.device), torch.from_numpy(poses.t).to(self.device),
+                           torch.from_numpy(pts)[sel].to(self.device), torch.from_numpy(rgb)[sel].to(self.device),
+                           self._grid(tpl), tpl.object.diameter, torch.from_numpy(obs.depth).to(self.device),
+                           torch.from_numpy(obs.K.astype(np.float32)).to(self.device), self.config.fitness)
+        return int(torch.argmax(fit["fitness"]))
 
     def initial_hypotheses(self, obs: torch.Tensor, tpl: ObjectTemplates, grid: ModelPointGrid
                            ) -> tuple[torch.Tensor, torch.Tensor]:

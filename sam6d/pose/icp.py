@@ -36,7 +36,7 @@ class IcpSchedule:
     start: float = 0.15
     end: float = 0.02
     huber: float = 0.01  # fraction of the diameter
-    damping: float = 1e-6
+    damping: float = 1e-4      # relative Levenberg-Marquardt damping
 
 
 def icp_point_to_plane(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, grid: ModelPointGrid,
@@ -45,10 +45,12 @@ def icp_point_to_plane(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, grid
 
     Correspondences: observed point -> nearest model point; residual along the model normal;
     back-facing model points and points beyond the trimming distance get weight 0; Huber weights.
+    The trimming distance shrinks with the schedule but adapts to each hypothesis' median match.
     """
     H = R.shape[0]
     normals, points = grid.normals.to(obs), grid.points.to(obs)
     o = obs[None].expand(H, -1, 3)
+    centre = obs.mean(0)      # rotate about the observed centroid: decouples rotation and translation
     n_iter = max(schedule.iterations, 1)
     for k in range(n_iter):
         frac = k / max(n_iter - 1, 1)
@@ -61,17 +63,23 @@ def icp_point_to_plane(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, grid
         r = ((p - o) * nc).sum(-1)
         dist = (q - m).norm(dim=-1)
         facing = (nc * o).sum(-1) < 0
-        w = ((dist < thr) & facing).to(obs.dtype)
+        # the trimming distance never drops below 1.5 x the median match distance, so a
+        # hypothesis that starts centimetres off keeps enough matches to move
+        thr_h = torch.clamp(1.5 * dist.median(dim=-1).values, min=thr)
+        w = ((dist < thr_h[:, None]) & facing).to(obs.dtype)
         hub = diameter * schedule.huber
         w = w * torch.where(r.abs() <= hub, torch.ones_like(r), hub / r.abs().clamp_min(1e-12))
-        J = torch.cat([torch.cross(p, nc, dim=-1), nc], -1)             # (H, N, 6)
-        A = torch.einsum("hn,hni,hnj->hij", w, J, J) + schedule.damping * torch.eye(6, dtype=obs.dtype, device=obs.device)
+        J = torch.cat([torch.cross(p - centre, nc, dim=-1), nc], -1)    # (H, N, 6)
+        A = torch.einsum("hn,hni,hnj->hij", w, J, J)
+        eye = torch.eye(6, dtype=obs.dtype, device=obs.device)
+        A = A + (schedule.damping * A.diagonal(dim1=1, dim2=2).mean(-1) + 1e-12)[:, None, None] * eye
         b = -torch.einsum("hn,hni,hn->hi", w, J, r)
-        ok = w.sum(-1) >= 6
-        delta = torch.linalg.solve(A, b[..., None])[..., 0] * ok[:, None]
+        sol, info = torch.linalg.solve_ex(A, b[..., None])
+        ok = (w.sum(-1) >= 6) & (info == 0) & torch.isfinite(sol[..., 0]).all(-1)
+        delta = torch.where(ok[:, None], sol[..., 0], torch.zeros_like(b))
         dR = skew_exp(delta[:, :3])
         R = dR @ R
-        t = torch.einsum("hij,hj->hi", dR, t) + delta[:, 3:]
+        t = torch.einsum("hij,hj->hi", dR, t - centre) + centre + delta[:, 3:]
     return R, t
 
 
