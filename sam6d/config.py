@@ -22,7 +22,7 @@ class PipelineConfig:
     detection_threshold: float = 0.2       # ISM score a detection needs to reach the pose stage
     max_instances_per_object: int = 8      # best detections per object sent to the pose stage
     max_overlap: float = 0.3               # a detection mostly inside a better one is not a new instance
-    max_alternatives: int = 2              # ... but may be posed as an alternative segment of it
+    max_alternatives: int = 1              # ... but may be posed as an alternative segment of it
     alternative_ratio: float = 0.8         # if it scores at least this x the better one
     pose_threshold: float = 0.15           # final score (pose x detection) a pose needs to be kept
     duplicate_distance: float = 0.3        # poses of one object closer than this x diameter are merged

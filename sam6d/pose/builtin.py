@@ -37,11 +37,12 @@ class BuiltinPoseConfig:
     mask_erosion_px: int = 1
     outlier_radius: float = 0.6       # fraction of the diameter around the median observed point
     stages: tuple[PyramidStage, ...] = field(default_factory=lambda: (
-        PyramidStage(48, 128, IcpSchedule(iterations=3, start=0.2, end=0.08)),
+        PyramidStage(32, 96, IcpSchedule(iterations=3, start=0.2, end=0.08)),
         PyramidStage(8, 400, IcpSchedule(iterations=6, start=0.08, end=0.03)),
         PyramidStage(1, 1500, IcpSchedule(iterations=12, start=0.04, end=0.01)),
     ))
     fitness: FitnessWeights = FitnessWeights()
+    min_fitness: float = 0.4          # give up on a detection whose best hypothesis fits this badly
     distinct_deg: float = 10.0        # kept hypotheses differ by this rotation ...
     distinct_trans: float = 0.05      # ... or this translation (x diameter)
     seed: int = 0
@@ -164,6 +165,8 @@ class BuiltinPoseEstimator:
             order = diverse_top(R, t, fit["fitness"], stage.keep, cfg.distinct_deg, cfg.distinct_trans * diameter)
             R, t = R[order], t[order]
             best = {k: v[order[0]] for k, v in fit.items()}
+            if best["fitness"] < cfg.min_fitness:      # nothing like the object here (clutter)
+                break
         score = float(fitness_to_score(best))
         return R[0].cpu().numpy(), t[0].cpu().numpy(), score
 
@@ -193,8 +196,9 @@ class BuiltinPoseEstimator:
         Rv = torch.from_numpy(np.asarray(tpl.rotations, np.float32))
         R = (align.cpu()[None, None] @ Rz[None] @ Rv[:, None]).reshape(-1, 3, 3).to(obs)
         # place each hypothesis so that the mean of its camera-facing surface meets the centroid
-        nc = torch.einsum("hij,pj->hpi", R, grid.normals.to(obs))
-        facing = ((nc @ ray) < 0).float()
-        m_vis = (facing[..., None] * grid.points.to(obs)[None]).sum(1) / facing.sum(1, keepdim=True).clamp_min(1)
+        step = max(1, grid.points.shape[0] // 500)
+        pts, nrm = grid.points[::step].to(obs), grid.normals[::step].to(obs)
+        facing = ((torch.einsum("hij,pj->hpi", R, nrm) @ ray) < 0).float()
+        m_vis = (facing @ pts) / facing.sum(1, keepdim=True).clamp_min(1)
         t = centroid[None] - torch.einsum("hij,hj->hi", R, m_vis)
         return R, t

@@ -13,8 +13,11 @@ import torch
 from .nn_grid import ModelPointGrid
 
 def nearest_model_points(q: torch.Tensor, grid: ModelPointGrid) -> torch.Tensor:
-    """Model-frame queries (H, N, 3) -> index (H, N) of a nearest model point (voxel-grid lookup)."""
-    return grid.lookup(q)
+    """Model-frame queries (H, N, 3) -> index (H, N) of a nearest model point (voxel-grid lookup).
+
+    Large hypothesis batches (the coarse pyramid levels) use the cheap one-candidate lookup.
+    """
+    return grid.lookup(q, candidates=1 if q.shape[0] * q.shape[1] > 20_000 else None)
 
 
 def skew_exp(w: torch.Tensor) -> torch.Tensor:
@@ -91,7 +94,7 @@ class FitnessWeights:
     min_margin_m: float = 0.01
     violation: float = 1.0
     color: float = 0.5
-    free_space_points: int = 1000
+    free_space_points: int = 500
 
 
 def pose_fitness(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, obs_rgb: torch.Tensor,

@@ -49,11 +49,19 @@ class ModelPointGrid:
         return cls(*(torch.from_numpy(np.asarray(a[k])) for k in ("points", "normals", "colors", "index", "origin")),
                    float(a["cell"]))
 
-    def lookup(self, q: torch.Tensor) -> torch.Tensor:
-        """Model-frame queries (..., 3) -> index (...,) of the nearest of the cell's candidate points."""
-        d, c = self.index.shape[0], self.index.shape[-1]
+    def lookup(self, q: torch.Tensor, candidates: int | None = None) -> torch.Tensor:
+        """Model-frame queries (..., 3) -> index (...,) of the nearest of the cell's candidate points.
+
+        ``candidates=1`` is the fastest (the point nearest to the cell centre, within a cell of
+        the true nearest); None uses all the stored candidates.
+        """
+        d = self.index.shape[0]
+        c = self.index.shape[-1] if candidates is None else min(candidates, self.index.shape[-1])
         ijk = ((q - self.origin.to(q)) / self.cell).floor().long().clamp_(0, d - 1)
         flat = (ijk[..., 0] * d + ijk[..., 1]) * d + ijk[..., 2]
-        cand = self.index.to(q.device).reshape(-1, c)[flat].long()             # (..., C)
+        table = self.index.to(q.device).reshape(-1, self.index.shape[-1])
+        if c == 1:
+            return table[flat, 0].long()
+        cand = table[flat, :c].long()                                           # (..., C)
         dist = ((self.points.to(q)[cand] - q[..., None, :]) ** 2).sum(-1)
         return cand.gather(-1, dist.argmin(-1, keepdim=True))[..., 0]
