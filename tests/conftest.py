@@ -1,0 +1,39 @@
+"""Shared fixtures: a tiny rendered RGB-D scene with ground truth, built once per test session."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+torch.set_num_threads(2)
+
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+
+
+@pytest.fixture(scope="session")
+def renderer():
+    from sam6d.onboarding.renderer import make_renderer
+    return make_renderer("auto")
+
+
+@pytest.fixture(scope="session")
+def tiny_scene(renderer):
+    """One 320x240 image: toolbox + bracket + one distractor on a table; (objects, image)."""
+    from sam6d.data import procedural
+    from sam6d.data.demo_scene import DemoSceneConfig, make_demo_images
+    cfg = DemoSceneConfig(n_images=1, width=320, height=240, fx=286.2, fy=286.8, instances=(1, 3),
+                          n_distractors=1, seed=3)
+    objects, images = make_demo_images(cfg, renderer=renderer, objects=[procedural.toolbox(1), procedural.bracket(3)])
+    return objects, images[0]
+
+
+@pytest.fixture(scope="session")
+def builtin_model():
+    from sam6d import SAM6D
+    return SAM6D.from_preset("builtin")
+
+
+@pytest.fixture(scope="session")
+def tiny_templates(builtin_model, tiny_scene):
+    objects, _ = tiny_scene
+    return [builtin_model.onboard(o) for o in objects]
