@@ -29,9 +29,13 @@ class PipelineConfig:
     device: str = "cpu"
 
 
+# The hand-crafted descriptor gives even background blobs semantic scores near 0.7 (DINOv2 does
+# not), so the official 0.2 detection threshold would send every proposal to the pose stage.
+_BUILTIN = PipelineConfig(detection_threshold=0.6)
+
 PRESETS: dict[str, PipelineConfig] = {
-    "builtin": PipelineConfig(),
-    "builtin-refined": PipelineConfig(refiner="icp"),
+    "builtin": _BUILTIN,
+    "builtin-refined": replace(_BUILTIN, refiner="icp"),
 }
 
 
