@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..types import Descriptors, ObjectModel, ObjectTemplates
+from ..scoring.describe import mask_boxes
 from .viewpoints import object_poses
 
 log = logging.getLogger(__name__)
@@ -42,16 +43,6 @@ def template_camera(model: ObjectModel, config: OnboardingConfig) -> tuple[np.nd
     return R.astype(np.float32), t.astype(np.float32), K
 
 
-def _mask_boxes(mask: np.ndarray) -> np.ndarray:
-    """(V, H, W) bool -> (V, 4) xyxy boxes, exclusive max (zeros for empty masks)."""
-    boxes = np.zeros((len(mask), 4), np.float32)
-    for i, m in enumerate(mask):
-        ys, xs = np.nonzero(m)
-        if len(xs):
-            boxes[i] = [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
-    return boxes
-
-
 def render_templates(model: ObjectModel, renderer, config: OnboardingConfig = OnboardingConfig()) -> ObjectTemplates:
     """Render the template views (no descriptors yet)."""
     from .renderer import render_views
@@ -61,7 +52,7 @@ def render_templates(model: ObjectModel, renderer, config: OnboardingConfig = On
         raise RuntimeError(f"object '{model.label}' is not visible in some template views; "
                            "this is a bug in the template camera, please report it")
     return ObjectTemplates(object=model, rotations=R, translations=t, K=K, rgb=out.rgb, mask=out.mask,
-                           xyz=out.xyz, depth=out.depth, boxes=_mask_boxes(out.mask))
+                           xyz=out.xyz, depth=out.depth, boxes=mask_boxes(out.mask))
 
 
 def cache_key(model: ObjectModel, config: OnboardingConfig, descriptor, extra_key: str = "") -> str:
@@ -99,9 +90,7 @@ def onboard(model: ObjectModel, renderer, descriptor, config: OnboardingConfig =
 
 def save_templates(path: str | Path, tpl: ObjectTemplates) -> None:
     """Write templates atomically as one compressed .npz (xyz/depth stored as float16)."""
-    import io as _io
-
-    from ..io.atomic import atomic_write_bytes
+    from ..io.atomic import atomic_save_npz
     arrays = {"rotations": tpl.rotations, "translations": tpl.translations, "K": tpl.K, "rgb": tpl.rgb,
               "mask": tpl.mask, "xyz": tpl.xyz.astype(np.float16), "depth": tpl.depth.astype(np.float16),
               "boxes": tpl.boxes, "descriptor_name": np.array(tpl.descriptor_name)}
@@ -112,9 +101,7 @@ def save_templates(path: str | Path, tpl: ObjectTemplates) -> None:
     for name, sub in tpl.extras.items():
         for k, v in sub.items():
             arrays[f"extra/{name}/{k}"] = np.asarray(v)
-    buf = _io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_save_npz(path, compressed=True, **arrays)
 
 
 def load_templates(path: str | Path, model: ObjectModel) -> ObjectTemplates:

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from ..geometry.mesh_ops import sample_surface_colored
+from ..geometry.transforms import backproject
 from ..types import Detections, ObjectTemplates, Observation, PoseEstimates
 from .icp import FitnessWeights, IcpSchedule, fitness_to_score, icp_point_to_plane, pose_fitness, rotation_from_z
 from .nn_grid import ModelPointGrid
@@ -89,11 +90,8 @@ def observed_points(obs: Observation, mask: np.ndarray, diameter: float, config:
         eroded = cv2.erode(m.astype(np.uint8), k).astype(bool)
         if eroded.sum() >= config.min_points:
             m = eroded
-    v, u = np.nonzero(m)
-    z = obs.depth[v, u]
-    K = obs.K
-    pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], 1).astype(np.float32)
-    rgb = obs.rgb[v, u].astype(np.float32) / 255.0
+    pts = backproject(obs.depth, obs.K, mask=m)
+    rgb = obs.rgb[m].astype(np.float32) / 255.0
     if len(pts) == 0:
         return pts, rgb
     keep = np.linalg.norm(pts - np.median(pts, 0), axis=1) < config.outlier_radius * diameter
