@@ -38,7 +38,7 @@ class BuiltinPoseConfig:
     mask_erosion_px: int = 1
     outlier_radius: float = 0.6       # fraction of the diameter around the median observed point
     stages: tuple[PyramidStage, ...] = field(default_factory=lambda: (
-        PyramidStage(32, 96, IcpSchedule(iterations=3, start=0.2, end=0.08)),
+        PyramidStage(32, 64, IcpSchedule(iterations=3, start=0.2, end=0.08)),
         PyramidStage(8, 400, IcpSchedule(iterations=6, start=0.08, end=0.03)),
         PyramidStage(1, 1500, IcpSchedule(iterations=12, start=0.04, end=0.01)),
     ))
