@@ -98,6 +98,21 @@ def observed_points(obs: Observation, mask: np.ndarray, diameter: float, config:
     return pts[keep], rgb[keep]
 
 
+def sampled_observation(obs: Observation, mask: np.ndarray, diameter: float, config: BuiltinPoseConfig,
+                        n: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """Up to n observed points (n, 3) and colours (n, 3) of ``mask``, a seeded subset; None if too few."""
+    pts, rgb = observed_points(obs, mask, diameter, config)
+    if len(pts) < config.min_points:
+        return None
+    sel = torch.randperm(len(pts), generator=torch.Generator().manual_seed(config.seed))[:n]
+    return torch.from_numpy(pts)[sel].to(device), torch.from_numpy(rgb)[sel].to(device)
+
+
+def frame_tensors(obs: Observation, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depth (H, W) m and K (3, 3) float32 as tensors on ``device`` (for the fitness)."""
+    return torch.from_numpy(obs.depth).to(device), torch.from_numpy(obs.K.astype(np.float32)).to(device)
+
+
 class BuiltinPoseEstimator:
     """Pose stage of the ``builtin`` preset. Call with (observation, detections, {object_id: templates})."""
 
@@ -106,21 +121,17 @@ class BuiltinPoseEstimator:
     def __init__(self, config: BuiltinPoseConfig = BuiltinPoseConfig(), device: str | torch.device = "cpu"):
         self.config = config
         self.device = torch.device(device)
-        self._grids: dict[int, ModelPointGrid] = {}
 
     def prepare(self, templates: ObjectTemplates) -> None:
-        self._grids[id(templates)] = prepare_pose_grid(templates, self.config)
+        prepare_pose_grid(templates, self.config)
 
     def _grid(self, templates: ObjectTemplates) -> ModelPointGrid:
-        if id(templates) not in self._grids:
-            self.prepare(templates)
-        return self._grids[id(templates)]
+        return prepare_pose_grid(templates, self.config)    # zero-copy view of the stored arrays
 
     def __call__(self, obs: Observation, detections: Detections,
                  templates: dict[int, ObjectTemplates]) -> PoseEstimates:
         H, W = obs.depth.shape
-        depth = torch.from_numpy(obs.depth).to(self.device)
-        K = torch.from_numpy(obs.K.astype(np.float32)).to(self.device)
+        depth, K = frame_tensors(obs, self.device)
         rows = []
         for i in range(len(detections)):
             tpl = templates[int(detections.object_ids[i])]
@@ -170,15 +181,13 @@ class BuiltinPoseEstimator:
 
     def select_best(self, obs: Observation, poses: PoseEstimates, mask: np.ndarray, tpl: ObjectTemplates) -> int:
         """Index of the pose (of one object) that best explains the depth inside ``mask``."""
-        pts, rgb = observed_points(obs, mask, tpl.object.diameter, self.config)
-        if len(pts) < self.config.min_points:
+        sample = sampled_observation(obs, mask, tpl.object.diameter, self.config, self.config.stages[-1].points,
+                                     self.device)
+        if sample is None:
             return int(np.argmax(poses.scores))
-        n = self.config.stages[-1].points
-        sel = torch.randperm(len(pts), generator=torch.Generator().manual_seed(self.config.seed))[:n]
         fit = pose_fitness(torch.from_numpy(poses.R).to(self.device), torch.from_numpy(poses.t).to(self.device),
-                           torch.from_numpy(pts)[sel].to(self.device), torch.from_numpy(rgb)[sel].to(self.device),
-                           self._grid(tpl), tpl.object.diameter, torch.from_numpy(obs.depth).to(self.device),
-                           torch.from_numpy(obs.K.astype(np.float32)).to(self.device), self.config.fitness)
+                           *sample, self._grid(tpl), tpl.object.diameter, *frame_tensors(obs, self.device),
+                           self.config.fitness)
         return int(torch.argmax(fit["fitness"]))
 
     def initial_hypotheses(self, obs: torch.Tensor, tpl: ObjectTemplates, grid: ModelPointGrid

@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from ..types import ObjectTemplates, Observation, PoseEstimates
-from .builtin import BuiltinPoseConfig, observed_points, prepare_pose_grid
+from .builtin import BuiltinPoseConfig, frame_tensors, prepare_pose_grid, sampled_observation
 from .icp import FitnessWeights, IcpSchedule, fitness_to_score, icp_point_to_plane, pose_fitness
 
 
@@ -28,25 +28,22 @@ class DepthIcpRefiner:
     def __init__(self, config: IcpRefinerConfig = IcpRefinerConfig(), device: str | torch.device = "cpu"):
         self.config = config
         self.device = torch.device(device)
-        self._points_config = BuiltinPoseConfig()
+        self._points_config = BuiltinPoseConfig(seed=config.seed)
 
     def __call__(self, obs: Observation, poses: PoseEstimates, templates: dict[int, ObjectTemplates]) -> PoseEstimates:
         if len(poses) == 0:
             return poses
         cfg = self.config
-        depth = torch.from_numpy(obs.depth).to(self.device)
-        K = torch.from_numpy(obs.K.astype(np.float32)).to(self.device)
+        depth, K = frame_tensors(obs, self.device)
         R_out, t_out, s_out = poses.R.copy(), poses.t.copy(), poses.pose_scores.copy()
         for i in range(len(poses)):
             tpl = templates[int(poses.object_ids[i])]
             grid = prepare_pose_grid(tpl)
             diameter = tpl.object.diameter
-            pts, rgb = observed_points(obs, poses.masks[i], diameter, self._points_config)
-            if len(pts) < self._points_config.min_points:
+            sample = sampled_observation(obs, poses.masks[i], diameter, self._points_config, cfg.points, self.device)
+            if sample is None:
                 continue
-            sel = torch.randperm(len(pts), generator=torch.Generator().manual_seed(cfg.seed))[: cfg.points]
-            o = torch.from_numpy(pts)[sel].to(self.device)
-            c = torch.from_numpy(rgb)[sel].to(self.device)
+            o, c = sample
             R0 = torch.from_numpy(poses.R[i : i + 1]).to(o)
             t0 = torch.from_numpy(poses.t[i : i + 1]).to(o)
             R1, t1 = icp_point_to_plane(R0, t0, o, grid, diameter, cfg.icp)
