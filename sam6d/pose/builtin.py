@@ -31,7 +31,7 @@ class PyramidStage:
 
 @dataclass(frozen=True)
 class BuiltinPoseConfig:
-    in_plane_steps: int = 12
+    in_plane_steps: int = 8
     model_points: int = 3000
     grid_resolution: int = 64
     min_points: int = 30
@@ -108,6 +108,13 @@ def sampled_observation(obs: Observation, mask: np.ndarray, diameter: float, con
     return torch.from_numpy(pts)[sel].to(device), torch.from_numpy(rgb)[sel].to(device)
 
 
+def _subset(pts: torch.Tensor, rgb: torch.Tensor, gen: torch.Generator, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A seeded subset of exactly n points (cycling through a permutation when there are fewer)."""
+    perm = torch.randperm(len(pts), generator=gen).to(pts.device)
+    sel = perm[torch.arange(n, device=pts.device) % len(perm)] if len(perm) < n else perm[:n]
+    return pts[sel], rgb[sel]
+
+
 def frame_tensors(obs: Observation, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """Depth (H, W) m and K (3, 3) float32 as tensors on ``device`` (for the fitness)."""
     return torch.from_numpy(obs.depth).to(device), torch.from_numpy(obs.K.astype(np.float32)).to(device)
@@ -133,14 +140,13 @@ class BuiltinPoseEstimator:
         H, W = obs.depth.shape
         depth, K = frame_tensors(obs, self.device)
         rows = []
-        for i in range(len(detections)):
-            tpl = templates[int(detections.object_ids[i])]
-            res = self.estimate_one(obs, detections.masks[i], tpl, depth, K)
-            if res is not None:
-                R, t, score = res
-                rows.append((i, R, t, score))
+        for oid in np.unique(detections.object_ids):     # one batched pyramid per object
+            idx = np.nonzero(detections.object_ids == oid)[0]
+            results = self.estimate_batch(obs, list(detections.masks[idx]), templates[int(oid)], depth, K)
+            rows += [(int(i), *r) for i, r in zip(idx, results) if r is not None]
         if not rows:
             return PoseEstimates.empty(H, W)
+        rows.sort(key=lambda r: r[0])
         idx = np.array([r[0] for r in rows])
         pose_scores = np.array([r[3] for r in rows], np.float32)
         return PoseEstimates(
@@ -153,31 +159,61 @@ class BuiltinPoseEstimator:
     def estimate_one(self, obs: Observation, mask: np.ndarray, tpl: ObjectTemplates,
                      depth: torch.Tensor, K: torch.Tensor) -> tuple[np.ndarray, np.ndarray, float] | None:
         """Best pose (R (3,3), t (3,) m, score in [0, 1]) for one mask, or None if too few points."""
+        return self.estimate_batch(obs, [mask], tpl, depth, K)[0]
+
+    def estimate_batch(self, obs: Observation, masks: list[np.ndarray], tpl: ObjectTemplates,
+                       depth: torch.Tensor, K: torch.Tensor) -> list[tuple[np.ndarray, np.ndarray, float] | None]:
+        """:meth:`estimate_one` for several masks of one object, run as one batched pyramid.
+
+        Every detection keeps its own seeded point subsets; a detection with fewer points than a
+        level uses repeats of its points, and one that fits worse than ``min_fitness`` stops early.
+        """
         cfg = self.config
         diameter = tpl.object.diameter
-        pts, rgb = observed_points(obs, mask, diameter, cfg)
-        if len(pts) < cfg.min_points:
-            return None
         grid = self._grid(tpl)
-        gen = torch.Generator().manual_seed(cfg.seed)
-        obs_all = torch.from_numpy(pts).to(self.device)
-        rgb_all = torch.from_numpy(rgb).to(self.device)
-        R, t = self.initial_hypotheses(obs_all, tpl, grid)
+        results: list = [None] * len(masks)
+        samples, active = [], []
+        for d, mask in enumerate(masks):
+            pts, rgb = observed_points(obs, mask, diameter, cfg)
+            if len(pts) >= cfg.min_points:
+                samples.append((torch.from_numpy(pts).to(self.device), torch.from_numpy(rgb).to(self.device),
+                                torch.Generator().manual_seed(cfg.seed)))
+                active.append(d)
+        if not active:
+            return results
+        hyps = [self.initial_hypotheses(p, tpl, grid) for p, _, _ in samples]
+        R, t = torch.stack([h[0] for h in hyps]), torch.stack([h[1] for h in hyps])     # (A, Hs, ...)
+        live = list(range(len(active)))              # rows of R/t still in the pyramid -> samples index
         for stage in cfg.stages:
-            n = min(stage.points, len(obs_all))
-            sel = torch.randperm(len(obs_all), generator=gen)[:n].to(self.device)
-            o, c = obs_all[sel], rgb_all[sel]
-            R, t = icp_point_to_plane(R, t, o, grid, diameter, stage.icp)
-            # an unconverged stage is judged with an inlier distance no tighter than its trimming
+            o, c = zip(*(_subset(*samples[k], stage.points) for k in live))
+            o, c = torch.stack(o), torch.stack(c)                                          # (A, n, 3)
+            A, Hs = R.shape[:2]
+            o_h = o[:, None].expand(A, Hs, -1, 3).reshape(A * Hs, -1, 3)
+            c_h = c[:, None].expand(A, Hs, -1, 3).reshape(A * Hs, -1, 3)
+            Rf, tf = icp_point_to_plane(R.reshape(-1, 3, 3), t.reshape(-1, 3), o_h, grid, diameter, stage.icp)
+            # an unconverged level is judged with an inlier distance no tighter than its trimming
             weights = replace(cfg.fitness, inlier_distance=max(cfg.fitness.inlier_distance, stage.icp.end))
-            fit = pose_fitness(R, t, o, c, grid, diameter, depth, K, weights)
-            order = diverse_top(R, t, fit["fitness"], stage.keep, cfg.distinct_deg, cfg.distinct_trans * diameter)
-            R, t = R[order], t[order]
-            best = {k: v[order[0]] for k, v in fit.items()}
-            if best["fitness"] < cfg.min_fitness:      # nothing like the object here (clutter)
+            fit = pose_fitness(Rf, tf, o_h, c_h, grid, diameter, depth, K, weights)
+            Rf, tf = Rf.reshape(A, Hs, 3, 3), tf.reshape(A, Hs, 3)
+            fit = {k: v.reshape(A, Hs) for k, v in fit.items()}
+            keep_rows, new_R, new_t = [], [], []
+            for a, k in enumerate(live):
+                order = diverse_top(Rf[a], tf[a], fit["fitness"][a], stage.keep, cfg.distinct_deg,
+                                    cfg.distinct_trans * diameter)
+                order = torch.cat([order, order[:1].repeat(stage.keep - len(order))])   # fixed width
+                best = {n: v[a, order[0]] for n, v in fit.items()}
+                done = stage is cfg.stages[-1] or best["fitness"] < cfg.min_fitness   # clutter: stop early
+                if done:
+                    results[active[k]] = (Rf[a, order[0]].cpu().numpy(), tf[a, order[0]].cpu().numpy(),
+                                          float(fitness_to_score(best)))
+                else:
+                    keep_rows.append(k)
+                    new_R.append(Rf[a, order])
+                    new_t.append(tf[a, order])
+            if not keep_rows:
                 break
-        score = float(fitness_to_score(best))
-        return R[0].cpu().numpy(), t[0].cpu().numpy(), score
+            live, R, t = keep_rows, torch.stack(new_R), torch.stack(new_t)
+        return results
 
     def select_best(self, obs: Observation, poses: PoseEstimates, mask: np.ndarray, tpl: ObjectTemplates) -> int:
         """Index of the pose (of one object) that best explains the depth inside ``mask``."""

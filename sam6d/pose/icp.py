@@ -20,6 +20,11 @@ def nearest_model_points(q: torch.Tensor, grid: ModelPointGrid) -> torch.Tensor:
     return grid.lookup(q, candidates=1 if q.shape[0] * q.shape[1] > 20_000 else None)
 
 
+def _per_hypothesis(x: torch.Tensor, H: int) -> torch.Tensor:
+    """(N, 3) shared by all hypotheses, or (H, N, 3) one set each -> (H, N, 3)."""
+    return x[None].expand(H, -1, -1) if x.dim() == 2 else x
+
+
 def skew_exp(w: torch.Tensor) -> torch.Tensor:
     """Rotation vectors (H, 3) -> rotations (H, 3, 3) (Rodrigues)."""
     theta = w.norm(dim=-1, keepdim=True).clamp_min(1e-12)
@@ -44,25 +49,26 @@ class IcpSchedule:
 
 def icp_point_to_plane(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, grid: ModelPointGrid,
                        diameter: float, schedule: IcpSchedule = IcpSchedule()) -> tuple[torch.Tensor, torch.Tensor]:
-    """Refine poses R (H, 3, 3), t (H, 3) so the model fits observed camera points obs (N, 3).
+    """Refine poses R (H, 3, 3), t (H, 3) so the model fits observed camera points obs (N, 3) (or
+    (H, N, 3): one point set per hypothesis, e.g. several detections batched together).
 
     Correspondences: observed point -> nearest model point; residual along the model normal;
     back-facing model points and points beyond the trimming distance get weight 0; Huber weights.
     The trimming distance shrinks with the schedule but adapts to each hypothesis' median match.
     """
     H = R.shape[0]
-    normals, points = grid.normals.to(obs), grid.points.to(obs)
-    o = obs[None].expand(H, -1, 3)
-    centre = obs.mean(0)      # rotate about the observed centroid: decouples rotation and translation
+    table = torch.cat([grid.points, grid.normals], 1).to(obs)        # (P, 6): one gather per iteration
+    o = _per_hypothesis(obs, H)
+    centre = o.mean(1)        # rotate about the observed centroid: decouples rotation and translation
     n_iter = max(schedule.iterations, 1)
     for k in range(n_iter):
         frac = k / max(n_iter - 1, 1)
         thr = diameter * schedule.start * (schedule.end / schedule.start) ** frac
-        q = torch.einsum("hij,hni->hnj", R, o - t[:, None])            # R^T (o - t), model frame
-        idx = nearest_model_points(q, grid)
-        m, nm = points[idx], normals[idx]
-        p = torch.einsum("hij,hnj->hni", R, m) + t[:, None]             # model point, camera frame
-        nc = torch.einsum("hij,hnj->hni", R, nm)
+        q = (o - t[:, None]) @ R                                         # R^T (o - t), model frame
+        mn = table[nearest_model_points(q, grid)]                        # (H, N, 6)
+        m = mn[..., :3]
+        pn = (mn.reshape(H, -1, 3) @ R.transpose(1, 2)).reshape(mn.shape)
+        p, nc = pn[..., :3] + t[:, None], pn[..., 3:]                    # model point, normal: camera frame
         r = ((p - o) * nc).sum(-1)
         dist = (q - m).norm(dim=-1)
         facing = (nc * o).sum(-1) < 0
@@ -72,17 +78,18 @@ def icp_point_to_plane(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, grid
         w = ((dist < thr_h[:, None]) & facing).to(obs.dtype)
         hub = diameter * schedule.huber
         w = w * torch.where(r.abs() <= hub, torch.ones_like(r), hub / r.abs().clamp_min(1e-12))
-        J = torch.cat([torch.cross(p - centre, nc, dim=-1), nc], -1)    # (H, N, 6)
-        A = torch.einsum("hn,hni,hnj->hij", w, J, J)
+        J = torch.cat([torch.cross(p - centre[:, None], nc, dim=-1), nc], -1)    # (H, N, 6)
+        Jw = (J * w[..., None]).transpose(1, 2)                          # (H, 6, N)
+        A = Jw @ J
         eye = torch.eye(6, dtype=obs.dtype, device=obs.device)
         A = A + (schedule.damping * A.diagonal(dim1=1, dim2=2).mean(-1) + 1e-12)[:, None, None] * eye
-        b = -torch.einsum("hn,hni,hn->hi", w, J, r)
+        b = -(Jw @ r[..., None])[..., 0]
         sol, info = torch.linalg.solve_ex(A, b[..., None])
         ok = (w.sum(-1) >= 6) & (info == 0) & torch.isfinite(sol[..., 0]).all(-1)
         delta = torch.where(ok[:, None], sol[..., 0], torch.zeros_like(b))
         dR = skew_exp(delta[:, :3])
         R = dR @ R
-        t = torch.einsum("hij,hj->hi", dR, t - centre) + centre + delta[:, 3:]
+        t = ((t - centre)[:, None] @ dR.transpose(1, 2))[:, 0] + centre + delta[:, 3:]
     return R, t
 
 
@@ -108,8 +115,8 @@ def pose_fitness(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, obs_rgb: t
     ``fitness = inlier - violation_w * violation + color_w * color * inlier``.
     """
     H = R.shape[0]
-    o = obs[None].expand(H, -1, 3)
-    q = torch.einsum("hij,hni->hnj", R, o - t[:, None])
+    o = _per_hypothesis(obs, H)
+    q = (o - t[:, None]) @ R
     idx = nearest_model_points(q, grid)
     dist = (q - grid.points.to(obs)[idx]).norm(dim=-1)
     inl = dist < max(weights.inlier_distance * diameter, weights.min_inlier_m)
@@ -117,8 +124,9 @@ def pose_fitness(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, obs_rgb: t
 
     # free-space violation of the camera-facing model surface (a fixed subset of model points)
     step = max(1, grid.points.shape[0] // weights.free_space_points)
-    pm = torch.einsum("hij,pj->hpi", R, grid.points[::step].to(obs)) + t[:, None]
-    nc = torch.einsum("hij,pj->hpi", R, grid.normals[::step].to(obs))
+    RT = R.transpose(1, 2)
+    pm = grid.points[::step].to(obs) @ RT + t[:, None]
+    nc = grid.normals[::step].to(obs) @ RT
     facing = (nc * pm).sum(-1) < 0
     z = pm[..., 2].clamp_min(1e-6)
     u = (K[0, 0] * pm[..., 0] / z + K[0, 2]).round().long()
@@ -130,7 +138,7 @@ def pose_fitness(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, obs_rgb: t
     margin = max(weights.free_space_margin * diameter, weights.min_margin_m)
     viol = (valid & (pm[..., 2] < d_obs - margin)).float().sum(-1) / valid.float().sum(-1).clamp_min(1.0)
 
-    color = _color_agreement(obs_rgb, grid.colors.to(obs)[idx], inl)
+    color = _color_agreement(_per_hypothesis(obs_rgb, H), grid.colors.to(obs)[idx], inl)
     fitness = inlier - weights.violation * viol + weights.color * color * inlier
     return {"fitness": fitness, "inlier": inlier, "violation": viol, "color": color}
 
@@ -141,9 +149,9 @@ def fitness_to_score(fit: dict[str, torch.Tensor]) -> torch.Tensor:
 
 
 def _color_agreement(obs_rgb: torch.Tensor, model_rgb: torch.Tensor, inl: torch.Tensor) -> torch.Tensor:
-    """Chromaticity + gain-normalised intensity agreement on inliers: obs (N, 3), model (H, N, 3)."""
+    """Chromaticity + gain-normalised intensity agreement on inliers: obs and model (H, N, 3)."""
     eps = 1e-3
-    o = obs_rgb[None].expand_as(model_rgb)
+    o = obs_rgb
     io, im = o.sum(-1) + eps, model_rgb.sum(-1) + eps
     chroma = (o / io[..., None] - model_rgb / im[..., None]).abs().sum(-1)
     w = inl.float()
