@@ -3,7 +3,7 @@
 For each detection: back-project its masked depth; start from every template rotation turned to
 look along the ray to the observed points and spun in-plane; place each so its camera-facing
 surface meets the observed centroid; then a coarse-to-fine pyramid of batched point-to-plane ICP
-and fitness pruning (e.g. 504 -> 24 -> 4 -> 1 hypotheses).
+and fitness pruning (336 -> 32 -> 8 -> 1 hypotheses by default), batched over the detections of an object.
 """
 from __future__ import annotations
 
