@@ -242,12 +242,6 @@ class Detections:
         idx = np.asarray(idx, dtype=np.int64)
         return Detections(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
 
-    @staticmethod
-    def concat(items: list["Detections"], height: int, width: int) -> "Detections":
-        if not items:
-            return Detections.empty(height, width)
-        return Detections(*(np.concatenate([getattr(d, f) for d in items]) for f in Detections.__dataclass_fields__))
-
 
 @dataclass
 class PoseEstimates:
@@ -275,9 +269,3 @@ class PoseEstimates:
     def select(self, idx) -> "PoseEstimates":
         idx = np.asarray(idx, dtype=np.int64)
         return PoseEstimates(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
-
-    @staticmethod
-    def concat(items: list["PoseEstimates"], height: int, width: int) -> "PoseEstimates":
-        if not items:
-            return PoseEstimates.empty(height, width)
-        return PoseEstimates(*(np.concatenate([getattr(p, f) for p in items]) for f in PoseEstimates.__dataclass_fields__))

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry.transforms import project
+
 
 def mssd(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, points: np.ndarray,
          symmetries: list[tuple[np.ndarray, np.ndarray]] | None = None) -> float:
@@ -17,12 +19,9 @@ def mssd(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarra
 
 def mspd(R_est, t_est, R_gt, t_gt, points, K, symmetries=None) -> float:
     """Maximum Symmetry-aware Projection Distance (pixels)."""
-    def proj(p):
-        q = p @ K.T
-        return q[:, :2] / q[:, 2:3]
-    est = proj(points @ R_est.T + t_est)
+    est = project(points @ R_est.T + t_est, K)
     best = np.inf
     for R_s, t_s in symmetries or [(np.eye(3), np.zeros(3))]:
-        gt = proj((points @ R_s.T + t_s) @ R_gt.T + t_gt)
+        gt = project((points @ R_s.T + t_s) @ R_gt.T + t_gt, K)
         best = min(best, float(np.linalg.norm(est - gt, axis=1).max()))
     return best

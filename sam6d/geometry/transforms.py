@@ -25,22 +25,6 @@ def rotation_about_axis(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
 
-def random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
-    """Uniform random rotations (n, 3, 3) from unit quaternions."""
-    q = rng.normal(size=(n, 4))
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return quaternion_to_matrix(q)
-
-
-def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(…, 4) wxyz quaternions to (…, 3, 3) rotations."""
-    w, x, y, z = np.moveaxis(np.asarray(q, np.float64), -1, 0)
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(q.shape[:-1] + (3, 3))
-
-
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     """Geodesic angle between rotations (…, 3, 3) in degrees."""
     c = (np.einsum("...ij,...ij->...", R_a, R_b) - 1) / 2
