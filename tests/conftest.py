@@ -37,3 +37,22 @@ def builtin_model():
 def tiny_templates(builtin_model, tiny_scene):
     objects, _ = tiny_scene
     return [builtin_model.onboard(o) for o in objects]
+
+
+def _vector_file(name: str):
+    path = SHARED / "reference" / "vectors" / name
+    if not path.exists():    # CI has ../shared beside the clone: a missing file is a failure, not a skip
+        pytest.fail(f"golden vectors not found at {path}; check out ../shared beside the repository")
+    return torch.load(path, weights_only=True)
+
+
+@pytest.fixture(scope="session")
+def pem_small():
+    """The official small-config PEM: config, state_dict, inputs and every stage's output (vectors README §2)."""
+    return _vector_file("pem_small.pt")
+
+
+@pytest.fixture(scope="session")
+def pem_ops():
+    """Official FPS / ball query / weighted Procrustes / pairwise_distance cases (vectors README §3)."""
+    return _vector_file("pem_ops.pt")
