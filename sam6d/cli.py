@@ -18,6 +18,11 @@ def _parser() -> argparse.ArgumentParser:
         s.add_argument("--preset", default="builtin", help="pipeline preset (default: builtin, offline, no weights)")
         s.add_argument("--units", default="mm", choices=["mm", "m"], help="unit of the mesh files (default: mm)")
         s.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+        s.add_argument("--weights-dir", default=None,
+                       help="folder with checkpoints for presets that need them (default: $SAM6D_WEIGHTS "
+                            "or ~/.cache/sam6d/weights)")
+        s.add_argument("--precision", default="float32", choices=["float32", "bfloat16", "float16"],
+                       help="network precision of weight-based backends (default: float32)")
 
     s = sub.add_parser("onboard", help="render and describe object templates, cache them")
     s.add_argument("mesh", nargs="+", type=Path)
@@ -58,7 +63,8 @@ def cmd_onboard(args) -> int:
 
     from .io.images import write_rgb
     from .pipeline import SAM6D
-    model = SAM6D.from_preset(args.preset, device=args.device)
+    model = SAM6D.from_preset(args.preset, device=args.device, weights_dir=args.weights_dir,
+                              precision=args.precision)
     for obj in tqdm(_load_objects(args.mesh, args.units), desc="onboarding"):
         t0 = time.perf_counter()
         tpl = model.onboard(obj, cache_dir=args.out)
@@ -85,7 +91,8 @@ def cmd_run(args) -> int:
     from .pipeline import SAM6D
     from .viz import draw_detections, draw_poses
     obs = _observation(args)
-    model = SAM6D.from_preset(args.preset, device=args.device)
+    model = SAM6D.from_preset(args.preset, device=args.device, weights_dir=args.weights_dir,
+                              precision=args.precision)
     objs = _load_objects(args.mesh, args.units)
     templates = [model.onboard(o, cache_dir=args.cache or args.out / "cache") for o in objs]
     res = model.run(obs, templates)

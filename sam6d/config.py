@@ -27,6 +27,8 @@ class PipelineConfig:
     pose_threshold: float = 0.15           # final score (pose x detection) a pose needs to be kept
     duplicate_distance: float = 0.3        # poses of one object closer than this x diameter are merged
     device: str = "cpu"
+    weights_dir: str | None = None         # checkpoints of weight-based backends (see sam6d.weights)
+    precision: str = "float32"             # autocast dtype of those networks: float32 | bfloat16 | float16
 
 
 # The hand-crafted descriptor gives even background blobs semantic scores near 0.7 (DINOv2 does
@@ -36,6 +38,8 @@ _BUILTIN = PipelineConfig(detection_threshold=0.6)
 PRESETS: dict[str, PipelineConfig] = {
     "builtin": _BUILTIN,
     "builtin-refined": replace(_BUILTIN, refiner="icp"),
+    # built-in segmentation and matching, then the official SAM-6D pose model (needs its checkpoint)
+    "builtin-pem": replace(_BUILTIN, pose="sam6d"),
 }
 
 

@@ -58,7 +58,11 @@ def _build_pose(name: str, config: PipelineConfig):
     if name == "builtin":
         from .pose.builtin import BuiltinPoseEstimator
         return BuiltinPoseEstimator(device=config.device)
-    raise InputError(f"unknown pose estimator '{name}'; available: builtin")
+    if name == "sam6d":
+        from .pose.pem.estimator import PemEstimatorConfig, PemPoseEstimator
+        return PemPoseEstimator(PemEstimatorConfig(weights_dir=config.weights_dir, precision=config.precision),
+                                device=config.device)
+    raise InputError(f"unknown pose estimator '{name}'; available: builtin, sam6d")
 
 
 def _build_refiner(name: str | None, config: PipelineConfig):
@@ -104,7 +108,7 @@ class SAM6D:
             obj = ObjectModel.from_mesh(obj, units=units, object_id=object_id)
         pose = self.pose_estimator
         prepare = [pose.prepare] if hasattr(pose, "prepare") else []
-        key = f"{pose.name}:{getattr(pose, 'config', None)!r}"
+        key = getattr(pose, "cache_key", None) or f"{pose.name}:{getattr(pose, 'config', None)!r}"
         return onboard(obj, self.renderer, self.descriptor, self.config.onboarding, cache_dir, prepare, key)
 
     def __call__(self, observation: Observation, templates: list[ObjectTemplates]) -> PoseEstimates:

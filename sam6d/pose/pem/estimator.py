@@ -1,0 +1,199 @@
+"""The ``sam6d`` pose backend: the official SAM-6D pose estimation model in the pipeline.
+
+Per object, once (at onboarding, cached with the templates): 42 template crops -> ViT features
+at 5000 points per view -> farthest point sampling to 2048 points (``templates.extras["pem"]``).
+Per frame: every detection of the object -> observed points and crop -> the network, in chunks
+of ``chunk_size`` instances so memory stays bounded whatever their number.
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ...errors import InputError
+from ...types import Detections, ObjectTemplates, Observation, PoseEstimates
+
+EXTRA_KEY = "pem"
+_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+@dataclass(frozen=True)
+class PemEstimatorConfig:
+    checkpoint: str | None = None       # path; None = sam-6d-pem-base.pth in the weights directory
+    weights_dir: str | None = None
+    precision: str = "float32"          # network autocast dtype: float32 | bfloat16 | float16 (GPU)
+    chunk_size: int = 8                 # instances per forward pass
+    n_template_points: int = 5000       # per view, before FPS
+    n_object_points: int = 2048         # template points after FPS
+    n_observed_points: int = 2048
+    n_model_points: int = 1024          # CAD surface samples for the hypothesis and pose scores
+    outlier_factor: float = 0.6         # observed points farther than this x diameter from their mean are dropped
+    min_pixels: int = 32
+    min_points: int = 4
+    seed: int = 1
+
+
+def _checkpoint_key(path: Path) -> str:
+    st = path.stat()
+    return f"{path.resolve()}:{st.st_size}:{int(st.st_mtime)}"
+
+
+class PemPoseEstimator:
+    """Pose stage of the presets that use the official PEM. Call with (observation, detections, {id: templates}).
+
+    ``model`` may be given directly (e.g. built from another configuration); otherwise the
+    checkpoint is loaded on construction, so a missing file fails before any work is done.
+    """
+
+    name = "sam6d"
+
+    def __init__(self, config: PemEstimatorConfig = PemEstimatorConfig(), device: str | torch.device = "cpu",
+                 model: torch.nn.Module | None = None):
+        if config.precision not in _DTYPES:
+            raise InputError(f"unknown precision '{config.precision}'; use one of {', '.join(_DTYPES)}")
+        if config.chunk_size < 1:
+            raise InputError(f"chunk_size must be >= 1, got {config.chunk_size}")
+        self.config = config
+        self.device = torch.device(device)
+        if model is None:
+            from ...weights import weights_path
+            from .checkpoint import load_pem_checkpoint
+            path = Path(config.checkpoint) if config.checkpoint else weights_path("sam6d-pem", config.weights_dir)
+            if not path.is_file():
+                raise InputError(f"PEM checkpoint '{path}' not found; pass an existing file or put "
+                                 "sam-6d-pem-base.pth in the weights directory")
+            model = load_pem_checkpoint(path)
+            self._model_key = _checkpoint_key(path)
+        else:
+            self._model_key = "module:" + _state_hash(model)
+        self.model = model.to(self.device).eval()
+        self._prepared: dict[str, object] = {}
+
+    @property
+    def cache_key(self) -> str:
+        """Onboarding cache key part: the template features depend on the weights and the sampling."""
+        c = self.config
+        return (f"{self.name}:{self._model_key}:{c.precision}:{c.n_template_points}:{c.n_object_points}:"
+                f"{c.seed}")
+
+    def _autocast(self):
+        dtype = _DTYPES[self.config.precision]
+        if dtype == torch.float32:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=dtype)
+
+    # --- per object -------------------------------------------------------------------------
+    def prepare(self, templates: ObjectTemplates) -> None:
+        """Template features of one object, stored in ``templates.extras["pem"]`` (cached on disk)."""
+        from .preprocess import prepare_templates
+        gen = torch.Generator().manual_seed(self.config.seed)
+        rgb, pts, choose = prepare_templates(templates, generator=gen, n_points=self.config.n_template_points)
+        with torch.inference_mode(), self._autocast():
+            dense_po, dense_fo = self.model.feature_extraction.object_features(
+                rgb.to(self.device), pts.to(self.device), choose.to(self.device),
+                npoint=self.config.n_object_points)
+        templates.extras[EXTRA_KEY] = {"dense_po": dense_po[0].float().cpu().numpy(),
+                                       "dense_fo": dense_fo[0].float().cpu().numpy()}
+
+    def _object(self, templates: ObjectTemplates):
+        key = templates.object.content_hash()
+        if key not in self._prepared:
+            if EXTRA_KEY not in templates.extras:
+                self.prepare(templates)
+            ex = templates.extras[EXTRA_KEY]
+            po = torch.from_numpy(np.asarray(ex["dense_po"], np.float32))[None].to(self.device)
+            fo = torch.from_numpy(np.asarray(ex["dense_fo"], np.float32))[None].to(self.device)
+            with torch.inference_mode(), self._autocast():
+                prepared = self.model.prepare_object(po, fo)
+            model_pts = _model_points(templates, self.config.n_model_points, self.config.seed)
+            self._prepared[key] = (prepared, torch.from_numpy(model_pts)[None].to(self.device))
+        return self._prepared[key]
+
+    # --- per frame --------------------------------------------------------------------------
+    def __call__(self, obs: Observation, detections: Detections,
+                 templates: dict[int, ObjectTemplates]) -> PoseEstimates:
+        H, W = obs.depth.shape
+        rows: list[tuple[int, np.ndarray, np.ndarray, float]] = []
+        for oid in np.unique(detections.object_ids):
+            idx = np.nonzero(detections.object_ids == oid)[0]
+            rows += self.estimate_object(obs, [detections.masks[i] for i in idx], templates[int(oid)], idx)
+        if not rows:
+            return PoseEstimates.empty(H, W)
+        rows.sort(key=lambda r: r[0])
+        idx = np.array([r[0] for r in rows], np.int64)
+        pose_scores = np.array([r[3] for r in rows], np.float32)
+        return PoseEstimates(
+            object_ids=detections.object_ids[idx].astype(np.int64),
+            R=np.stack([r[1] for r in rows]).astype(np.float32),
+            t=np.stack([r[2] for r in rows]).astype(np.float32),
+            scores=(pose_scores * detections.scores[idx]).astype(np.float32),
+            pose_scores=pose_scores, detection_index=idx, masks=detections.masks[idx])
+
+    def estimate_object(self, obs: Observation, masks: list[np.ndarray], templates: ObjectTemplates,
+                        index: np.ndarray | None = None) -> list[tuple[int, np.ndarray, np.ndarray, float]]:
+        """(index, R (3,3), t (3,) m, pose score) for each mask that has enough valid depth."""
+        from .preprocess import prepare_instance, stack_instances
+        cfg = self.config
+        index = np.arange(len(masks)) if index is None else index
+        prepared, model_pts = self._object(templates)
+        gen = torch.Generator().manual_seed(cfg.seed)
+        items = []
+        for i, mask in zip(index, masks):
+            inst = prepare_instance(obs, mask, templates.object.diameter, generator=gen,
+                                    n_points=cfg.n_observed_points, outlier_factor=cfg.outlier_factor,
+                                    min_pixels=cfg.min_pixels, min_points=cfg.min_points)
+            if inst is not None:
+                items.append((int(i), inst))
+        if not items:
+            return []
+        batch = stack_instances([it[1] for it in items])
+        sample_gen = torch.Generator().manual_seed(cfg.seed)   # CPU draws: same poses on any device
+        with self._autocast():
+            R, t, score = run_chunked(self.model, batch, model_pts, prepared, cfg.chunk_size, sample_gen)
+        return [(i, R[k], t[k], float(score[k])) for k, (i, _) in enumerate(items)]
+
+
+@torch.inference_mode()
+def run_chunked(model: torch.nn.Module, batch: dict[str, torch.Tensor], model_pts: torch.Tensor, prepared,
+                chunk_size: int, generator: torch.Generator | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The network on ``chunk_size`` instances at a time: R (B,3,3), t (B,3) m, pose score (B,) as numpy.
+
+    ``batch`` holds pts (B,N,3) m, rgb (B,3,224,224), rgb_choose (B,N) on any device; each chunk is
+    moved to the model's device, so only one chunk's activations exist at a time.
+    """
+    device = next(model.parameters()).device
+    n = batch["pts"].shape[0]
+    # drawn up front, one row per instance, so results do not depend on the chunk size
+    uniforms = torch.rand(n, 3 * model.config.n_proposal1, generator=generator,
+                          device=generator.device if generator is not None else device)
+    Rs, ts, ss = [], [], []
+    for start in range(0, n, chunk_size):
+        sl = {k: v[start:start + chunk_size].to(device) for k, v in batch.items()}
+        res = model.estimate(sl["pts"], sl["rgb"], sl["rgb_choose"], model_pts, prepared,
+                             uniforms=uniforms[start:start + chunk_size].to(device))
+        Rs.append(res["pred_R"].float().cpu())
+        ts.append(res["pred_t"].float().cpu())
+        ss.append(res["pred_pose_score"].float().cpu())
+    return torch.cat(Rs).numpy(), torch.cat(ts).numpy(), torch.cat(ss).numpy()
+
+
+def _state_hash(model: torch.nn.Module) -> str:
+    import hashlib
+    h = hashlib.sha1()
+    for k, v in model.state_dict().items():
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def _model_points(templates: ObjectTemplates, n: int, seed: int) -> np.ndarray:
+    """(n, 3) float32 surface samples of the object (m, object frame), reproducible from ``seed``."""
+    from ...geometry.mesh_ops import sample_surface
+    obj = templates.object
+    pts, _ = sample_surface(obj.vertices, obj.faces, n, seed=seed)
+    return np.ascontiguousarray(pts, np.float32)
