@@ -98,7 +98,10 @@ def worker(args) -> dict:
             fm32 = model.feature_extraction.point_features(batch["rgb"][:2].to(device), batch["rgb_choose"][:2].to(device))
             with _autocast(device, args.precision):
                 fm = model.feature_extraction.point_features(batch["rgb"][:2].to(device), batch["rgb_choose"][:2].to(device))
-        R32, t32, s32 = run_chunked(model, batch, model_pts.to(device), obj, args.chunk, torch.Generator().manual_seed(1))
+        with torch.inference_mode():
+            obj32 = model.prepare_object(po.to(device), fo.to(device))
+        R32, t32, s32 = run_chunked(model, batch, model_pts.to(device), obj32, args.chunk,
+                                    torch.Generator().manual_seed(1))
         cos = ((R32.transpose(0, 2, 1) @ R).trace(axis1=1, axis2=2) - 1) / 2
         ang = [math.degrees(math.acos(max(-1.0, min(1.0, float(c))))) for c in cos]
         out.update(feature_max_rel_err=float((fm.float() - fm32).abs().max() / fm32.abs().max()),

@@ -20,9 +20,8 @@ ATOL = 1e-6
 
 @pytest.fixture(scope="module")
 def g():
-    if not VEC.exists():
-        pytest.skip(f"golden vectors not found at {VEC}")
-    return torch.load(VEC, weights_only=True)
+    from conftest import _vector_file
+    return _vector_file(VEC.name)
 
 
 def close(a, b, atol=ATOL):

@@ -65,12 +65,13 @@ def test_geometric_embedding_matches_official(pem_small, s):
     torch.testing.assert_close(emb[:, 0, 0], pem_small[f"geo_{s}_emb_col0"][:, 0], atol=1e-5, rtol=0)
     diag = torch.diagonal(emb, dim1=1, dim2=2).transpose(1, 2)
     torch.testing.assert_close(diag, pem_small[f"geo_{s}_emb_diag"], atol=1e-5, rtol=0)
-    # Row sums cover every entry: real rows with the bg column swapped for the stored one (1e-5),
+    # Row sums cover every entry: real rows with the bg column swapped for the stored one (a sum of
+    # 196 entries, each held to 1e-5 above; float rounding of ~1e-7 per entry adds up, so 1e-4),
     # the bg row (197 bg entries) at 1e-3.
     ref_sum = pem_small[f"geo_{s}_emb_rowsum_f64"]
     ours = emb.double().sum(2)
     real = ours - emb[:, :, 0].double() + pem_small[f"geo_{s}_emb_col0"].double()
-    torch.testing.assert_close(real[:, 1:], ref_sum[:, 1:], atol=1e-5, rtol=0)
+    torch.testing.assert_close(real[:, 1:], ref_sum[:, 1:], atol=1e-4, rtol=0)
     torch.testing.assert_close(ours, ref_sum, atol=1e-3, rtol=0)
     assert abs(emb.double().sum().item() - pem_small[f"geo_{s}_emb_sum_f64"]) < 1e-6 * abs(pem_small[f"geo_{s}_emb_sum_f64"])
 

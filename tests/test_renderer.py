@@ -205,3 +205,17 @@ def test_scale_invariance(renderer, scale):
     both = out.mask & ref.mask
     assert np.abs(out.depth[both] / scale - ref.depth[both]).max() < 1e-5
     assert np.abs(out.xyz[both] / scale - ref.xyz[both]).max() < 1e-5
+
+
+def test_rendering_first_then_importing_triton_does_not_crash():
+    """triton's LLVM loaded after Mesa's llvmpipe segfaulted the process (timm/torchvision import it)."""
+    import subprocess
+    import sys
+    code = ("from sam6d.onboarding.renderer import make_renderer\n"
+            "r = make_renderer('auto'); r.name\n"
+            "import torch._dynamo\n"
+            "import importlib.util\n"
+            "if importlib.util.find_spec('triton'): import triton\n"
+            "print('alive')\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and "alive" in res.stdout, res.stderr[-2000:]

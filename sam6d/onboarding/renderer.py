@@ -241,6 +241,7 @@ class ModernGLRenderer:
     def _context(self):
         """Create the EGL context on first use; RendererUnavailable if it cannot start."""
         if self._ctx is None:
+            _load_llvm_users_first()
             try:
                 import moderngl
                 ctx = moderngl.create_standalone_context(backend="egl", require=330)
@@ -332,6 +333,22 @@ class ModernGLRenderer:
 
 
 _LOGGED: set[str] = set()
+
+
+def _load_llvm_users_first() -> None:
+    """Import triton (if installed) before Mesa's llvmpipe loads its LLVM into the process.
+
+    triton ships its own LLVM; loading it *after* an EGL/llvmpipe context exists segfaults the
+    process (measured here: `import triton` -> SIGSEGV). torch pulls triton in lazily through
+    torch._dynamo, which timm, torchvision, ultralytics and torch.compile import, so a pipeline
+    that renders templates first and runs a ViT second would crash. The other order is safe.
+    """
+    import importlib.util
+    if importlib.util.find_spec("triton") is not None:
+        try:
+            import triton  # noqa: F401
+        except Exception:  # noqa: BLE001 - a broken triton only matters to code that needs it
+            pass
 
 
 def make_renderer(backend: str = "auto") -> Renderer:

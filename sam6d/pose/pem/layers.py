@@ -117,15 +117,36 @@ class GeometricStructureEmbedding(nn.Module):
             points = points.float()
             d_idx, knn = self.distance_indices(points)
             a_idx = self.angle_indices(points, knn)
-        # The (B,R,N,k,C) angle embedding is built R anchor rows at a time (bounded memory).
+        # The (B,R,N,k,C) angle embedding is built R anchor rows at a time (bounded memory). Each
+        # Linear is applied as sin(x w) @ W_sin^T + cos(x w) @ W_cos^T: the same sum as on the
+        # official interleaved [sin0, cos0, sin1, ...] layout, without building that tensor.
         step = max(1, self.row_chunk_elems // max(1, b * n * knn.shape[2]))
-        out = []
+        w_a, w_d = self._halves(self.proj_a.weight), self._halves(self.proj_d.weight)
+        out = None
         for r0 in range(0, n, step):
-            a = torch.matmul(self.embedding(a_idx[:, r0:r0 + step]), self.proj_a.weight.t())
+            a = self._project(a_idx[:, r0:r0 + step], *w_a)                                 # (B,R,N,k,C)
             # the bias commutes with the reduction (max exactly: rounding is monotonic)
             a = (a.amax(dim=3) if self.reduction_a == "max" else a.mean(dim=3)) + self.proj_a.bias
-            out.append(self.proj_d(self.embedding(d_idx[:, r0:r0 + step])) + a)
-        return torch.cat(out, dim=1) if len(out) > 1 else out[0]
+            rows = self._project(d_idx[:, r0:r0 + step], *w_d).add_(self.proj_d.bias).add_(a)
+            if out is None:
+                out = rows.new_empty(b, n, n, rows.shape[-1])
+            out[:, r0:r0 + step] = rows
+        return out
+
+    @staticmethod
+    def _halves(weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(W_sin^T, W_cos^T), contiguous: the columns acting on the sin and on the cos entries."""
+        return weight[:, 0::2].t().contiguous(), weight[:, 1::2].t().contiguous()
+
+    def _project(self, x: torch.Tensor, w_sin: torch.Tensor, w_cos: torch.Tensor) -> torch.Tensor:
+        """x (*) -> (*, C): the sinusoidal embedding of x times W^T, bias not added."""
+        omegas = (x.unsqueeze(-1) * self.embedding.div_term).flatten(0, -2)
+        out = torch.matmul(torch.sin(omegas), w_sin)
+        if out.dtype == omegas.dtype:
+            out.addmm_(torch.cos(omegas), w_cos)
+        else:   # autocast: the matmul ran in the lower precision
+            out = out + torch.matmul(torch.cos(omegas), w_cos)
+        return out.view(*x.shape, -1)
 
 
 class MultiHeadAttention(nn.Module):

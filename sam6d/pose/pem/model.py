@@ -37,7 +37,7 @@ from torch import nn
 from ...errors import InputError
 from .feature_extraction import ViTEncoder, level_indices
 from .layers import GeometricStructureEmbedding, GeometricTransformer, SparseToDenseTransformer, gather_tokens
-from .ops import furthest_point_sample, query_and_group
+from .ops import ball_query_multi, furthest_point_sample, group_points, query_and_group
 from .solvers import CoarsePose, FinePose, coarse_pose, fine_pose
 
 _VIT_TYPES = {"vit_base": (12, 12), "vit_large": (24, 16)}   # depth, heads
@@ -188,10 +188,13 @@ class PositionalEncoding(nn.Module):
     def _encode_eval(self, pts: torch.Tensor, centres: torch.Tensor, folded: list) -> torch.Tensor:
         """Same math channel-last (matmuls instead of 1x1 convs): centres (B,M,3) -> (B,M,out_dim)."""
         feats = []
-        for (radius, nsample), layers in zip(self.scales, folded):
+        with torch.autocast(pts.device.type, enabled=False):
+            p32, c32 = pts.float(), centres.float()
+            idx = ball_query_multi(c32, p32, list(self.scales))            # both scales, one distance pass
+        for i, layers in zip(idx, folded):
             with torch.autocast(pts.device.type, enabled=False):
-                x = query_and_group(pts.float(), centres.float(), radius, nsample)       # (B,6,M,ns)
-            x = x.to(pts.dtype).permute(0, 2, 3, 1)                                      # (B,M,ns,6)
+                x = group_points(p32, c32, i)                               # (B,M,ns,6)
+            x = x.to(pts.dtype)
             for w, b in layers[:-1]:
                 x = torch.relu_(F.linear(x, w, b))
             # max_n relu(W x_n + b) = relu(max_n(W x_n) + b) exactly (rounding is monotonic)

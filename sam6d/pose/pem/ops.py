@@ -2,7 +2,7 @@
 
 Semantics follow the official kernels (spec §3) so the released weights see the same inputs:
 farthest point sampling, gather, ball query and grouping, plus the official squared-distance
-expansion. Device and dtype follow the inputs; no op here syncs with the device inside a loop.
+expansion. Device and dtype follow the inputs.
 """
 from __future__ import annotations
 
@@ -10,9 +10,10 @@ import torch
 
 from sam6d.errors import InputError
 
-__all__ = ["pairwise_sq_distance", "furthest_point_sample", "gather_points", "ball_query", "query_and_group"]
+__all__ = ["pairwise_sq_distance", "furthest_point_sample", "gather_points", "ball_query", "ball_query_multi",
+           "group_points", "query_and_group"]
 
-# Elements of the (B, chunk, N) work tensors in ball_query (~32 MB of int64 at most).
+# Elements of the (B, chunk, N) distance tensor in ball_query (16 MB of float32).
 _BALL_QUERY_CHUNK_ELEMENTS = 1 << 22
 
 
@@ -90,41 +91,57 @@ def ball_query(centres: torch.Tensor, xyz: torch.Tensor, radius: float, nsample:
     radius^2 (float32 threshold, distances in the input dtype); unused slots repeat the first
     hit; a ball without any point is all zeros. Chunked over centres to bound memory.
     """
+    return ball_query_multi(centres, xyz, [(radius, nsample)])[0]
+
+
+@torch.no_grad()
+def ball_query_multi(centres: torch.Tensor, xyz: torch.Tensor, specs: list[tuple[float, int]]) -> list[torch.Tensor]:
+    """:func:`ball_query` for several (radius, nsample) at once, sharing the distance computation."""
     _check_points("centres", centres)
     _check_points("xyz", xyz)
     if centres.shape[0] != xyz.shape[0]:
         raise InputError(f"ball_query: batch sizes differ (centres {centres.shape[0]}, xyz {xyz.shape[0]}); pass matching batches")
-    if int(nsample) < 1:
-        raise InputError(f"ball_query: nsample must be >= 1, got {nsample}")
+    if any(int(ns) < 1 for _, ns in specs):
+        raise InputError(f"ball_query: nsample must be >= 1, got {[ns for _, ns in specs]}")
     B, M, _ = centres.shape
     N = xyz.shape[1]
-    nsample = int(nsample)
     device = xyz.device
-    out = torch.zeros((B, M, nsample), dtype=torch.int64, device=device)
+    outs = [torch.zeros((B, M, int(ns)), dtype=torch.int64, device=device) for _, ns in specs]
     if N == 0 or M == 0:
-        return out
-    thr = torch.tensor(float(radius) * float(radius), dtype=torch.float32).to(xyz.dtype).item()
+        return outs
+    thrs = [torch.tensor(float(r) * float(r), dtype=torch.float32).to(xyz.dtype).item() for r, _ in specs]
     planes = [c.contiguous() for c in xyz.unbind(-1)]
-    point_ids = torch.arange(N, device=device)
-    slots = torch.arange(nsample, device=device)
     chunk = max(1, _BALL_QUERY_CHUNK_ELEMENTS // max(1, B * N))
     for s in range(0, M, chunk):
         c = centres[:, s : s + chunk]
+        cm = c.shape[1]
         d = None
         for k, p in enumerate(planes):
             diff = c[:, :, k : k + 1] - p[:, None, :]
             d = diff * diff if d is None else d + diff * diff
-        inside = d < thr                                            # (B, c, N)
-        rank = torch.cumsum(inside, dim=-1) - 1                     # position among the hits
-        count = rank[..., -1] + 1                                   # (B, c)
-        # Hits with rank < nsample go to slot `rank`; everything else to a dump slot nsample.
-        target = torch.where(inside & (rank < nsample), rank, torch.full_like(rank, nsample))
-        rows = torch.zeros(B, target.shape[1], nsample + 1, dtype=torch.int64, device=device)
-        rows.scatter_(-1, target, point_ids.expand_as(target).contiguous())
-        rows = rows[..., :nsample]
-        first = rows[..., :1]                                       # 0 when the ball is empty
-        out[:, s : s + chunk] = torch.where(slots < count[..., None], rows, first)
-    return out
+        for out, thr, (_, ns) in zip(outs, thrs, specs):
+            out[:, s : s + cm] = _first_hits((d < thr).view(B * cm, N), int(ns)).view(B, cm, -1)
+    return outs
+
+
+def _first_hits(inside: torch.Tensor, nsample: int) -> torch.Tensor:
+    """Rows (R, N) bool -> (R, nsample): the first nsample True columns, padded with the first (0 if none)."""
+    R = inside.shape[0]
+    row, col = inside.nonzero(as_tuple=True)              # row-major: columns ascend within a row
+    counts = torch.bincount(row, minlength=R)
+    rank = torch.arange(row.numel(), device=inside.device) - (torch.cumsum(counts, 0) - counts)[row]
+    keep = rank < nsample
+    rows = torch.zeros(R, nsample, dtype=torch.int64, device=inside.device)
+    rows[row[keep], rank[keep]] = col[keep]
+    slots = torch.arange(nsample, device=inside.device)
+    return torch.where(slots < counts[:, None], rows, rows[:, :1])
+
+
+def group_points(xyz: torch.Tensor, centres: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Channel-last neighbourhoods (B, M, S, 6) = [nbr - centre (3), nbr (3)] for idx (B, M, S)."""
+    B, M, S = idx.shape
+    nbr = gather_points(xyz, idx.reshape(B, M * S)).reshape(B, M, S, 3)
+    return torch.cat([nbr - centres.unsqueeze(2), nbr], dim=-1)
 
 
 def query_and_group(xyz: torch.Tensor, centres: torch.Tensor, radius: float, nsample: int) -> torch.Tensor:
@@ -133,7 +150,4 @@ def query_and_group(xyz: torch.Tensor, centres: torch.Tensor, radius: float, nsa
     The official ``QueryAndGroup(radius, nsample, use_xyz=True)(xyz, centres, xyz^T)``.
     """
     idx = ball_query(centres, xyz, radius, nsample)                 # (B, M, S)
-    B, M, S = idx.shape
-    nbr = gather_points(xyz, idx.reshape(B, M * S)).reshape(B, M, S, 3)
-    grouped = torch.cat([nbr - centres.unsqueeze(2), nbr], dim=-1)  # (B, M, S, 6)
-    return grouped.permute(0, 3, 1, 2).contiguous()
+    return group_points(xyz, centres, idx).permute(0, 3, 1, 2).contiguous()
