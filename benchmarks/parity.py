@@ -7,7 +7,8 @@ of pem_ops.pt, pem_small.pt and ism_scores.pt, each against the tolerance of vec
 (features and embeddings 1e-5, logits 1e-4, poses 1e-5, pred_t 1e-6 m, indices exact). Where the
 README says a decision is bit-fragile (inverse-CDF sampling), the stored upstream indices are
 injected. Prints one line per stage, last:
-``parity: keys=<k>/462 stages_ok=<a>/<b> max_abs_diff=<e>`` (max over the float stages).
+``parity: keys=<k>/462 stages_ok=<a>/<b> max_abs_diff=<e>`` (max over the entry-wise float stages;
+the float64 row/column checksums are checked against their own tolerance but left out of it).
 """
 from __future__ import annotations
 
@@ -22,16 +23,18 @@ ROOT = Path(__file__).resolve().parents[1]
 
 class Report:
     def __init__(self) -> None:
-        self.rows: list[tuple[str, bool, float]] = []
+        self.rows: list[tuple[str, bool, float]] = []   # (stage, ok, max abs diff; nan for checksums)
 
-    def close(self, name: str, got, want, atol: float, rtol: float = 0.0, note: str = "") -> None:
+    def close(self, name: str, got, want, atol: float, rtol: float = 0.0, note: str = "",
+              checksum: bool = False) -> None:
+        """Entry-wise comparison; ``checksum`` marks sums over many entries (kept out of the max diff)."""
         got, want = torch.as_tensor(got).double(), torch.as_tensor(want).double()
         if got.shape != want.shape:
-            self._add(name, False, float("inf"), f"shape {tuple(got.shape)} != {tuple(want.shape)}")
+            self._add(name, False, float("inf"), False, f"shape {tuple(got.shape)} != {tuple(want.shape)}")
             return
         diff = (got - want).abs()
         ok = bool((diff <= atol + rtol * want.abs()).all())
-        self._add(name, ok, float(diff.max()) if diff.numel() else 0.0,
+        self._add(name, ok, float(diff.max()) if diff.numel() else 0.0, checksum,
                   f"atol {atol:g}" + (f" rtol {rtol:g}" if rtol else "") + (f"; {note}" if note else ""))
 
     def equal(self, name: str, got, want, max_mismatch: int = 0, note: str = "") -> None:
@@ -41,8 +44,8 @@ class Report:
         self.rows.append((name, ok, 0.0))
         print(f"{'ok  ' if ok else 'FAIL'} {name:42s} exact, mismatches {bad}" + (f" ({note})" if note else ""))
 
-    def _add(self, name: str, ok: bool, diff: float, how: str) -> None:
-        self.rows.append((name, ok, diff))
+    def _add(self, name: str, ok: bool, diff: float, checksum: bool, how: str) -> None:
+        self.rows.append((name, ok, float("nan") if checksum else diff))
         print(f"{'ok  ' if ok else 'FAIL'} {name:42s} max_abs_diff {diff:.2e}  ({how})")
 
 
@@ -96,7 +99,7 @@ def _geo_checks(rep: Report, model, d: dict, s: str) -> None:
               note="bg distance ~866: 1-2 ulp BLAS rounding")
     rep.close(f"geo_{s}/emb diag", torch.diagonal(emb, dim1=1, dim2=2).transpose(1, 2), d[f"geo_{s}_emb_diag"], 1e-5)
     rs = emb.double().sum(2)
-    rep.close(f"geo_{s}/emb rowsum_f64 (every entry)", rs, d[f"geo_{s}_emb_rowsum_f64"], 1e-3, 1e-5)
+    rep.close(f"geo_{s}/emb rowsum_f64 (every entry)", rs, d[f"geo_{s}_emb_rowsum_f64"], 1e-3, 1e-5, checksum=True)
     rep.close(f"geo_{s}/d_indices", d_idx, d[f"geo_{s}_d_indices"], 1e-5, 1e-6)
     rep.close(f"geo_{s}/a_indices rows", a_idx[:, rows], d[f"geo_{s}_a_indices_rows"], 1e-5)
 
@@ -156,7 +159,8 @@ def check_pem_small(rep: Report, d: dict) -> None:
         rep.close("fine_logits row0 / col0", torch.cat([logits[:, 0], logits[:, :, 0]]),
                   torch.cat([d["fine_logits_row0"], d["fine_logits_col0"]]), 1e-4)
         rep.close("fine_logits row/col sums (every entry)", torch.cat([logits.double().sum(2), logits.double().sum(1)]),
-                  torch.cat([d["fine_logits_rowsum_f64"], d["fine_logits_colsum_f64"]]), 1e-2, 1e-5)
+                  torch.cat([d["fine_logits_rowsum_f64"], d["fine_logits_colsum_f64"]]), 1e-2, 1e-5,
+                  checksum=True)
         rep.equal("fine_label1", pose.details["label1"], d["fine_label1"])
         rep.equal("fine_label2", pose.details["label2"], d["fine_label2"], max_mismatch=1,
                   note="the official code flips 1 entry between 1 and 2 threads")
@@ -224,8 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     check_pem_small(rep, load("pem_small.pt"))
     check_ism(rep, load("ism_scores.pt"))
     n_ok = sum(ok for _, ok, _ in rep.rows)
-    finite = [d for _, _, d in rep.rows if d != float("inf")]
-    print(f"parity: keys={keys}/462 stages_ok={n_ok}/{len(rep.rows)} max_abs_diff={max(finite):.1e}")
+    diffs = [d for _, _, d in rep.rows if d == d]            # entry-wise stages (not the checksums)
+    print(f"parity: keys={keys}/462 stages_ok={n_ok}/{len(rep.rows)} max_abs_diff={max(diffs):.1e}")
     return 0 if keys == 462 and n_ok == len(rep.rows) else 1
 
 
