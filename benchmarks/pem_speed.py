@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import resource
 import subprocess
 import sys
@@ -60,6 +59,38 @@ def _autocast(device, precision):
     return contextlib.nullcontext() if dtype is None else torch.autocast(device.type, dtype=dtype)
 
 
+def _accuracy(model, batch, po, fo, model_pts, obj, device, precision) -> dict:
+    """Reduced precision against float32 on the same 8 instances and hypothesis uniforms.
+
+    With random weights the coarse stage's discrete choices (hypothesis argmax) are near-ties, so
+    whole poses are not comparable; the fine stage is continuous, so it is also run from the
+    float32 coarse pose to measure what the precision alone costs there.
+    """
+    b = {k: v[:8].to(device) for k, v in batch.items()}
+    u = torch.rand(b["pts"].shape[0], 3 * model.config.n_proposal1, generator=torch.Generator().manual_seed(1)).to(device)
+    mp = model_pts.to(device)
+    with torch.inference_mode():
+        obj32 = model.prepare_object(po.to(device), fo.to(device))
+        r32 = model.estimate(b["pts"], b["rgb"], b["rgb_choose"], mp, obj32, uniforms=u, return_details=True)
+        with _autocast(device, precision):
+            r16 = model.estimate(b["pts"], b["rgb"], b["rgb_choose"], mp, obj, uniforms=u, return_details=True)
+            obs = model.observe(r16["dense_pm"], r16["dense_fm"])
+            model_n = mp / (obj.radius[:, None, None] + 1e-6)
+            _, fine, _ = model.fine(obs, obj, model_n, r32["init_R"], r32["init_t"])
+    R32, t32 = r32["pred_R"].double(), r32["pred_t"].double()
+    cos = ((R32.transpose(1, 2) @ fine.R.double()).diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2
+    ang = torch.rad2deg(torch.arccos(cos.clamp(-1, 1)))
+    t16 = fine.t.double() * (obj.radius.double() + 1e-6)
+    rel = lambda a, ref: float((a.float() - ref.float()).abs().max() / ref.float().abs().max())   # noqa: E731
+    return {"feature_max_rel_err": rel(r16["dense_fm"], r32["dense_fm"]),
+            "coarse_logit_max_abs_err": float((r16["coarse_logits"].float() - r32["coarse_logits"]).abs().max()),
+            "fine_logit_max_abs_err": float((r16["fine_logits"].float() - r32["fine_logits"]).abs().max()),
+            "fine_label_agreement": float((r16["fine_label1"] == r32["fine_label1"]).float().mean()),
+            "same_init_rot_diff_deg_max": float(ang.max()),
+            "same_init_t_diff_mm_max": float((t16 - t32).abs().max() * 1000),
+            "score_diff_max": float((fine.score.float() - r32["pred_pose_score"].float()).abs().max())}
+
+
 def worker(args) -> dict:
     from sam6d.pose.pem.estimator import run_chunked
     from sam6d.pose.pem.model import build_pem
@@ -94,19 +125,7 @@ def worker(args) -> dict:
         times.append(time.perf_counter() - t0)
     out = {"per_instance_s": min(times) / args.n, "total_s": min(times), **_peak(device)}
     if args.task == "accuracy":
-        with torch.inference_mode():
-            fm32 = model.feature_extraction.point_features(batch["rgb"][:2].to(device), batch["rgb_choose"][:2].to(device))
-            with _autocast(device, args.precision):
-                fm = model.feature_extraction.point_features(batch["rgb"][:2].to(device), batch["rgb_choose"][:2].to(device))
-        with torch.inference_mode():
-            obj32 = model.prepare_object(po.to(device), fo.to(device))
-        R32, t32, s32 = run_chunked(model, batch, model_pts.to(device), obj32, args.chunk,
-                                    torch.Generator().manual_seed(1))
-        cos = ((R32.transpose(0, 2, 1) @ R).trace(axis1=1, axis2=2) - 1) / 2
-        ang = [math.degrees(math.acos(max(-1.0, min(1.0, float(c))))) for c in cos]
-        out.update(feature_max_rel_err=float((fm.float() - fm32).abs().max() / fm32.abs().max()),
-                   rot_diff_deg_median=sorted(ang)[len(ang) // 2], rot_diff_deg_max=max(ang),
-                   t_diff_mm_max=float(abs(t - t32).max() * 1000), score_diff_max=float(abs(s - s32).max()))
+        out.update(_accuracy(model, batch, po, fo, model_pts, obj, device, args.precision))
     return out
 
 
@@ -147,10 +166,11 @@ def main() -> None:
         if prec != "float32":
             r = run("accuracy", 8, prec, args)
             print(f"pem {prec:8s} vs float32 (8 instances, random weights): feature max rel err "
-                  f"{r['feature_max_rel_err']:.2e}, rotation diff median {r['rot_diff_deg_median']:.3f} deg "
-                  f"max {r['rot_diff_deg_max']:.2f} deg, t diff max {r['t_diff_mm_max']:.2f} mm, "
+                  f"{r['feature_max_rel_err']:.1e}, coarse logits max err {r['coarse_logit_max_abs_err']:.3f}, "
+                  f"fine logits max err {r['fine_logit_max_abs_err']:.3f}, fine labels agree "
+                  f"{100 * r['fine_label_agreement']:.1f} %; from the same coarse pose: rotation diff max "
+                  f"{r['same_init_rot_diff_deg_max']:.3f} deg, t diff max {r['same_init_t_diff_mm_max']:.2f} mm, "
                   f"pose score diff max {r['score_diff_max']:.3f}", flush=True)
-
 
 if __name__ == "__main__":
     main()

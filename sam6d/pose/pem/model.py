@@ -424,8 +424,12 @@ class PoseEstimationModel(nn.Module):
         c_logits, cp = self.coarse(obs, obj, model_n, generator=generator, uniforms=uniforms,
                                    sample_idx=coarse_sample_idx, return_details=return_details)
         f_logits, fp, f_extra = self.fine(obs, obj, model_n, cp.R, cp.t, return_details=return_details)
-        valid = cp.valid & (fp.valid if fp.valid is not None else torch.ones_like(cp.valid))
-        out: dict[str, Any] = {"pred_R": fp.R, "pred_t": fp.t * scale[:, None], "pred_pose_score": fp.score,
+        fine_ok = fp.valid if fp.valid is not None else torch.ones_like(cp.valid)
+        valid = cp.valid & fine_ok
+        # no fine foreground: keep the coarse hypothesis (its score stays the fine score, 0)
+        pred_R = torch.where(fine_ok[:, None, None], fp.R, cp.R)
+        pred_t = torch.where(fine_ok[:, None], fp.t, cp.t) * scale[:, None]
+        out: dict[str, Any] = {"pred_R": pred_R, "pred_t": pred_t, "pred_pose_score": fp.score,
                                "init_R": cp.R, "init_t": cp.t, "valid": valid}
         if return_details:
             out.update(radius=obj.radius, dense_pm=dense_pm, dense_fm=dense_fm, dense_po=obj.dense_po,

@@ -19,7 +19,7 @@ from .ops import pairwise_sq_distance
 __all__ = ["weighted_procrustes", "soft_assignment", "coarse_pose", "fine_pose", "CoarsePose", "FinePose"]
 
 # Elements of one chunk of hypothesis-to-model distances (hypotheses x points x model points).
-_SCORE_CHUNK_ELEMENTS = 1 << 23
+_SCORE_CHUNK_ELEMENTS = 1 << 17
 # A triplet is degenerate when its triangle area is below this fraction of its squared size.
 _DEGENERATE_REL_AREA = 1e-6
 
