@@ -11,6 +11,7 @@ and the accuracy cost of reduced precision against float32 on identical inputs.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import resource
 import subprocess
@@ -59,7 +60,7 @@ def _autocast(device, precision):
     return contextlib.nullcontext() if dtype is None else torch.autocast(device.type, dtype=dtype)
 
 
-def _accuracy(model, batch, po, fo, model_pts, obj, device, precision) -> dict:
+def _accuracy(model, model32, batch, po, fo, model_pts, obj, device, precision) -> dict:
     """Reduced precision against float32 on the same 8 instances and hypothesis uniforms.
 
     With random weights the coarse stage's discrete choices (hypothesis argmax) are near-ties, so
@@ -70,8 +71,8 @@ def _accuracy(model, batch, po, fo, model_pts, obj, device, precision) -> dict:
     u = torch.rand(b["pts"].shape[0], 3 * model.config.n_proposal1, generator=torch.Generator().manual_seed(1)).to(device)
     mp = model_pts.to(device)
     with torch.inference_mode():
-        obj32 = model.prepare_object(po.to(device), fo.to(device))
-        r32 = model.estimate(b["pts"], b["rgb"], b["rgb_choose"], mp, obj32, uniforms=u, return_details=True)
+        obj32 = model32.prepare_object(po.to(device), fo.to(device))
+        r32 = model32.estimate(b["pts"], b["rgb"], b["rgb_choose"], mp, obj32, uniforms=u, return_details=True)
         with _autocast(device, precision):
             r16 = model.estimate(b["pts"], b["rgb"], b["rgb_choose"], mp, obj, uniforms=u, return_details=True)
             obs = model.observe(r16["dense_pm"], r16["dense_fm"])
@@ -92,11 +93,14 @@ def _accuracy(model, batch, po, fo, model_pts, obj, device, precision) -> dict:
 
 
 def worker(args) -> dict:
-    from sam6d.pose.pem.estimator import run_chunked
+    from sam6d.pose.pem.estimator import cast_matmul_weights, run_chunked
     from sam6d.pose.pem.model import build_pem
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     model = build_pem().to(device).eval()
+    model32 = copy.deepcopy(model) if args.task == "accuracy" else None
+    if args.precision != "float32":      # as the pipeline's estimator does
+        cast_matmul_weights(model, {"bfloat16": torch.bfloat16, "float16": torch.float16}[args.precision])
     gen = torch.Generator().manual_seed(0)
     if args.task == "templates":
         rgb = torch.randn(42, 3, 224, 224, generator=gen).to(device)
@@ -125,7 +129,7 @@ def worker(args) -> dict:
         times.append(time.perf_counter() - t0)
     out = {"per_instance_s": min(times) / args.n, "total_s": min(times), **_peak(device)}
     if args.task == "accuracy":
-        out.update(_accuracy(model, batch, po, fo, model_pts, obj, device, args.precision))
+        out.update(_accuracy(model, model32, batch, po, fo, model_pts, obj, device, args.precision))
     return out
 
 

@@ -103,3 +103,24 @@ def test_too_few_valid_pixels_gives_no_pose(small_net, tiny_scene, pem_pipeline)
     tiny[100:104, 100:104] = True                       # 16 px < the 32 the official code needs
     est = PemPoseEstimator(model=small_net)
     assert est.estimate_object(obs, [tiny], tpl) == []
+
+
+def test_bfloat16_precision_casts_only_matmul_weights_and_runs(small_net, tiny_scene, pem_pipeline):
+    import copy
+    objects, img = tiny_scene
+    net = copy.deepcopy(small_net)
+    est = PemPoseEstimator(PemEstimatorConfig(precision="bfloat16"), model=net)
+    assert net.feature_extraction.rgb_net.output_upscaling.weight.dtype == torch.bfloat16
+    assert net.coarse_point_matching.in_proj.weight.dtype == torch.bfloat16
+    assert net.feature_extraction.rgb_net.vit.norm.weight.dtype == torch.float32
+    assert net.geo_embedding.embedding.div_term.dtype == torch.float32
+    assert net.coarse_point_matching.bg_token.dtype == torch.float32
+    tpl = pem_pipeline.onboard(objects[0])
+    obs = Observation(img.rgb, img.depth, img.K)
+    props = pem_pipeline.segmenter(obs)
+    masks = list(props.masks[np.argsort(-props.masks.sum((1, 2)))[:2]])
+    out = est.estimate_object(obs, masks, tpl)
+    assert len(out) == 2
+    for _, R, t, s in out:
+        assert np.isfinite(R).all() and np.isfinite(t).all() and 0.0 <= s <= 1.0
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-4)

@@ -45,8 +45,9 @@ def _checkpoint_key(path: Path) -> str:
 class PemPoseEstimator:
     """Pose stage of the presets that use the official PEM. Call with (observation, detections, {id: templates}).
 
-    ``model`` may be given directly (e.g. built from another configuration); otherwise the
-    checkpoint is loaded on construction, so a missing file fails before any work is done.
+    ``model`` may be given directly (e.g. built from another configuration; with a precision
+    other than float32 its Linear/Conv weights are cast in place); otherwise the checkpoint is
+    loaded on construction, so a missing file fails before any work is done.
     """
 
     name = "sam6d"
@@ -71,6 +72,8 @@ class PemPoseEstimator:
         else:
             self._model_key = "module:" + _state_hash(model)
         self.model = model.to(self.device).eval()
+        if config.precision != "float32":
+            cast_matmul_weights(self.model, _DTYPES[config.precision])
         self._prepared: dict[str, object] = {}
 
     @property
@@ -155,6 +158,19 @@ class PemPoseEstimator:
         with self._autocast():
             R, t, score = run_chunked(self.model, batch, model_pts, prepared, cfg.chunk_size, sample_gen)
         return [(i, R[k], t[k], float(score[k])) for k, (i, _) in enumerate(items)]
+
+
+def cast_matmul_weights(model: torch.nn.Module, dtype: torch.dtype) -> torch.nn.Module:
+    """Store Linear/Conv weights in ``dtype`` (in place) for running under autocast to ``dtype``.
+
+    Autocast would cast them on every call anyway (the same rounding); casting once saves that
+    copy, which costs ~20 % of a bf16 ViT forward on the CPU. Norm layers, embeddings, tokens and
+    buffers (e.g. the sinusoid frequencies) stay float32, as autocast keeps them.
+    """
+    for m in model.modules():
+        if isinstance(m, (torch.nn.Linear, torch.nn.Conv1d, torch.nn.Conv2d)):
+            m.to(dtype)
+    return model
 
 
 @torch.inference_mode()

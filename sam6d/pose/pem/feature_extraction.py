@@ -150,7 +150,7 @@ class ViTEncoder(nn.Module):
     forward = point_features
 
     def object_features(self, tem_rgb: torch.Tensor, tem_pts: torch.Tensor, tem_choose: torch.Tensor,
-                        npoint: int = 2048, chunk: int = 8, progress: bool = False
+                        npoint: int = 2048, chunk: int = 16, progress: bool = False
                         ) -> tuple[torch.Tensor, torch.Tensor]:
         """Template point set of one object (official `get_obj_feats`).
 
