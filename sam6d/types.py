@@ -257,6 +257,24 @@ class PoseEstimates:
     detection_index: np.ndarray
     masks: np.ndarray
 
+    @classmethod
+    def from_rows(cls, rows: list[tuple], detections: "Detections") -> "PoseEstimates":
+        """From (detection index, R (3,3), t (3,) m, pose score) rows of a pose stage, in index order.
+
+        ``scores`` = pose score x the detection's score; empty rows give an empty result.
+        """
+        H, W = detections.masks.shape[1:]
+        if not rows:
+            return cls.empty(H, W)
+        rows = sorted(rows, key=lambda r: r[0])
+        idx = np.array([r[0] for r in rows], np.int64)
+        pose_scores = np.array([r[3] for r in rows], np.float32)
+        return cls(object_ids=detections.object_ids[idx].astype(np.int64),
+                   R=np.stack([r[1] for r in rows]).astype(np.float32),
+                   t=np.stack([r[2] for r in rows]).astype(np.float32),
+                   scores=(pose_scores * detections.scores[idx]).astype(np.float32),
+                   pose_scores=pose_scores, detection_index=idx, masks=detections.masks[idx])
+
     def __len__(self) -> int:
         return int(self.scores.shape[0])
 

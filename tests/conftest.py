@@ -56,3 +56,12 @@ def pem_small():
 def pem_ops():
     """Official FPS / ball query / weighted Procrustes / pairwise_distance cases (vectors README §3)."""
     return _vector_file("pem_ops.pt")
+
+
+@pytest.fixture(scope="session")
+def pem_small_net(pem_small):
+    """The official small-config PEM with the golden random weights of pem_small.pt, in eval mode."""
+    from sam6d.pose.pem.model import PemConfig, build_pem
+    net = build_pem(PemConfig.from_official(pem_small["config"]))
+    net.load_state_dict(pem_small["state_dict"], strict=True)
+    return net.eval()

@@ -12,16 +12,13 @@ import torch
 from sam6d import SAM6D
 from sam6d.errors import InputError
 from sam6d.pose.pem.estimator import EXTRA_KEY, PemEstimatorConfig, PemPoseEstimator
-from sam6d.pose.pem.model import PemConfig, build_pem
 from sam6d.types import Observation
 from sam6d.weights import WeightsMissing, weights_path
 
 
 @pytest.fixture(scope="module")
-def small_net(pem_small):
-    net = build_pem(PemConfig.from_official(pem_small["config"]))
-    net.load_state_dict(pem_small["state_dict"], strict=True)
-    return net.eval()
+def small_net(pem_small_net):
+    return pem_small_net
 
 
 @pytest.fixture(scope="module")

@@ -17,10 +17,8 @@ def _close(a, b, atol, rtol=0.0):
 
 
 @pytest.fixture(scope="module")
-def small(pem_small):
-    model = build_pem(PemConfig.from_official(pem_small["config"]))
-    model.load_state_dict(pem_small["state_dict"], strict=True)
-    return model.eval()
+def small(pem_small_net):
+    return pem_small_net
 
 
 @pytest.fixture(scope="module")

@@ -137,24 +137,13 @@ class BuiltinPoseEstimator:
 
     def __call__(self, obs: Observation, detections: Detections,
                  templates: dict[int, ObjectTemplates]) -> PoseEstimates:
-        H, W = obs.depth.shape
         depth, K = frame_tensors(obs, self.device)
         rows = []
         for oid in np.unique(detections.object_ids):     # one batched pyramid per object
             idx = np.nonzero(detections.object_ids == oid)[0]
             results = self.estimate_batch(obs, list(detections.masks[idx]), templates[int(oid)], depth, K)
             rows += [(int(i), *r) for i, r in zip(idx, results) if r is not None]
-        if not rows:
-            return PoseEstimates.empty(H, W)
-        rows.sort(key=lambda r: r[0])
-        idx = np.array([r[0] for r in rows])
-        pose_scores = np.array([r[3] for r in rows], np.float32)
-        return PoseEstimates(
-            object_ids=detections.object_ids[idx].astype(np.int64),
-            R=np.stack([r[1] for r in rows]).astype(np.float32),
-            t=np.stack([r[2] for r in rows]).astype(np.float32),
-            scores=(pose_scores * detections.scores[idx]).astype(np.float32),
-            pose_scores=pose_scores, detection_index=idx.astype(np.int64), masks=detections.masks[idx])
+        return PoseEstimates.from_rows(rows, detections)
 
     def estimate_one(self, obs: Observation, mask: np.ndarray, tpl: ObjectTemplates,
                      depth: torch.Tensor, K: torch.Tensor) -> tuple[np.ndarray, np.ndarray, float] | None:

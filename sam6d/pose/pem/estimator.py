@@ -119,22 +119,11 @@ class PemPoseEstimator:
     # --- per frame --------------------------------------------------------------------------
     def __call__(self, obs: Observation, detections: Detections,
                  templates: dict[int, ObjectTemplates]) -> PoseEstimates:
-        H, W = obs.depth.shape
         rows: list[tuple[int, np.ndarray, np.ndarray, float]] = []
         for oid in np.unique(detections.object_ids):
             idx = np.nonzero(detections.object_ids == oid)[0]
             rows += self.estimate_object(obs, [detections.masks[i] for i in idx], templates[int(oid)], idx)
-        if not rows:
-            return PoseEstimates.empty(H, W)
-        rows.sort(key=lambda r: r[0])
-        idx = np.array([r[0] for r in rows], np.int64)
-        pose_scores = np.array([r[3] for r in rows], np.float32)
-        return PoseEstimates(
-            object_ids=detections.object_ids[idx].astype(np.int64),
-            R=np.stack([r[1] for r in rows]).astype(np.float32),
-            t=np.stack([r[2] for r in rows]).astype(np.float32),
-            scores=(pose_scores * detections.scores[idx]).astype(np.float32),
-            pose_scores=pose_scores, detection_index=idx, masks=detections.masks[idx])
+        return PoseEstimates.from_rows(rows, detections)
 
     def estimate_object(self, obs: Observation, masks: list[np.ndarray], templates: ObjectTemplates,
                         index: np.ndarray | None = None) -> list[tuple[int, np.ndarray, np.ndarray, float]]:
