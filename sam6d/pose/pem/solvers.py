@@ -14,7 +14,6 @@ import torch
 
 from sam6d.errors import InputError
 
-from .ops import pairwise_sq_distance
 
 __all__ = ["weighted_procrustes", "soft_assignment", "coarse_pose", "fine_pose", "CoarsePose", "FinePose"]
 
