@@ -45,6 +45,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--out", type=Path, default=Path("out/demo"))
     s.add_argument("--images", type=int, default=3)
     s.add_argument("--preset", default="builtin")
+    _add_synth_parser(sub)
+    _add_eval_parsers(sub)
+    _add_weights_parser(sub)
     return p
 
 
@@ -130,11 +133,140 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _add_synth_parser(sub) -> None:
+    """``sam6d synth``: physics-based cluttered BOP scenes of the given meshes."""
+    s = sub.add_parser("synth", help="make physics-based cluttered RGB-D scenes with ground truth in BOP format")
+    s.add_argument("--meshes", nargs="+", type=Path, required=True, help="object meshes (ids 1..N in order)")
+    s.add_argument("--out", type=Path, required=True, help="output dataset folder")
+    s.add_argument("--units", default="mm", choices=["mm", "m"], help="unit of the mesh files (default: mm)")
+    s.add_argument("--scenes", type=int, default=1, help="number of scenes (default 1)")
+    s.add_argument("--images-per-scene", type=int, default=4, help="camera views per scene (default 4)")
+    s.add_argument("--distractors", type=int, default=3, help="procedural distractors per scene (default 3)")
+    s.add_argument("--instances", type=int, default=1, help="copies of each object per scene (default 1)")
+    s.add_argument("--width", type=int, default=640)
+    s.add_argument("--height", type=int, default=480)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--noise", action="store_true", help="sensor-like depth noise and dropouts, RGB noise")
+    s.add_argument("--scene-ids", type=int, nargs="+", default=None,
+                   help="make only these scenes of range(--scenes) (split a run across processes)")
+
+
+def cmd_synth(args) -> int:
+    from .data.synth import SynthConfig, synthesize
+    cfg = SynthConfig(n_scenes=args.scenes, images_per_scene=args.images_per_scene, n_distractors=args.distractors,
+                      instances_per_object=args.instances, width=args.width, height=args.height, seed=args.seed,
+                      noise=args.noise, scene_ids=tuple(args.scene_ids) if args.scene_ids else None)
+    t0 = time.perf_counter()
+    out = synthesize(_load_objects(args.meshes, args.units), args.out, cfg)
+    n = len(cfg.scene_ids or range(cfg.n_scenes)) * cfg.images_per_scene
+    print(f"{n} images in {time.perf_counter() - t0:.1f}s -> {out}/")
+    return 0
+
+
+def _add_eval_parsers(sub) -> None:
+    """``sam6d eval`` (run + score a BOP dataset) and ``sam6d score`` (score existing result files)."""
+    s = sub.add_parser("eval", help="run the pipeline over a BOP dataset (resumable), write BOP19 CSV + COCO "
+                                    "JSON, score them")
+    s.add_argument("--dataset", type=Path, required=True, help="BOP dataset root (holds models/ and <split>/)")
+    s.add_argument("--split", default="test")
+    s.add_argument("--split-type", default=None, help="e.g. 'primesense' for test_primesense/")
+    s.add_argument("--out", type=Path, required=True, help="output folder (rerun with the same one to resume)")
+    s.add_argument("--preset", default="builtin")
+    s.add_argument("--device", default=None, help="torch device, e.g. cpu or cuda (default: the preset's)")
+    s.add_argument("--objects", type=int, nargs="+", default=None, help="evaluate only these object ids")
+    s.add_argument("--scenes", type=int, nargs="+", default=None, help="only these scene ids")
+    s.add_argument("--workers", type=int, default=1, help="processes, split over scenes (default 1)")
+    s.add_argument("--method", default="sam6d", help="METHOD part of the result file name")
+    s.add_argument("--metrics", nargs="+", default=["vsd", "mssd", "mspd"], choices=["vsd", "mssd", "mspd"])
+    s.add_argument("--no-score", action="store_true", help="only write the result files")
+    s = sub.add_parser("score", help="score a BOP19 results CSV (and COCO detections) against a BOP dataset")
+    s.add_argument("--dataset", type=Path, required=True)
+    s.add_argument("--split", default="test")
+    s.add_argument("--split-type", default=None)
+    s.add_argument("--results", type=Path, required=True, help="BOP19 CSV (METHOD_DATASET-SPLIT.csv)")
+    s.add_argument("--detections", type=Path, default=None, help="BOP22 COCO detections JSON")
+    s.add_argument("--out", type=Path, default=None, help="folder for scores.json/report.md (default: CSV's)")
+    s.add_argument("--metrics", nargs="+", default=["vsd", "mssd", "mspd"], choices=["vsd", "mssd", "mspd"])
+
+
+def _print_scores(paths: dict) -> None:
+    bop = paths["summary"]["bop19"]
+    names = [("AR_VSD", "bop19_average_recall_vsd"), ("AR_MSSD", "bop19_average_recall_mssd"),
+             ("AR_MSPD", "bop19_average_recall_mspd"), ("AR", "bop19_average_recall")]
+    print(" ".join(f"{n}={bop[k]:.4f}" for n, k in names if bop.get(k) is not None))
+    for ann, c in (paths["summary"].get("coco") or {}).items():
+        v = c.get("mAP", c.get("map"))
+        if v is not None:
+            print(f"mAP_{ann}={v:.4f}")
+    print(f"scores -> {paths['scores']}, report -> {paths['report']}")
+
+
+def cmd_eval(args) -> int:
+    from .eval.runner import run_dataset
+    from .io.bop_dataset import BopDataset
+    ds = BopDataset(args.dataset, args.split, args.split_type)
+    paths = run_dataset(ds, args.out, preset=args.preset, objects=args.objects, method=args.method,
+                        scenes=args.scenes, workers=args.workers, score=not args.no_score,
+                        metrics=tuple(args.metrics), overrides={"device": args.device} if args.device else None)
+    print(f"{paths['n_images']} images ({paths['n_run']} run now, {paths['seconds']:.1f}s) -> {paths['csv']}, "
+          f"{paths['detections']}")
+    if not args.no_score:
+        _print_scores(paths)
+    return 0
+
+
+def cmd_score(args) -> int:
+    from .eval.runner import score_and_report
+    from .io.bop import check_result_filename
+    from .io.bop_dataset import BopDataset
+    check_result_filename(args.results)
+    ds = BopDataset(args.dataset, args.split, args.split_type)
+    paths = score_and_report(ds, args.results, args.detections, args.out, metrics=tuple(args.metrics))
+    _print_scores(paths)
+    return 0
+
+def _add_weights_parser(sub) -> None:
+    """``sam6d weights list|download|verify``: the checkpoint table, fetching and checking files."""
+    w = sub.add_parser("weights", help="list, download and verify model checkpoints")
+    wsub = w.add_subparsers(dest="weights_command", required=True)
+    folder_help = "weights folder (default: $SAM6D_WEIGHTS or ~/.cache/sam6d/weights)"
+    s = wsub.add_parser("list", help="every known checkpoint: file, size, checksum, source, present or not")
+    s.add_argument("--weights-dir", "--dir", dest="dir", default=None, help=folder_help)
+    s = wsub.add_parser("download", help="fetch checkpoints (resumable, size/checksum verified)")
+    s.add_argument("names", nargs="+", metavar="NAME", help="names from `sam6d weights list`")
+    s.add_argument("--dir", "--weights-dir", dest="dir", default=None, help=folder_help)
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s = wsub.add_parser("verify", help="check the size and checksum of downloaded checkpoints")
+    s.add_argument("names", nargs="*", metavar="NAME", help="names to check (default: every known file)")
+    s.add_argument("--dir", "--weights-dir", dest="dir", default=None, help=folder_help)
+
+
+def cmd_weights(args) -> int:
+    from . import weights as W
+    from .errors import InputError
+    if args.weights_command == "list":
+        print("\n".join(W.describe(args.dir)))
+        return 0
+    if args.weights_command == "download":
+        for name, path in W.download(args.names, args.dir, progress=not args.no_progress).items():
+            print(f"{name}: {path}")
+        return 0
+    statuses = W.verify(args.names or None, args.dir)
+    for st in statuses.values():
+        print(f"{st.name:<14} {st.status:<17} {st.path.name}: {st.detail}")
+    bad = [st.name for st in statuses.values() if not st.ok and (args.names or st.status != "missing")]
+    if bad:
+        where = f" --dir {args.dir}" if args.dir else ""
+        raise InputError(f"{len(bad)} file(s) failed verification; fetch them again with "
+                         f"`sam6d weights download {' '.join(bad)}{where}`")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     from .errors import Sam6dError
     args = _parser().parse_args(argv)
     try:
-        return {"onboard": cmd_onboard, "run": cmd_run, "demo": cmd_demo}[args.command](args)
+        return {"onboard": cmd_onboard, "run": cmd_run, "demo": cmd_demo, "synth": cmd_synth, "eval": cmd_eval, "score": cmd_score, "weights": cmd_weights}[args.command](args)
     except Sam6dError as exc:
         print(f"sam6d {args.command}: error: {exc}", file=sys.stderr)
         return 2

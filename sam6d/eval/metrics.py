@@ -1,4 +1,8 @@
-"""Pose error functions following the BOP definitions (metres in, metres/pixels out)."""
+"""Pose error functions following the BOP definitions (metres in, metres/pixels out).
+
+Exact float64 reference loops over symmetries, kept for existing callers; the BOP scorer uses the
+vectorised ``sam6d.eval.pose_errors`` (same definitions, float32 work arrays).
+"""
 from __future__ import annotations
 
 import numpy as np

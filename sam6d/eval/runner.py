@@ -1,0 +1,332 @@
+"""Run the pipeline over a BOP dataset with resume, optional process pool over scenes, and scoring.
+
+    paths = run_dataset(BopDataset("/data/lmo"), "out/lmo", preset="builtin", workers=2)
+
+Every finished image is appended as one JSON line to ``OUT/journal/scene_<id:06d>.jsonl`` (its pose
+rows, t in metres, and COCO detection records), so a rerun skips finished images and a process
+pool over scenes needs no coordination. The merged outputs are ``OUT/<method>_<dataset>-<split>.csv``
+(BOP19) and ``OUT/<method>_<dataset>-<split>_detections.json`` (BOP22 COCO).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..io.bop_dataset import BopDataset
+
+__all__ = ["run_dataset", "read_journal", "result_name", "score_and_report"]
+
+_JOURNAL_VERSION = 1
+
+
+def result_name(method: str, dataset: BopDataset) -> str:
+    """BOP result stem ``METHOD_DATASET-SPLIT`` ('_' and '-' in the parts would break BOP's parser)."""
+    clean = lambda s: str(s).replace("_", "").replace("-", "")  # noqa: E731
+    return f"{clean(method)}_{clean(dataset.name)}-{clean(dataset.split_dir.name)}"
+
+
+def _journal_dir(out_dir: Path) -> Path:
+    return out_dir / "journal"
+
+
+def _journal_path(out_dir: Path, scene_id: int) -> Path:
+    return _journal_dir(out_dir) / f"scene_{scene_id:06d}.jsonl"
+
+
+def read_journal(path: Path) -> dict[tuple[int, int], dict]:
+    """Finished images of one journal file -> {(scene_id, im_id): entry}; a torn last line is ignored."""
+    done: dict[tuple[int, int], dict] = {}
+    if not path.is_file():
+        return done
+    for line in path.read_text().splitlines():
+        try:
+            e = json.loads(line)
+            done[(int(e["scene_id"]), int(e["im_id"]))] = e
+        except (ValueError, KeyError, TypeError):
+            continue   # an interrupted write; that image is redone
+    return done
+
+
+def _append(path: Path, entry: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = path.read_bytes() if path.is_file() else b""
+    with open(path, "ab") as f:
+        if data and not data.endswith(b"\n"):
+            f.write(b"\n")            # seal a torn line left by an interruption
+        f.write((json.dumps(entry) + "\n").encode())
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _check_run_record(out_dir: Path, record: dict) -> None:
+    """Refuse to resume a journal made with another preset/method/dataset."""
+    from ..io.atomic import atomic_write_json
+    p = _journal_dir(out_dir) / "run.json"
+    if p.is_file():
+        old = json.loads(p.read_text())
+        diff = {k: (old.get(k), v) for k, v in record.items() if old.get(k) != v}
+        if diff:
+            raise InputError(f"'{out_dir}' holds results of another run ({diff}); use a new --out folder or "
+                             f"delete '{_journal_dir(out_dir)}' to start over")
+    else:
+        atomic_write_json(p, record, indent=1)
+
+
+def _work(dataset: BopDataset, objects: list[int] | None, scenes: list[int] | None
+          ) -> dict[int, list[tuple[int, list[int]]]]:
+    """{scene_id: [(im_id, [obj_ids to look for]), ...]} from the targets."""
+    per_image: dict[tuple[int, int], set[int]] = {}
+    keep = set(objects) if objects else None
+    for t in dataset.targets():
+        if (keep is None or t.obj_id in keep) and (scenes is None or t.scene_id in scenes):
+            per_image.setdefault((t.scene_id, t.im_id), set()).add(t.obj_id)
+    work: dict[int, list[tuple[int, list[int]]]] = {}
+    for (s, i), objs in sorted(per_image.items()):
+        work.setdefault(s, []).append((i, sorted(objs)))
+    return work
+
+
+def _onboard(model, dataset: BopDataset, obj_ids: list[int], cache: Path, progress: bool) -> dict:
+    from tqdm import tqdm
+    return {o: model.onboard(dataset.object_model(o), cache_dir=cache)
+            for o in tqdm(obj_ids, desc="onboarding", disable=not progress)}
+
+
+def _run_image(model, dataset: BopDataset, templates: dict, scene_id: int, im_id: int,
+               obj_ids: list[int]) -> dict:
+    from ..io.bop import detection_records, pose_rows
+    t0 = time.perf_counter()
+    obs = dataset.image(scene_id, im_id).observation()
+    res = model.run(obs, [templates[o] for o in obj_ids])
+    dt = time.perf_counter() - t0          # whole image: reading + all stages (onboarding excluded)
+    rows = [{"obj_id": r["obj_id"], "score": r["score"], "R": r["R"].ravel().tolist(), "t": r["t"].tolist()}
+            for r in pose_rows(res.poses, scene_id, im_id, dt)]
+    dets = detection_records(res.instance_detections, scene_id, im_id, dt)
+    return {"v": _JOURNAL_VERSION, "scene_id": scene_id, "im_id": im_id, "time": dt, "poses": rows,
+            "detections": dets}
+
+
+def _run_scenes(dataset: BopDataset, out_dir: Path, preset: str, work: dict, progress: bool,
+                model=None, templates: dict | None = None, n_threads: int | None = None,
+                overrides: dict | None = None) -> int:
+    """Run the unfinished images of ``work``; returns how many images were run."""
+    from tqdm import tqdm
+
+    from ..pipeline import SAM6D
+    if n_threads:
+        import torch
+        torch.set_num_threads(n_threads)
+    todo = []
+    for s, items in sorted(work.items()):
+        done = read_journal(_journal_path(out_dir, s))
+        todo += [(s, i, objs) for i, objs in items if (s, i) not in done]
+    if not todo:
+        return 0
+    model = model or SAM6D.from_preset(preset, **(overrides or {}))
+    if templates is None:
+        need = sorted({o for _, _, objs in todo for o in objs})
+        templates = _onboard(model, dataset, need, out_dir / "cache", progress=False)
+    for s, i, objs in tqdm(todo, desc="images", disable=not progress, unit="img"):
+        _append(_journal_path(out_dir, s), _run_image(model, dataset, templates, s, i, objs))
+    return len(todo)
+
+
+def _worker(root: str, split: str, split_type: str | None, out_dir: str, preset: str, work: dict,
+            n_threads: int, overrides: dict | None) -> int:
+    """Process-pool entry: its own dataset reader, pipeline and journal (one per scene)."""
+    ds = BopDataset(root, split, split_type)
+    return _run_scenes(ds, Path(out_dir), preset, work, progress=False, n_threads=n_threads, overrides=overrides)
+
+
+def _merge(dataset: BopDataset, out_dir: Path, work: dict, method: str) -> tuple[Path, Path, int]:
+    from ..io.bop import write_bop_results_csv, write_coco_detections
+    rows, dets, n = [], [], 0
+    for s in sorted(work):
+        done = read_journal(_journal_path(out_dir, s))
+        for i, _ in work[s]:
+            if (s, i) not in done:
+                raise InputError(f"scene {s} image {i} was not processed (a worker failed?); rerun to resume")
+            e = done[(s, i)]
+            n += 1
+            rows += [{"scene_id": s, "im_id": i, "obj_id": r["obj_id"], "score": r["score"],
+                      "R": np.asarray(r["R"], np.float64).reshape(3, 3), "t": np.asarray(r["t"], np.float64),
+                      "time": e["time"]} for r in e["poses"]]
+            dets += e["detections"]
+    stem = result_name(method, dataset)
+    csv = write_bop_results_csv(out_dir / f"{stem}.csv", rows)
+    det = write_coco_detections(out_dir / f"{stem}_detections.json", dets)
+    return csv, det, n
+
+
+def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: str = "builtin",
+                objects: list[int] | None = None, method: str = "sam6d", scenes: list[int] | None = None,
+                workers: int = 1, progress: bool = True, score: bool = True,
+                metrics: tuple[str, ...] = ("vsd", "mssd", "mspd"), overrides: dict | None = None) -> dict:
+    """Onboard the target objects once (cache OUT/cache), run every unfinished target image, merge the
+    journals into the BOP19 CSV and COCO JSON, then score them. ``overrides`` are PipelineConfig
+    fields (e.g. ``{"device": "cuda"}``); a rerun in the same ``out_dir`` must use the same settings.
+
+    Returns {"csv", "detections", "scores", "report", "plots", "n_images", "n_run", "seconds"}.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from tqdm import tqdm
+
+    from ..pipeline import SAM6D
+    ds = dataset if isinstance(dataset, BopDataset) else BopDataset(dataset)
+    out = Path(out_dir)
+    if objects:
+        missing = sorted(set(objects) - set(ds.models))
+        if missing:
+            raise InputError(f"objects {missing} are not in {ds.root}/models/models_info.json "
+                             f"(objects: {sorted(ds.models)})")
+    work = _work(ds, objects, scenes)
+    if not work:
+        raise InputError(f"no target images in {ds.split_dir} for objects={objects} scenes={scenes}; "
+                         "check --objects / the targets file")
+    _check_run_record(out, {"version": _JOURNAL_VERSION, "preset": preset, "method": method,
+                            "dataset": str(ds.root), "split": ds.split_dir.name,
+                            "overrides": repr(sorted((overrides or {}).items()))})
+    t0 = time.perf_counter()
+    model = SAM6D.from_preset(preset, **(overrides or {}))
+    need = sorted({o for items in work.values() for _, objs in items for o in objs})
+    templates = _onboard(model, ds, need, out / "cache", progress)   # once, before any worker starts
+    workers = max(1, min(int(workers), len(work)))
+    if workers == 1:
+        n_run = _run_scenes(ds, out, preset, work, progress, model=model, templates=templates)
+        # (workers > 1: each worker builds its own pipeline and loads the templates from the cache)
+    else:
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        n_run = 0
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            futs = [pool.submit(_worker, str(ds.root), ds.split, ds.split_type, str(out), preset, {s: items},
+                                threads, overrides) for s, items in sorted(work.items())]
+            for f in tqdm(futs, desc="scenes", disable=not progress):
+                n_run += f.result()
+    run_s = time.perf_counter() - t0
+    csv, det, n = _merge(ds, out, work, method)
+    paths = {"csv": csv, "detections": det, "n_images": n, "n_run": n_run, "seconds": run_s}
+    if score:
+        view = ds.restrict(objects, scenes) if objects or scenes else ds
+        paths.update(score_and_report(view, csv, det, out, metrics=metrics, progress=progress))
+    return paths
+
+
+# ---------------------------------------------------------------------------- scoring and report
+
+def _coco(ds: BopDataset, det_path: Path | None) -> dict:
+    if det_path is None:
+        return {}
+    from ..io.bop import read_coco_detections
+    from .coco_map import score_coco
+    import warnings
+    dets = read_coco_detections(det_path)
+    out = {}
+    for ann in ("segm", "bbox"):
+        try:
+            out[ann] = score_coco(ds, dets, ann)
+        except InputError as e:       # e.g. no mask_visib/ for segm: report it, score the boxes
+            warnings.warn(f"{ann} mAP skipped: {e}", stacklevel=2)
+            out[ann] = {"error": str(e)}
+    return out
+
+
+def _get(d: dict, *keys, default=None):
+    for k in keys:
+        if k in d and d[k] is not None:
+            return d[k]
+    return default
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{float(v):.3f}"
+
+
+def _report_md(ds: BopDataset, scores: dict, csv: Path) -> str:
+    bop, coco = scores.get("bop19", {}), scores.get("coco", {})
+    seg = coco.get("segm", {})
+    lines = [f"# {csv.stem}", "", f"Dataset `{ds.root}` split `{ds.split_dir.name}`, results `{csv.name}`.", "",
+             "| object | AR_VSD | AR_MSSD | AR_MSPD | AR | mAP (segm) |", "|---|---|---|---|---|---|"]
+    seg_po = seg.get("per_object", {}) or {}
+    for obj, po in sorted((bop.get("per_object") or {}).items(), key=lambda kv: int(kv[0])):
+        ars = [_get(po, f"recall_{m}", f"ar_{m}") for m in ("vsd", "mssd", "mspd")]
+        have = [a for a in ars if a is not None]
+        ar = _get(po, "recall", "ar", default=float(np.mean(have)) if have else None)
+        m = seg_po.get(obj, seg_po.get(str(obj), seg_po.get(int(obj), None)))
+        m = _get(m, "mAP", "map") if isinstance(m, dict) else m
+        lines.append(f"| {obj} | " + " | ".join(_fmt(a) for a in ars) + f" | {_fmt(ar)} | {_fmt(m)} |")
+    lines.append(f"| **all** | {_fmt(bop.get('bop19_average_recall_vsd'))} | "
+                 f"{_fmt(bop.get('bop19_average_recall_mssd'))} | {_fmt(bop.get('bop19_average_recall_mspd'))} | "
+                 f"{_fmt(bop.get('bop19_average_recall'))} | {_fmt(_get(seg, 'mAP', 'map'))} |")
+    lines += ["", f"Mean time per image: {_fmt(bop.get('bop19_average_time_per_image'))} s."]
+    if coco.get("bbox"):
+        b = coco["bbox"]
+        lines.append(f"Box mAP@[.5:.95] {_fmt(_get(b, 'mAP', 'map'))}, AP50 {_fmt(b.get('AP50'))}, "
+                     f"AP75 {_fmt(b.get('AP75'))}.")
+    return "\n".join(lines) + "\n"
+
+
+def _plot_curve(path: Path, title: str, thresholds, recall, xlabel: str) -> Path:
+    """Recall (y, 0..1) against threshold (x) as a PNG drawn with OpenCV (no matplotlib needed)."""
+    import cv2
+
+    from ..io.atomic import atomic_save_png
+    x = np.asarray(thresholds, np.float64).ravel()
+    y = np.asarray(recall, np.float64)
+    if y.ndim == 2:                                   # VSD: (tau, theta) -> mean over the other axis
+        y = y.mean(0) if y.shape[1] == len(x) else y.mean(1)
+    y = y.ravel()[: len(x)]
+    W, H, m = 480, 360, 50
+    img = np.full((H, W, 3), 255, np.uint8)
+    x0, x1 = (float(x.min()), float(x.max())) if len(x) else (0.0, 1.0)
+    x1 = x1 if x1 > x0 else x0 + 1.0
+    px = lambda v: int(round(m + (v - x0) / (x1 - x0) * (W - 2 * m)))  # noqa: E731
+    py = lambda v: int(round(H - m - v * (H - 2 * m)))                 # noqa: E731
+    for g in np.linspace(0, 1, 6):
+        cv2.line(img, (m, py(g)), (W - m, py(g)), (225, 225, 225), 1)
+        cv2.putText(img, f"{g:.1f}", (8, py(g) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.rectangle(img, (m, m), (W - m, H - m), (0, 0, 0), 1)
+    for v in (x0, (x0 + x1) / 2, x1):
+        cv2.putText(img, f"{v:.3g}", (px(v) - 12, H - m + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    pts = np.array([(px(a), py(b)) for a, b in zip(x, y)], np.int32)
+    if len(pts) > 1:
+        cv2.polylines(img, [pts], False, (200, 60, 20), 2, cv2.LINE_AA)
+    for p in pts:
+        cv2.circle(img, tuple(int(c) for c in p), 3, (200, 60, 20), -1, cv2.LINE_AA)
+    cv2.putText(img, title, (m, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, xlabel, (W // 2 - 60, H - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return atomic_save_png(path, img[:, :, ::-1].copy())   # drawn in BGR, the writer takes RGB
+
+
+_XLABEL = {"vsd": "theta (VSD correctness)", "mssd": "threshold (x diameter)", "mspd": "threshold (px)"}
+
+
+def score_and_report(dataset: BopDataset | str | Path, csv: str | Path, detections: str | Path | None = None,
+                     out_dir: str | Path | None = None, metrics: tuple[str, ...] = ("vsd", "mssd", "mspd"),
+                     progress: bool = True) -> dict:
+    """Score a BOP19 CSV (and COCO detections) -> OUT/scores.json, OUT/report.md, OUT/recall_<metric>.png."""
+    from ..io.atomic import atomic_write_json, atomic_write_text
+    from ..io.bop import read_bop_results_csv
+    from .bop_scoring import score_bop19
+    ds = dataset if isinstance(dataset, BopDataset) else BopDataset(dataset)
+    csv = Path(csv)
+    out = Path(out_dir) if out_dir is not None else csv.parent
+    t0 = time.perf_counter()
+    bop = score_bop19(ds, read_bop_results_csv(csv), metrics=tuple(metrics), progress=progress)
+    scores = {"bop19": bop, "coco": _coco(ds, Path(detections) if detections else None),
+              "scoring_seconds": time.perf_counter() - t0}
+    paths = {"scores": atomic_write_json(out / "scores.json", scores, indent=1),
+             "report": atomic_write_text(out / "report.md", _report_md(ds, scores, csv)), "plots": []}
+    for m, c in (bop.get("curves") or {}).items():
+        if c and "thresholds" in c and "recall" in c:
+            paths["plots"].append(_plot_curve(out / f"recall_{m}.png", f"{m.upper()} recall vs threshold",
+                                              c["thresholds"], c["recall"], _XLABEL.get(m, "threshold")))
+    paths["summary"] = scores
+    return paths
