@@ -43,6 +43,8 @@ def _parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("demo", help="make the bundled scene, run the pipeline, print errors and recall")
     s.add_argument("--out", type=Path, default=Path("out/demo"))
+    s.add_argument("--scene", default="procedural", choices=["procedural", "synth"],
+                   help="rendered clutter (default) or a pybullet-settled pile made by `sam6d synth`")
     s.add_argument("--images", type=int, default=3)
     s.add_argument("--preset", default="builtin")
     _add_synth_parser(sub)
@@ -129,7 +131,7 @@ def _observation(args):
 
 def cmd_demo(args) -> int:
     from .demo import run_demo
-    run_demo(args.out, preset=args.preset, n_images=args.images)
+    run_demo(args.out, preset=args.preset, n_images=args.images, scene=args.scene)
     return 0
 
 

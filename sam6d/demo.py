@@ -13,31 +13,53 @@ from pathlib import Path
 import numpy as np
 
 
-def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images: int = 3,
-             min_visib: float = 0.3, echo=print) -> dict:
+def _procedural_scene(out: Path, n_images: int, renderer) -> Path:
+    """The default scene: rendered procedural clutter (no physics), written in the BOP layout."""
     from .data.demo_scene import DemoSceneConfig, make_demo_images, write_bop_scene
+    objects, images = make_demo_images(DemoSceneConfig(n_images=n_images), renderer=renderer)
+    write_bop_scene(out, objects, images)
+    return out
+
+
+def _synth_scene(out: Path, n_images: int, renderer) -> Path:
+    """A pybullet-settled pile of the three demo objects plus distractors (``sam6d synth``)."""
+    from .data import procedural
+    from .data.synth import SynthConfig, synthesize
+    objects = procedural.demo_objects()
+    return synthesize(objects, out, SynthConfig(images_per_scene=n_images, noise=True), renderer=renderer,
+                      progress=False)
+
+
+def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images: int = 3,
+             min_visib: float = 0.3, echo=print, scene: str = "procedural") -> dict:
+    """``scene``: "procedural" (rendered clutter, the default) or "synth" (physics, needs pybullet)."""
+    from .errors import InputError
     from .eval.metrics import mssd
+    from .io.bop_dataset import BopDataset
     from .geometry.transforms import rotation_angle_deg
     from .io.bop import pose_rows, write_bop_results_csv, write_detection_ism_json, write_detection_pem_json
-    from .io.camera import read_camera
     from .io.images import write_rgb
     from .pipeline import SAM6D
-    from .types import ObjectModel, Observation
+    from .types import ObjectModel
     from .viz import draw_detections, draw_poses
 
     out = Path(out_dir)
     t0 = time.perf_counter()
     model = SAM6D.from_preset(preset)
-    objects, images = make_demo_images(DemoSceneConfig(n_images=n_images), renderer=model.renderer)
-    scene_dir = write_bop_scene(out / "data", objects, images)
-    echo(f"scene: {len(images)} images with {sum(len(i.gt) for i in images)} object instances written to "
-         f"{scene_dir} ({time.perf_counter() - t0:.2f}s)")
+    makers = {"procedural": _procedural_scene, "synth": _synth_scene}
+    if scene not in makers:
+        raise InputError(f"unknown demo scene '{scene}'; use one of {', '.join(makers)}")
+    data = BopDataset(makers[scene](out / "data", n_images, model.renderer))   # read back as a user would
+    frames = [data.image(sid, iid) for sid in data.scene_ids() for iid in data.image_ids(sid)]
+    echo(f"scene ({scene}): {len(frames)} images with {sum(len(f.gt) for f in frames)} object instances "
+         f"written to {data.root} ({time.perf_counter() - t0:.2f}s)")
 
     templates = []
-    for o in objects:   # read back through the public I/O, as a user would
+    from .data.procedural import demo_objects
+    labels_by_id = {o.object_id: o.label for o in demo_objects()}
+    for oid, info in sorted(data.models.items()):
         t1 = time.perf_counter()
-        obj = ObjectModel.from_mesh(out / "data" / "models" / f"obj_{o.object_id:06d}.ply", units="mm",
-                                    object_id=o.object_id, label=o.label)
+        obj = ObjectModel.from_mesh(info.path, units="mm", object_id=oid, label=labels_by_id.get(oid))
         templates.append(model.onboard(obj, cache_dir=out / "cache"))
         echo(f"onboard {obj.label}: {templates[-1].n_views} views, diameter {obj.diameter * 1000:.0f} mm "
              f"({time.perf_counter() - t1:.2f}s)")
@@ -45,21 +67,19 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
     labels = {t.object_id: t.object.label for t in templates}
 
     rows, times, n_inst, n_found = [], [], 0, 0
-    for i in range(len(images)):
-        K, depth_scale = read_camera(scene_dir / "scene_camera.json", image_id=i)
-        obs = Observation.from_files(scene_dir / "rgb" / f"{i:06d}.png", scene_dir / "depth" / f"{i:06d}.png",
-                                     K=K, depth_scale=depth_scale, image_id=i)
+    for i, frame in enumerate(frames):
+        obs = frame.observation()
         res = model.run(obs, templates)
         times.append(res.total_time)
         stages = " ".join(f"{k}={v:.2f}s" for k, v in res.timings.items())
         echo(f"image {i}: {len(res.proposals)} proposals, {len(res.instances)} instances, "
              f"{len(res.poses)} poses ({stages})")
-        for g in images[i].gt:
-            if g.visib_fract < min_visib:
+        for g in frame.gt:
+            if g.visib_fract is None or g.visib_fract < min_visib:
                 continue
             n_inst += 1
-            obj = by_id[g.object_id].object
-            cand = np.nonzero(res.poses.object_ids == g.object_id)[0]
+            obj = by_id[g.obj_id].object
+            cand = np.nonzero(res.poses.object_ids == g.obj_id)[0]
             if len(cand) == 0:
                 echo(f"  {obj.label:8s} visib {g.visib_fract:.2f}: not found")
                 continue
@@ -70,9 +90,12 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
             echo(f"  {obj.label:8s} visib {g.visib_fract:.2f}: rot err {float(rotation_angle_deg(res.poses.R[j], g.R)):6.2f} deg, "
                  f"trans err {np.linalg.norm(res.poses.t[j] - g.t) * 1000:6.1f} mm, "
                  f"mssd {min(errs) / obj.diameter:.3f} x diam, score {res.poses.scores[j]:.2f} {'ok' if ok else 'MISS'}")
-        rows += pose_rows(res.poses, scene_id=0, im_id=i, time_s=res.total_time)
-        write_detection_ism_json(out / f"detection_ism_{i:06d}.json", res.instance_detections, 0, i, res.timings.get("matching", 0.0))
-        write_detection_pem_json(out / f"detection_pem_{i:06d}.json", res.poses, res.detections, 0, i, res.total_time)
+        sid, iid = frame.scene_id, frame.im_id
+        rows += pose_rows(res.poses, scene_id=sid, im_id=iid, time_s=res.total_time)
+        write_detection_ism_json(out / f"detection_ism_{i:06d}.json", res.instance_detections, sid, iid,
+                                 res.timings.get("matching", 0.0))
+        write_detection_pem_json(out / f"detection_pem_{i:06d}.json", res.poses, res.detections, sid, iid,
+                                 res.total_time)
         write_rgb(out / f"vis_ism_{i:06d}.png", draw_detections(obs.rgb, res.instance_detections, labels))
         write_rgb(out / f"vis_pem_{i:06d}.png", draw_poses(obs.rgb, res.poses, by_id, obs.K))
     write_bop_results_csv(out / "sam6d_demo-test.csv", rows)
