@@ -47,11 +47,24 @@ def _build_segmenter(name: str, config: PipelineConfig):
     raise InputError(f"unknown segmenter '{name}'; available: builtin")
 
 
+def _variant(name: str, family: str, default: str) -> str | None:
+    """"family" -> default variant, "family-variant" -> variant, anything else -> None."""
+    if name == family:
+        return default
+    return name[len(family) + 1:] if name.startswith(family + "-") else None
+
+
 def _build_descriptor(name: str, config: PipelineConfig):
     if name == "handcrafted":
         from .scoring.builtin_descriptor import HandcraftedDescriptor
         return HandcraftedDescriptor()
-    raise InputError(f"unknown descriptor '{name}'; available: handcrafted")
+    arch = _variant(name, "dinov2", "vitl14")
+    if arch is not None:
+        from .scoring.dinov2 import Dinov2Config, Dinov2Descriptor
+        return Dinov2Descriptor(Dinov2Config(arch=arch, weights_dir=config.weights_dir, precision=config.precision,
+                                             device=config.device))
+    raise InputError(f"unknown descriptor '{name}'; available: handcrafted, dinov2 (= dinov2-vitl14), "
+                     "dinov2-vits14, dinov2-vitb14, dinov2-vitg14")
 
 
 def _build_pose(name: str, config: PipelineConfig):

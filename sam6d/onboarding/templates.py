@@ -56,7 +56,7 @@ def render_templates(model: ObjectModel, renderer, config: OnboardingConfig = On
 
 
 def cache_key(model: ObjectModel, config: OnboardingConfig, descriptor, extra_key: str = "") -> str:
-    desc_cfg = repr(getattr(descriptor, "config", None))
+    desc_cfg = getattr(descriptor, "cache_key", None) or repr(getattr(descriptor, "config", None))
     text = f"v{CACHE_VERSION}|{model.content_hash()}|{asdict(config)}|{descriptor.name}|{desc_cfg}|{extra_key}"
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
