@@ -23,6 +23,11 @@ def _parser() -> argparse.ArgumentParser:
                             "or ~/.cache/sam6d/weights)")
         s.add_argument("--precision", default="float32", choices=["float32", "bfloat16", "float16"],
                        help="network precision of weight-based backends (default: float32)")
+        s.add_argument("--segmenter", default=None, help="override the preset's segmenter: builtin, sam, "
+                       "sam-vit-l, sam-vit-b, fastsam, fastsam-s")
+        s.add_argument("--descriptor", default=None, help="override the descriptor: handcrafted, dinov2, "
+                       "dinov2-vits14, ...")
+        s.add_argument("--pose", default=None, help="override the pose estimator: builtin, sam6d")
 
     s = sub.add_parser("onboard", help="render and describe object templates, cache them")
     s.add_argument("mesh", nargs="+", type=Path)
@@ -63,13 +68,19 @@ def _load_objects(paths: list[Path], units: str):
     return objs
 
 
+def _stage_overrides(args) -> dict:
+    """Preset overrides from the command line: device, weights, precision and any stage named."""
+    out = {"device": args.device, "weights_dir": args.weights_dir, "precision": args.precision}
+    out.update({k: getattr(args, k) for k in ("segmenter", "descriptor", "pose") if getattr(args, k, None)})
+    return out
+
+
 def cmd_onboard(args) -> int:
     from tqdm import tqdm
 
     from .io.images import write_rgb
     from .pipeline import SAM6D
-    model = SAM6D.from_preset(args.preset, device=args.device, weights_dir=args.weights_dir,
-                              precision=args.precision)
+    model = SAM6D.from_preset(args.preset, **_stage_overrides(args))
     for obj in tqdm(_load_objects(args.mesh, args.units), desc="onboarding"):
         t0 = time.perf_counter()
         tpl = model.onboard(obj, cache_dir=args.out)
@@ -96,8 +107,7 @@ def cmd_run(args) -> int:
     from .pipeline import SAM6D
     from .viz import draw_detections, draw_poses
     obs = _observation(args)
-    model = SAM6D.from_preset(args.preset, device=args.device, weights_dir=args.weights_dir,
-                              precision=args.precision)
+    model = SAM6D.from_preset(args.preset, **_stage_overrides(args))
     objs = _load_objects(args.mesh, args.units)
     templates = [model.onboard(o, cache_dir=args.cache or args.out / "cache") for o in objs]
     res = model.run(obs, templates)

@@ -40,6 +40,10 @@ PRESETS: dict[str, PipelineConfig] = {
     "builtin-refined": replace(_BUILTIN, refiner="icp"),
     # built-in segmentation and matching, then the official SAM-6D pose model (needs its checkpoint)
     "builtin-pem": replace(_BUILTIN, pose="sam6d"),
+    # the paper's pipeline: SAM ViT-H or FastSAM-x proposals, DINOv2 ViT-L/14 matching, the PEM
+    # (official detection threshold 0.2)
+    "sam6d-sam": PipelineConfig(segmenter="sam", descriptor="dinov2", pose="sam6d"),
+    "sam6d-fastsam": PipelineConfig(segmenter="fastsam", descriptor="dinov2", pose="sam6d"),
 }
 
 

@@ -40,18 +40,29 @@ class PipelineResult:
         return float(sum(self.timings.values()))
 
 
-def _build_segmenter(name: str, config: PipelineConfig):
-    if name == "builtin":
-        from .segmentation.builtin import BuiltinSegmenter
-        return BuiltinSegmenter()
-    raise InputError(f"unknown segmenter '{name}'; available: builtin")
-
-
 def _variant(name: str, family: str, default: str) -> str | None:
     """"family" -> default variant, "family-variant" -> variant, anything else -> None."""
     if name == family:
         return default
     return name[len(family) + 1:] if name.startswith(family + "-") else None
+
+
+def _build_segmenter(name: str, config: PipelineConfig):
+    if name == "builtin":
+        from .segmentation.builtin import BuiltinSegmenter
+        return BuiltinSegmenter()
+    sam = _variant(name, "sam", "vit-h")
+    if sam in ("vit-h", "vit-l", "vit-b"):
+        from .segmentation.sam import SamSegmenter, SamSegmenterConfig
+        return SamSegmenter(SamSegmenterConfig(model_type=sam.replace("-", "_"), weights_dir=config.weights_dir,
+                                               precision=config.precision, device=config.device))
+    fast = _variant(name, "fastsam", "x")
+    if fast in ("x", "s"):
+        from .segmentation.fastsam import FastSamConfig, FastSamSegmenter
+        return FastSamSegmenter(FastSamConfig(model=f"FastSAM-{fast}", weights_dir=config.weights_dir,
+                                              precision=config.precision), device=config.device)
+    raise InputError(f"unknown segmenter '{name}'; available: builtin, sam (= sam-vit-h), sam-vit-l, sam-vit-b, "
+                     "fastsam (= fastsam-x), fastsam-s")
 
 
 def _build_descriptor(name: str, config: PipelineConfig):
