@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
+from ..geometry.transforms import pose_batch
 from .symmetry import split_rt
 
 __all__ = ["SymmetricPoints", "mssd_errors", "mspd_errors", "mssd_matrix", "mspd_matrix"]
@@ -44,13 +45,7 @@ class SymmetricPoints:
 
 
 def _poses(R, t, name: str) -> tuple[np.ndarray, np.ndarray]:
-    R = np.asarray(R, np.float64)
-    t = np.asarray(t, np.float64)
-    if R.ndim == 2:
-        R, t = R[None], t.reshape(1, 3)
-    if R.ndim != 3 or R.shape[1:] != (3, 3) or t.shape != (R.shape[0], 3):
-        raise InputError(f"{name} poses must be R (N, 3, 3) and t (N, 3) metres, got {R.shape} and {t.shape}")
-    return R, t
+    return pose_batch(R, t, f"{name} poses")
 
 
 def _min_max(diff_sq_fn, n_rows: int, S: int, N: int) -> np.ndarray:

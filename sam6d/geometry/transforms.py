@@ -49,3 +49,15 @@ def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None
     v = np.arange(H, dtype=np.float32)[:, None]
     z = depth.astype(np.float32)
     return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], -1).astype(np.float32)
+
+
+def pose_batch(R, t, what: str = "poses") -> tuple[np.ndarray, np.ndarray]:
+    """One pose (3,3)/(3,) or a batch (N,3,3)/(N,3) -> float64 (N,3,3), (N,3); InputError otherwise."""
+    from ..errors import InputError
+    R = np.asarray(R, np.float64)
+    t = np.asarray(t, np.float64)
+    if R.ndim == 2:
+        R, t = R[None], t.reshape(1, 3)
+    if R.ndim != 3 or R.shape[1:] != (3, 3) or t.shape != (R.shape[0], 3):
+        raise InputError(f"{what} must be R (N, 3, 3) and t (N, 3) metres, got {R.shape} and {t.shape}")
+    return R, t

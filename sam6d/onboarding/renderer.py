@@ -379,10 +379,6 @@ def make_renderer(backend: str = "auto") -> Renderer:
 def render_views(renderer: Renderer, model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray,
                  width: int, height: int, **kw) -> RenderOutput:
     """V poses of one model: R (V, 3, 3), t (V, 3) -> RenderOutput with V views."""
-    R = np.asarray(R, np.float64)
-    t = np.asarray(t, np.float64)
-    if R.ndim == 2:
-        R, t = R[None], t.reshape(1, 3)
-    if R.ndim != 3 or R.shape[1:] != (3, 3) or t.shape != (R.shape[0], 3):
-        raise InputError(f"render_views needs R (V, 3, 3) and t (V, 3), got {R.shape} and {t.shape}")
+    from ..geometry.transforms import pose_batch
+    R, t = pose_batch(R, t, "render_views poses")
     return renderer.render([model], R[:, None], t[:, None], K, width, height, **kw)
