@@ -10,6 +10,9 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip >/dev/null
 	$(PY) -m pip install -e ".[test]"
+	# FastSAM tests: ultralytics without its dependency list, which would add the GUI opencv-python
+	# beside opencv-python-headless; the segmenter needs nothing else from it
+	$(PY) -m pip install --no-deps "ultralytics==8.4.190"
 	touch $(STAMP)
 
 install: $(STAMP)
