@@ -8,6 +8,7 @@ of ``chunk_size`` instances so memory stays bounded whatever their number.
 from __future__ import annotations
 
 import contextlib
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from ...errors import InputError
 from ...types import Detections, ObjectTemplates, Observation, PoseEstimates
 
 EXTRA_KEY = "pem"
+_MAX_PREPARED = 8        # objects whose network-side template tensors stay in memory
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
@@ -74,7 +76,7 @@ class PemPoseEstimator:
         self.model = model.to(self.device).eval()
         if config.precision != "float32":
             cast_matmul_weights(self.model, _DTYPES[config.precision])
-        self._prepared: dict[str, object] = {}
+        self._prepared: OrderedDict[str, tuple] = OrderedDict()
 
     @property
     def cache_key(self) -> str:
@@ -103,17 +105,26 @@ class PemPoseEstimator:
                                        "dense_fo": dense_fo[0].float().cpu().numpy()}
 
     def _object(self, templates: ObjectTemplates):
-        key = templates.object.content_hash()
-        if key not in self._prepared:
-            if EXTRA_KEY not in templates.extras:
-                self.prepare(templates)
-            ex = templates.extras[EXTRA_KEY]
+        """Object-side network work and CAD samples, memoised by the object and its template features."""
+        import hashlib
+        if EXTRA_KEY not in templates.extras:
+            self.prepare(templates)
+        ex = templates.extras[EXTRA_KEY]
+        h = hashlib.sha1(templates.object.content_hash().encode())
+        for name in ("dense_po", "dense_fo"):
+            h.update(np.ascontiguousarray(ex[name], np.float32).tobytes())
+        key = h.hexdigest()
+        if key in self._prepared:
+            self._prepared.move_to_end(key)
+        else:
             po = torch.from_numpy(np.asarray(ex["dense_po"], np.float32))[None].to(self.device)
             fo = torch.from_numpy(np.asarray(ex["dense_fo"], np.float32))[None].to(self.device)
             with torch.inference_mode(), self._autocast():
                 prepared = self.model.prepare_object(po, fo)
             model_pts = _model_points(templates, self.config.n_model_points, self.config.seed)
             self._prepared[key] = (prepared, torch.from_numpy(model_pts)[None].to(self.device))
+            while len(self._prepared) > _MAX_PREPARED:      # ~45 MB each (the template geometric embedding)
+                self._prepared.popitem(last=False)
         return self._prepared[key]
 
     # --- per frame --------------------------------------------------------------------------
