@@ -142,7 +142,7 @@ class SAM6D:
         """All stages on one frame, for any number of objects and instances."""
         from .io.validate import check_mesh_units
         from .scoring.describe import describe_crops
-        from .scoring.ism import score_proposals
+        from .scoring.ism import score_proposals, size_ok
         if not templates:
             raise InputError("no object templates given; onboard at least one object with model.onboard(mesh)")
         by_id = {t.object_id: t for t in templates}
@@ -159,9 +159,12 @@ class SAM6D:
         timings["segmentation"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        if len(proposals):
-            query = describe_crops(self.descriptor, observation.rgb, proposals.masks, proposals.boxes)
-            detections = score_proposals(observation, proposals, query, templates, self.score_config)
+        scored = np.nonzero(size_ok(proposals, self.score_config))[0]   # the scorer drops the rest anyway
+        if len(scored):
+            sub = proposals.select(scored)
+            query = describe_crops(self.descriptor, observation.rgb, sub.masks, sub.boxes)
+            detections = score_proposals(observation, sub, query, templates, self.score_config)
+            detections.proposal_index = scored[detections.proposal_index]
         else:
             detections = Detections.empty(H, W)
         timings["matching"] = time.perf_counter() - t0

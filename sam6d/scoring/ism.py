@@ -243,6 +243,16 @@ def _object_tensors(templates: list[ObjectTemplates], query: Descriptors) -> lis
     return out
 
 
+def size_ok(proposals: Proposals, config: IsmScoreConfig = IsmScoreConfig()) -> np.ndarray:
+    """(N,) bool: proposals large enough to be scored (box area > min_box_fraction² x image area and
+    mask area > min_mask_fraction x image area); callers may drop the others before describing them."""
+    n, H, W = proposals.masks.shape
+    b = np.asarray(proposals.boxes, np.float64)
+    box_area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    mask_area = np.count_nonzero(np.asarray(proposals.masks, bool).reshape(n, H * W), axis=1)
+    return (box_area > config.min_box_fraction ** 2 * H * W) & (mask_area > config.min_mask_fraction * H * W)
+
+
 def score_proposals(observation: Observation, proposals: Proposals, query: Descriptors,
                     templates: list[ObjectTemplates], config: IsmScoreConfig = IsmScoreConfig()) -> Detections:
     """Score every proposal against every object's templates and keep the matches (spec 6.5-6.6).
@@ -262,10 +272,7 @@ def score_proposals(observation: Observation, proposals: Proposals, query: Descr
     tdesc = _object_tensors(templates, query)
     boxes = torch.as_tensor(np.asarray(proposals.boxes, np.float64), device=dev)
     masks = torch.as_tensor(np.asarray(proposals.masks, bool), device=dev)
-    area = float(H * W)
-    box_area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-    mask_area = torch.as_tensor(np.count_nonzero(np.asarray(proposals.masks, bool).reshape(n, -1), axis=1), device=dev)
-    ok = (box_area > config.min_box_fraction ** 2 * area) & (mask_area > config.min_mask_fraction * area)
+    ok = torch.as_tensor(size_ok(proposals, config), device=dev)
     # semantic: (Q, O) top-k mean, assign the best object (first max, as torch.max)
     raw = [semantic_scores(query.global_, t.global_) for t in tdesc]
     per_obj = torch.stack([aggregate_top_k(r, config.top_k) for r in raw], 1)
