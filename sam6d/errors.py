@@ -16,3 +16,10 @@ class MeshError(InputError):
 
 class RendererUnavailable(Sam6dError, RuntimeError):
     """The requested rendering backend cannot start on this machine."""
+
+
+def name_list(names, limit: int = 8) -> str:
+    """"a, b, c, ... (N more)": the first ``limit`` names, for messages that list bad keys or files."""
+    names = [str(n) for n in names]
+    more = f", ... ({len(names) - limit} more)" if len(names) > limit else ""
+    return ", ".join(names[:limit]) + more

@@ -39,7 +39,7 @@ from typing import Mapping
 import torch
 import torch.nn.functional as F
 
-from ..errors import InputError
+from ..errors import InputError, name_list
 from ..types import Descriptors
 from .crops import IMAGENET_MEAN, IMAGENET_STD
 from .ism import normalize_patches, patch_validity
@@ -202,8 +202,7 @@ def _guess_arch(sd: Mapping[str, torch.Tensor]) -> str | None:
 
 
 def _list(keys, n: int = 8) -> str:
-    keys = sorted(keys)
-    return ", ".join(keys[:n]) + (f", ... ({len(keys)} in all)" if len(keys) > n else "")
+    return name_list(sorted(keys), n)
 
 
 def _timm():

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, name_list
 from ..types import Observation, Proposals
 from ..weights import WeightsMissing, weights_path
 
@@ -126,10 +126,6 @@ class SamSegmenterConfig:
 
 
 # ----------------------------------------------------------------------------------------- loading
-def _list(names, limit: int = 8) -> str:
-    names = list(names)
-    more = f" ... (+{len(names) - limit} more)" if len(names) > limit else ""
-    return ", ".join(names[:limit]) + more
 
 
 def check_sam_state_dict(expected: dict, state_dict, model_type: str, source: str = "checkpoint") -> None:
@@ -149,13 +145,13 @@ def check_sam_state_dict(expected: dict, state_dict, model_type: str, source: st
         return
     parts = []
     if missing:
-        parts.append(f"{len(missing)} missing: {_list(missing)}")
+        parts.append(f"{len(missing)} missing: {name_list(missing)}")
     if unexpected:
-        parts.append(f"{len(unexpected)} unexpected: {_list(unexpected)}")
+        parts.append(f"{len(unexpected)} unexpected: {name_list(unexpected)}")
     if wrong:
-        parts.append(f"{len(wrong)} with the wrong shape: {_list(wrong)}")
+        parts.append(f"{len(wrong)} with the wrong shape: {name_list(wrong)}")
     if bad_values:
-        parts.append(f"{len(bad_values)} not tensors: {_list(bad_values)}")
+        parts.append(f"{len(bad_values)} not tensors: {name_list(bad_values)}")
     hint = ""
     w = state_dict.get("image_encoder.patch_embed.proj.weight")
     other = _EMBED_TO_TYPE.get(int(w.shape[0])) if hasattr(w, "shape") and w.ndim == 4 else None
@@ -202,7 +198,7 @@ def load_sam(model_type: str, path: str | Path, device="cpu"):
     model.register_buffer("pixel_std", torch.tensor(_PIXEL_STD).view(-1, 1, 1), persistent=False)
     left = [n for n, t in list(model.named_parameters()) + list(model.named_buffers()) if t.is_meta]
     if left:  # a segment-anything version with tensors the checkpoint does not carry
-        raise InputError(f"SAM {model_type}: tensors not set by the checkpoint: {_list(left)}; this "
+        raise InputError(f"SAM {model_type}: tensors not set by the checkpoint: {name_list(left)}; this "
                          "segment-anything version is not supported")
     return model.to(device=device, dtype=torch.float32).eval()
 

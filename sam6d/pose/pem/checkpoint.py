@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ...errors import InputError
+from ...errors import InputError, name_list
 
 if TYPE_CHECKING:
     from .model import PemConfig, PoseEstimationModel
@@ -55,8 +55,7 @@ class StateDictReport:
     def summary(self, limit: int = _LIST_LIMIT) -> str:
         """One paragraph listing the first `limit` bad keys of each kind with their counts."""
         def block(name: str, items: list[str]) -> str:
-            more = f", ... ({len(items) - limit} more)" if len(items) > limit else ""
-            return f"{len(items)} {name}: " + ", ".join(items[:limit]) + more
+            return f"{len(items)} {name}: " + name_list(items, limit)
 
         parts = [f"{self.matched} keys match"]
         if self.missing:
