@@ -31,6 +31,7 @@ def tiny(tmp_path_factory):
     mask = np.zeros((120, 160), np.uint8)
     mask[10:20, 30:50] = 255
     atomic_save_png(scene / "mask_visib" / "000000_000001.png", mask)
+    (scene / "mask_visib" / "000000_000000.png").unlink()      # and none for image 0, gt 0
     # image 1, gt 0 is barely visible: excluded from the gt-derived targets
     info = json.loads((scene / "scene_gt_info.json").read_text())
     info["1"][0]["visib_fract"] = 0.05

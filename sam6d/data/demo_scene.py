@@ -39,6 +39,8 @@ class GroundTruthInstance:
     px_count_all: int
     px_count_visib: int
     bbox_visib: list[int]  # x, y, w, h
+    mask: np.ndarray       # (H, W) bool, full (amodal) mask
+    mask_visib: np.ndarray  # (H, W) bool, visible mask
 
 
 @dataclass
@@ -107,7 +109,8 @@ def make_demo_images(config: DemoSceneConfig = DemoSceneConfig(), renderer=None,
             ys, xs = np.nonzero(vis_mask)
             bbox = [int(xs.min()), int(ys.min()), int(np.ptp(xs) + 1), int(np.ptp(ys) + 1)] if vis else [-1, -1, -1, -1]
             gt.append(GroundTruthInstance(m.object_id, R_cam[0, k + 1].astype(np.float32),
-                                          t_cam[0, k + 1].astype(np.float32), vis / max(full, 1), full, vis, bbox))
+                                          t_cam[0, k + 1].astype(np.float32), vis / max(full, 1), full, vis, bbox,
+                                          alone.mask[0].astype(bool), vis_mask))
         rgb = np.clip(scene.rgb[0].astype(np.float32) + rng.normal(0, 2.0, scene.rgb[0].shape), 0, 255).astype(np.uint8)
         depth = _noisy_depth(scene.depth[0], rng, config)
         images.append(DemoImage(rgb, depth, K, gt))
@@ -128,30 +131,12 @@ def _noisy_depth(depth: np.ndarray, rng: np.random.Generator, config: DemoSceneC
 
 
 def write_bop_scene(out_dir: str | Path, objects: list[ObjectModel], images: list[DemoImage]) -> Path:
-    """Write images, cameras, ground truth and models in the BOP layout (mm at this boundary)."""
-    from ..io.atomic import atomic_write_json
-    from ..io.images import write_depth_png, write_rgb
-    from ..io.mesh import save_mesh_ply
-    out = Path(out_dir)
-    scene = out / "test" / "000000"
-    cams, gts, infos = {}, {}, {}
-    for i, img in enumerate(images):
-        write_rgb(scene / "rgb" / f"{i:06d}.png", img.rgb)
-        write_depth_png(scene / "depth" / f"{i:06d}.png", img.depth, depth_scale=1.0)
-        cams[str(i)] = {"cam_K": img.K.reshape(-1).tolist(), "depth_scale": 1.0}
-        gts[str(i)] = [{"obj_id": g.object_id, "cam_R_m2c": g.R.reshape(-1).tolist(),
-                        "cam_t_m2c": (g.t * 1000).tolist()} for g in img.gt]
-        infos[str(i)] = [{"visib_fract": g.visib_fract, "px_count_all": g.px_count_all,
-                          "px_count_visib": g.px_count_visib, "bbox_visib": g.bbox_visib} for g in img.gt]
-    atomic_write_json(scene / "scene_camera.json", cams)
-    atomic_write_json(scene / "scene_gt.json", gts)
-    atomic_write_json(scene / "scene_gt_info.json", infos)
-    info = {}
-    for o in objects:
-        save_mesh_ply(out / "models" / f"obj_{o.object_id:06d}.ply", o, units="mm")
-        lo, hi = o.vertices.min(0) * 1000, o.vertices.max(0) * 1000
-        info[str(o.object_id)] = {"diameter": o.diameter * 1000, "min_x": float(lo[0]), "min_y": float(lo[1]),
-                                  "min_z": float(lo[2]), "size_x": float(hi[0] - lo[0]),
-                                  "size_y": float(hi[1] - lo[1]), "size_z": float(hi[2] - lo[2])}
-    atomic_write_json(out / "models" / "models_info.json", info)
+    """Write the images as BOP scene 0 (the ``sam6d synth`` writer: masks, gt_info, targets, models)."""
+    from .bop_writer import SynthImage, SynthInstance, write_models, write_scene, write_targets
+    write_models(out_dir, objects)
+    frames = [SynthImage(img.rgb, img.depth, img.K,
+                         [SynthInstance(g.object_id, g.R, g.t, g.mask, g.mask_visib) for g in img.gt])
+              for img in images]
+    scene = write_scene(out_dir, 0, frames, depth_scale=1.0)    # the demo depth is already 1 mm quantised
+    write_targets(out_dir)
     return scene

@@ -122,9 +122,12 @@ def _triangle_degenerate(p: torch.Tensor) -> torch.Tensor:
     return ~(area > _DEGENERATE_REL_AREA * size)
 
 
-def _fallback_t(obs: torch.Tensor, model: torch.Tensor) -> torch.Tensor:
-    """Translation that puts the model centroid on the observed centroid (identity rotation)."""
-    return obs.mean(dim=1) - model.mean(dim=1)
+def _or_fallback(valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, model: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """R, t where ``valid``; elsewhere the identity rotation with the model centroid on the observed one."""
+    eye = torch.eye(3, dtype=R.dtype, device=R.device).expand_as(R)
+    return (torch.where(valid[:, None, None], R, eye),
+            torch.where(valid[:, None], t, obs.mean(dim=1) - model.mean(dim=1)))
 
 
 def _normalised_cdf(P: torch.Tensor) -> torch.Tensor:
@@ -222,9 +225,7 @@ def coarse_pose(logits: torch.Tensor, sparse_pm: torch.Tensor, sparse_po: torch.
     R, t, score = Rk[ar, best], tk[ar, best, 0], scores[ar, best]
     valid = w1.any(1) & w2.any(1) & (P.sum(1) > 0) & well_posed[ar, best]
     valid &= torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1) & torch.isfinite(score)
-    eye = torch.eye(3, dtype=dtype, device=device).expand(B, 3, 3)
-    R = torch.where(valid[:, None, None], R, eye)
-    t = torch.where(valid[:, None], t, _fallback_t(pm, model))
+    R, t = _or_fallback(valid, R, t, pm, model)
     score = torch.where(valid, score, torch.zeros_like(score))
     details = None
     if return_details:
@@ -268,9 +269,7 @@ def fine_pose(logits: torch.Tensor, p1: torch.Tensor, p2: torch.Tensor, model_pt
 
     fg = (label1 > 0).to(dtype)
     valid = (fg.sum(1) > 0) & (weights.sum(1) > 0) & torch.isfinite(R).flatten(1).all(1) & torch.isfinite(t).all(1)
-    eye = torch.eye(3, dtype=R.dtype, device=R.device).expand(B, 3, 3)
-    R = torch.where(valid[:, None, None], R, eye)
-    t = torch.where(valid[:, None], t, _fallback_t(p1, model))
+    R, t = _or_fallback(valid, R, t, p1, model)
     dist = torch.cat([_nearest_model_distance((p1[b : b + 1] - t[b, None, None]) @ R[b], model[b]) for b in range(B)])
     inlier = (dist < dist_thresh).to(dtype)
     score = (inlier * fg).sum(1) / (fg.sum(1) + 1e-8) * fg.mean(1)
