@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from sam6d.errors import InputError
-from sam6d.pose.pem.feature_extraction import ViTEncoder, level_indices, sample_upsampled
+from sam6d.pose.pem.feature_extraction import ViTEncoder, level_indices
 from sam6d.pose.pem.ops import furthest_point_sample
 
 KEYS_TSV = Path(__file__).resolve().parents[2] / "shared" / "reference" / "keys" / "pem_state_dict.tsv"
@@ -84,17 +84,23 @@ def test_dense_fm_parity(enc, pem_small):
     torch.testing.assert_close(pf, pem_small["dense_fm"], atol=1e-5, rtol=1e-5)
 
 
-def test_sampled_upsampling_equals_full_upsampling():
-    """Interpolating at chosen pixels equals upsample-then-gather, borders included."""
+def test_features_at_equals_full_upsampling():
+    """Features computed only at the touched cells equal the full map upsampled then gathered, borders included."""
     g = torch.Generator().manual_seed(0)
-    coarse = torch.randn(2, 56, 56, 5, generator=g)
-    full = torch.nn.functional.interpolate(coarse.permute(0, 3, 1, 2), size=(224, 224), mode="bilinear",
-                                           align_corners=False).flatten(2).transpose(1, 2)
+    enc = ViTEncoder(vit_depth=4, vit_heads=2, embed_dim=16, out_dim=5).eval()
+    rgb = torch.randn(2, 3, 224, 224, generator=g)
     border = torch.tensor([0, 1, 2, 223, 224, 225, 224 * 223, 224 * 224 - 1, 224 * 112 + 113])
-    choose = torch.cat([border, torch.randint(0, 224 * 224, (500,), generator=g)]).repeat(2, 1)
-    ours = sample_upsampled(coarse, choose, (224, 224))
+    choose = torch.stack([torch.cat([border, torch.randint(0, 224 * 224, (500,), generator=g)]) for _ in range(2)])
+    with torch.no_grad():
+        full = enc.feature_map(rgb).flatten(2).transpose(1, 2)              # (2, 224², 5)
+        ours = enc.point_features(rgb, choose)
+        image = torch.tensor([1, 0, 1])                                     # any image order, repeats allowed
+        some = enc.rgb_net.features_at(enc.rgb_net.tokens(rgb), image, torch.tensor([5, 5, 224 * 224 - 1]))
+        none = enc.rgb_net.features_at(enc.rgb_net.tokens(rgb), image[:0], image[:0])
     ref = torch.gather(full, 1, choose[..., None].expand(-1, -1, 5))
     torch.testing.assert_close(ours, ref, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(some, torch.stack([full[1, 5], full[0, 5], full[1, -1]]), atol=1e-6, rtol=1e-6)
+    assert none.shape == (0, 5)
 
 
 def test_object_features_parity(enc, pem_small):

@@ -5,6 +5,8 @@ import pytest
 import torch
 
 from sam6d.errors import InputError
+from sam6d.pose.pem import ops
+from sam6d.pose.pem.fps_cpu import furthest_point_sample_blocked
 from sam6d.pose.pem.ops import ball_query, furthest_point_sample, gather_points, pairwise_sq_distance, query_and_group
 
 
@@ -67,6 +69,52 @@ def test_fps_batches_are_independent_and_dtype_follows_input():
     for b in range(3):
         assert torch.equal(idx[b : b + 1], furthest_point_sample(xyz[b : b + 1], 50))
     assert len(set(idx[0].tolist())) == 50
+
+
+def _dense_fps(xyz, npoint, monkeypatch):
+    """The reference step-by-step loop, whatever the size."""
+    with monkeypatch.context() as m:
+        m.setattr(ops, "_FPS_BLOCKED_MIN_POINTS", 1 << 62)
+        return furthest_point_sample(xyz, npoint)
+
+
+def _template_like(g, views=6, per_view=3000):
+    """Points of a box surface seen from several views (overlapping, some exact duplicates)."""
+    pts = (torch.rand(views * per_view, 3, generator=g) - 0.5) * torch.tensor([0.16, 0.1, 0.06])
+    side = torch.randint(0, 3, (len(pts),), generator=g)
+    rows = torch.arange(len(pts))
+    pts[rows, side] = torch.sign(pts[rows, side]) * torch.tensor([0.08, 0.05, 0.03])[side]
+    pts[per_view:2 * per_view] = pts[:per_view]                     # a view repeated exactly: ties
+    return pts
+
+
+def test_blocked_fps_equals_reference_loop(monkeypatch):
+    """The block-skipping CPU FPS gives the reference indices, ties and degenerate clouds included."""
+    g = torch.Generator().manual_seed(3)
+    lattice = torch.stack(torch.meshgrid(*[torch.arange(28.0)] * 3, indexing="ij"), -1).reshape(-1, 3) * 0.01
+    flat = torch.rand(20000, 3, generator=g)
+    flat[:, 2] = 0.25                                               # zero extent along z
+    clouds = {
+        "template_like": (_template_like(g), 2048),
+        "lattice_with_ties": (lattice[torch.randperm(len(lattice), generator=g)], 1500),
+        "flat": (flat, 700),
+        "camera_frame_offset": (torch.randn(20000, 3, generator=g) * 0.05 + torch.tensor([0.1, -0.2, 1.5]), 1024),
+        "float64": (torch.rand(17000, 3, generator=g, dtype=torch.float64), 300),
+    }
+    for name, (xyz, npoint) in clouds.items():
+        assert len(xyz) >= ops._FPS_BLOCKED_MIN_POINTS, name
+        ours = furthest_point_sample(xyz[None], npoint)
+        assert torch.equal(ours, _dense_fps(xyz[None], npoint, monkeypatch)), name
+    few = torch.rand(40, 3, generator=g)                           # npoint > N: the tail repeats index 0
+    blocked = torch.from_numpy(furthest_point_sample_blocked(few.numpy(), 60))
+    assert torch.equal(blocked, _dense_fps(few[None], 60, monkeypatch)[0])
+    assert blocked[40:].eq(0).all()
+
+
+def test_fps_with_non_finite_points_uses_the_reference_loop(monkeypatch):
+    xyz = torch.rand(1, 20000, 3, generator=torch.Generator().manual_seed(0))
+    xyz[0, 7, 1] = float("nan")
+    assert torch.equal(furthest_point_sample(xyz, 64), _dense_fps(xyz, 64, monkeypatch))
 
 
 def test_fps_rejects_bad_input():

@@ -71,11 +71,15 @@ class ViTAutoEncoder(nn.Module):
                                               output_fmt="NLC", intermediates_only=True, stop_early=True)
         return torch.stack([torch.cat([prefix, tokens], dim=1) for tokens, prefix in outs])
 
-    def coarse_map(self, rgb: torch.Tensor) -> torch.Tensor:
-        """(B,3,224,224) -> pixel-shuffled map (B, 56, 56, out_dim), channels last (before upsampling)."""
+    def tokens(self, rgb: torch.Tensor) -> torch.Tensor:
+        """(B,3,224,224) -> (B, g², L·embed): the normalised pyramid levels concatenated, cls dropped."""
         outs = self.vit.forward_intermediates(rgb, indices=self.level_idx, norm=True, output_fmt="NLC",
                                               intermediates_only=True, stop_early=True)
-        y = self.output_upscaling(torch.cat(outs, dim=-1))         # (B, g², 16·C), cls dropped
+        return torch.cat(outs, dim=-1)
+
+    def coarse_map(self, rgb: torch.Tensor) -> torch.Tensor:
+        """(B,3,224,224) -> pixel-shuffled map (B, 56, 56, out_dim), channels last (before upsampling)."""
+        y = self.output_upscaling(self.tokens(rgb))                # (B, g², 16·C)
         B, g, s, C = y.shape[0], self.grid, _SHUFFLE, self.out_dim
         # Linear channel (sub_row*4 + sub_col)*C + c  ->  pixel (4·patch_row + sub_row, 4·patch_col + sub_col)
         y = y.view(B, g, g, s, s, C).permute(0, 1, 3, 2, 4, 5)
@@ -85,6 +89,34 @@ class ViTAutoEncoder(nn.Module):
         """(B,3,224,224) -> (B,out_dim,224,224), the official full-resolution map."""
         fm = self.coarse_map(rgb).permute(0, 3, 1, 2)
         return F.interpolate(fm, size=rgb.shape[-2:], mode="bilinear", align_corners=False)
+
+    def features_at(self, tokens: torch.Tensor, image: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
+        """Values of the upsampled feature map at single pixels, computing only the cells they touch.
+
+        tokens (B, g², L·embed) from `tokens`; image (M,) which of the B images, pix (M,) flat
+        row*224+col pixel indices -> (M, out_dim). Equal (to rounding) to `forward` then gather: each
+        pixel blends 4 cells of the 56x56 map, and a cell is one out_dim-slice of the up-scaling
+        Linear applied to one token, so only those slices of those tokens are computed.
+        """
+        s, C, side = _SHUFFLE, self.out_dim, self.grid * _SHUFFLE
+        if pix.numel() == 0:
+            return tokens.new_zeros(0, C)
+        cells, wy, wx = bilinear_cells(pix, side, self.img_size)   # (M, 4) flat ids into side²
+        unique, inverse = torch.unique(image[:, None] * side * side + cells, return_inverse=True)
+        b, cell = torch.div(unique, side * side, rounding_mode="floor"), unique % side ** 2
+        row, col = torch.div(cell, side, rounding_mode="floor"), cell % side
+        patch = torch.div(row, s, rounding_mode="floor") * self.grid + torch.div(col, s, rounding_mode="floor")
+        sub = (row % s) * s + col % s
+        x = tokens[b, patch]                                         # (U, L·embed)
+        weight = self.output_upscaling.weight.view(s * s, C, -1)
+        bias = self.output_upscaling.bias.view(s * s, C)
+        order = torch.argsort(sub, stable=True)
+        counts = torch.bincount(sub, minlength=s * s).tolist()
+        parts = [F.linear(x[rows], weight[k], bias[k])
+                 for k, rows in enumerate(torch.split(order, counts)) if counts[k]]
+        table = parts[0].new_empty(unique.shape[0], C)
+        table[order] = torch.cat(parts)
+        return blend_cells(table[inverse], wy, wx)
 
 
 def _bilinear_taps(pix: torch.Tensor, size_in: int, size_out: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -99,24 +131,23 @@ def _bilinear_taps(pix: torch.Tensor, size_in: int, size_out: int) -> tuple[torc
     return i0, i1, src - i0.to(src.dtype)
 
 
-def sample_upsampled(coarse: torch.Tensor, choose: torch.Tensor, out_hw: tuple[int, int]) -> torch.Tensor:
-    """Values of the bilinearly upsampled map at flat output pixels, without building the full map.
+def bilinear_cells(pix: torch.Tensor, side_in: int, side_out: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Bilinear taps of flat output pixels `pix` (...,) of a side_out² image upsampled from side_in².
 
-    coarse (B,h,w,C) channels last, choose (B,N) flat indices into an (H,W) output -> (B,N,C).
-    Equal (to rounding) to `interpolate(coarse, (H,W), bilinear, align_corners=False)` then gather.
+    Returns cells (..., 4) flat input ids in the order (y0x0, y0x1, y1x0, y1x1) and the weights
+    wy, wx (...,) of the y1 row and the x1 column (`F.interpolate`, align_corners=False).
     """
-    B, h, w, C = coarse.shape
-    H, W = out_hw
-    y0, y1, wy = _bilinear_taps(torch.div(choose, W, rounding_mode="floor"), h, H)
-    x0, x1, wx = _bilinear_taps(choose % W, w, W)
-    flat = coarse.reshape(B, h * w, C)
+    y0, y1, wy = _bilinear_taps(torch.div(pix, side_out, rounding_mode="floor"), side_in, side_out)
+    x0, x1, wx = _bilinear_taps(pix % side_out, side_in, side_out)
+    cells = torch.stack([y0 * side_in + x0, y0 * side_in + x1, y1 * side_in + x0, y1 * side_in + x1], dim=-1)
+    return cells, wy, wx
 
-    def tap(yy: torch.Tensor, xx: torch.Tensor) -> torch.Tensor:
-        return torch.gather(flat, 1, (yy * w + xx)[..., None].expand(-1, -1, C))
 
-    wy, wx = wy[..., None].to(coarse.dtype), wx[..., None].to(coarse.dtype)
-    top = tap(y0, x0) * (1 - wx) + tap(y0, x1) * wx
-    bottom = tap(y1, x0) * (1 - wx) + tap(y1, x1) * wx
+def blend_cells(values: torch.Tensor, wy: torch.Tensor, wx: torch.Tensor) -> torch.Tensor:
+    """values (..., 4, C) at the cells of `bilinear_cells` -> (..., C), in `F.interpolate`'s order."""
+    wy, wx = wy[..., None].to(values.dtype), wx[..., None].to(values.dtype)
+    top = values[..., 0, :] * (1 - wx) + values[..., 1, :] * wx
+    bottom = values[..., 2, :] * (1 - wx) + values[..., 3, :] * wx
     return top * (1 - wy) + bottom * wy
 
 
@@ -142,10 +173,13 @@ class ViTEncoder(nn.Module):
     def point_features(self, rgb: torch.Tensor, choose: torch.Tensor) -> torch.Tensor:
         """Features at chosen pixels: rgb (B,3,224,224), choose (B,N) flat indices -> (B,N,out_dim).
 
-        Interpolates only at the chosen pixels from the 56×56 map, so the (B,C,224,224) map is never built.
+        Computes only the cells of the 56×56 map that the chosen pixels blend (`features_at`), so
+        neither the full map nor the (B,C,224,224) upsampled map is built.
         """
         self._check_choose(rgb, choose)
-        return sample_upsampled(self.rgb_net.coarse_map(rgb), choose, tuple(rgb.shape[-2:]))
+        B, N = choose.shape
+        image = torch.arange(B, device=choose.device).repeat_interleave(N)
+        return self.rgb_net.features_at(self.rgb_net.tokens(rgb), image, choose.reshape(-1)).view(B, N, -1)
 
     forward = point_features
 
@@ -182,14 +216,13 @@ class ViTEncoder(nn.Module):
             starts = tqdm(starts, desc="template features", unit="chunk")
         rows, feats = [], []
         for s in starts:
-            used = [v for v in range(s, min(s + chunk, V)) if bool((view == v).any())]
-            if not used:
+            used = torch.unique(view[(view >= s) & (view < s + chunk)])           # views with sampled points
+            if not used.numel():
                 continue
-            coarse = self.rgb_net.coarse_map(tem_rgb[used])
-            for k, v in enumerate(used):
-                sel = (view == v).nonzero()[:, 0]
-                rows.append(sel)
-                feats.append(sample_upsampled(coarse[k:k + 1], pix[sel][None], tuple(tem_rgb.shape[-2:]))[0])
+            sel = torch.nonzero((view >= s) & (view < s + chunk))[:, 0]
+            local = torch.searchsorted(used, view[sel])                          # index into `used`
+            rows.append(sel)
+            feats.append(self.rgb_net.features_at(self.rgb_net.tokens(tem_rgb[used]), local, pix[sel]))
         rows_t, feats_t = torch.cat(rows), torch.cat(feats)
         dense_fo = feats_t.new_empty(npoint, feats_t.shape[-1])
         dense_fo[rows_t] = feats_t

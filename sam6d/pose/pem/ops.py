@@ -15,6 +15,8 @@ __all__ = ["pairwise_sq_distance", "furthest_point_sample", "gather_points", "ba
 
 # Elements of the (B, chunk, N) distance tensor in ball_query (16 MB of float32).
 _BALL_QUERY_CHUNK_ELEMENTS = 1 << 22
+# From this many points on, CPU farthest point sampling skips far blocks (same result, fps_cpu.py).
+_FPS_BLOCKED_MIN_POINTS = 16384
 
 
 def _check_points(name: str, x: torch.Tensor, dims: int = 3) -> None:
@@ -46,7 +48,8 @@ def furthest_point_sample(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
 
     Official semantics: start at index 0, running minimum squared distance initialised to 1e10,
     each step picks the first argmax. If npoint > N the tail degenerates to index 0 (all
-    distances become 0), as in the official kernel. Cost O(npoint * N) in vectorised steps.
+    distances become 0), as in the official kernel. Cost O(npoint * N) in vectorised steps; large
+    finite CPU clouds use `fps_cpu.furthest_point_sample_blocked`, which gives the same indices.
     """
     _check_points("xyz", xyz)
     B, N, _ = xyz.shape
@@ -55,6 +58,10 @@ def furthest_point_sample(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
     if int(npoint) < 1:
         raise InputError(f"furthest_point_sample: npoint must be >= 1, got {npoint}")
     npoint = int(npoint)
+    if xyz.device.type == "cpu" and N >= _FPS_BLOCKED_MIN_POINTS and bool(torch.isfinite(xyz).all()):
+        from .fps_cpu import furthest_point_sample_blocked
+        clouds = xyz.detach().numpy()
+        return torch.stack([torch.from_numpy(furthest_point_sample_blocked(c, npoint)) for c in clouds])
     # Coordinates as three contiguous (B, N) planes: each step is then a few passes over N floats.
     planes = [c.contiguous() for c in xyz.unbind(-1)]
     temp = torch.full((B, N), 1e10, dtype=xyz.dtype, device=xyz.device)
