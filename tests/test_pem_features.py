@@ -95,12 +95,15 @@ def test_features_at_equals_full_upsampling():
         full = enc.feature_map(rgb).flatten(2).transpose(1, 2)              # (2, 224², 5)
         ours = enc.point_features(rgb, choose)
         image = torch.tensor([1, 0, 1])                                     # any image order, repeats allowed
-        some = enc.rgb_net.features_at(enc.rgb_net.tokens(rgb), image, torch.tensor([5, 5, 224 * 224 - 1]))
-        none = enc.rgb_net.features_at(enc.rgb_net.tokens(rgb), image[:0], image[:0])
+        some = enc.rgb_net.features_at(rgb, image, torch.tensor([5, 5, 224 * 224 - 1]))
+        none = enc.rgb_net.features_at(rgb, image[:0], image[:0])
+        rows = enc.rgb_net.tokens_at(rgb, image, torch.tensor([0, 195, 7]))
+        tokens = enc.rgb_net.tokens(rgb)
     ref = torch.gather(full, 1, choose[..., None].expand(-1, -1, 5))
     torch.testing.assert_close(ours, ref, atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(some, torch.stack([full[1, 5], full[0, 5], full[1, -1]]), atol=1e-6, rtol=1e-6)
     assert none.shape == (0, 5)
+    torch.testing.assert_close(rows, torch.stack([tokens[1, 0], tokens[0, 195], tokens[1, 7]]), atol=1e-6, rtol=1e-6)
 
 
 def test_object_features_parity(enc, pem_small):

@@ -77,6 +77,28 @@ class ViTAutoEncoder(nn.Module):
                                               intermediates_only=True, stop_early=True)
         return torch.cat(outs, dim=-1)
 
+    def tokens_at(self, rgb: torch.Tensor, image: torch.Tensor, patch: torch.Tensor) -> torch.Tensor:
+        """Rows of `tokens(rgb)` at (image, patch) pairs (R,) -> (R, L·embed), the last block's MLP run only there.
+
+        Every block but the last needs all tokens; in the last one, attention needs all of them as
+        keys, but its MLP (two thirds of the block) only runs on the rows asked for.
+        """
+        vit, depth = self.vit, len(self.vit.blocks)
+        last = vit.blocks[depth - 1]
+        if self.level_idx[-1] != depth - 1 or type(last).forward is not _timm_block_forward():
+            return self.tokens(rgb)[image, patch]
+        take = sorted(set(self.level_idx[:-1]) | {depth - 2})
+        outs = vit.forward_intermediates(rgb, indices=take, norm=False, return_prefix_tokens=True,
+                                         output_fmt="NLC", intermediates_only=True, stop_early=True)
+        full = {i: torch.cat([prefix, tok], dim=1) for i, (tok, prefix) in zip(take, outs)}
+        row = patch + vit.num_prefix_tokens
+        x = full[depth - 2]
+        x = x + last.drop_path1(last.ls1(last.attn(last.norm1(x))))            # timm Block.forward, line 1
+        x = x[image, row]
+        x = x + last.drop_path2(last.ls2(last.mlp(last.norm2(x))))            # line 2, on the rows needed
+        levels = [vit.norm(full[i][image, row]) for i in self.level_idx[:-1]] + [vit.norm(x)]
+        return torch.cat(levels, dim=-1)
+
     def coarse_map(self, rgb: torch.Tensor) -> torch.Tensor:
         """(B,3,224,224) -> pixel-shuffled map (B, 56, 56, out_dim), channels last (before upsampling)."""
         y = self.output_upscaling(self.tokens(rgb))                # (B, g², 16·C)
@@ -90,24 +112,26 @@ class ViTAutoEncoder(nn.Module):
         fm = self.coarse_map(rgb).permute(0, 3, 1, 2)
         return F.interpolate(fm, size=rgb.shape[-2:], mode="bilinear", align_corners=False)
 
-    def features_at(self, tokens: torch.Tensor, image: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
-        """Values of the upsampled feature map at single pixels, computing only the cells they touch.
+    def features_at(self, rgb: torch.Tensor, image: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
+        """Values of the upsampled feature map at single pixels, computing only what they need.
 
-        tokens (B, g², L·embed) from `tokens`; image (M,) which of the B images, pix (M,) flat
-        row*224+col pixel indices -> (M, out_dim). Equal (to rounding) to `forward` then gather: each
-        pixel blends 4 cells of the 56x56 map, and a cell is one out_dim-slice of the up-scaling
-        Linear applied to one token, so only those slices of those tokens are computed.
+        rgb (B,3,224,224); image (M,) which of the B images, pix (M,) flat row*224+col pixel indices
+        -> (M, out_dim). Equal (to rounding) to `forward` then gather: each pixel blends 4 cells of
+        the 56x56 map, and a cell is one out_dim-slice of the up-scaling Linear applied to one patch
+        token, so only those slices of those tokens are computed (`tokens_at`).
         """
         s, C, side = _SHUFFLE, self.out_dim, self.grid * _SHUFFLE
         if pix.numel() == 0:
-            return tokens.new_zeros(0, C)
+            return self.output_upscaling.bias.new_zeros(0, C)
         cells, wy, wx = bilinear_cells(pix, side, self.img_size)   # (M, 4) flat ids into side²
         unique, inverse = torch.unique(image[:, None] * side * side + cells, return_inverse=True)
         b, cell = torch.div(unique, side * side, rounding_mode="floor"), unique % side ** 2
         row, col = torch.div(cell, side, rounding_mode="floor"), cell % side
         patch = torch.div(row, s, rounding_mode="floor") * self.grid + torch.div(col, s, rounding_mode="floor")
         sub = (row % s) * s + col % s
-        x = tokens[b, patch]                                         # (U, L·embed)
+        pairs, token_row = torch.unique(b * self.grid ** 2 + patch, return_inverse=True)
+        x = self.tokens_at(rgb, torch.div(pairs, self.grid ** 2, rounding_mode="floor"),
+                           pairs % self.grid ** 2)[token_row]             # (U, L·embed)
         weight = self.output_upscaling.weight.view(s * s, C, -1)
         bias = self.output_upscaling.bias.view(s * s, C)
         order = torch.argsort(sub, stable=True)
@@ -117,6 +141,11 @@ class ViTAutoEncoder(nn.Module):
         table = parts[0].new_empty(unique.shape[0], C)
         table[order] = torch.cat(parts)
         return blend_cells(table[inverse], wy, wx)
+
+
+def _timm_block_forward():
+    from timm.models.vision_transformer import Block
+    return Block.forward
 
 
 def _bilinear_taps(pix: torch.Tensor, size_in: int, size_out: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -179,7 +208,7 @@ class ViTEncoder(nn.Module):
         self._check_choose(rgb, choose)
         B, N = choose.shape
         image = torch.arange(B, device=choose.device).repeat_interleave(N)
-        return self.rgb_net.features_at(self.rgb_net.tokens(rgb), image, choose.reshape(-1)).view(B, N, -1)
+        return self.rgb_net.features_at(rgb, image, choose.reshape(-1)).view(B, N, -1)
 
     forward = point_features
 
@@ -222,7 +251,7 @@ class ViTEncoder(nn.Module):
             sel = torch.nonzero((view >= s) & (view < s + chunk))[:, 0]
             local = torch.searchsorted(used, view[sel])                          # index into `used`
             rows.append(sel)
-            feats.append(self.rgb_net.features_at(self.rgb_net.tokens(tem_rgb[used]), local, pix[sel]))
+            feats.append(self.rgb_net.features_at(tem_rgb[used], local, pix[sel]))
         rows_t, feats_t = torch.cat(rows), torch.cat(feats)
         dense_fo = feats_t.new_empty(npoint, feats_t.shape[-1])
         dense_fo[rows_t] = feats_t
