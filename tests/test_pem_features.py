@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from sam6d.errors import InputError
+from sam6d.pose.pem import feature_extraction as fe_module
 from sam6d.pose.pem.feature_extraction import ViTEncoder, level_indices
 from sam6d.pose.pem.ops import furthest_point_sample
 
@@ -84,25 +85,35 @@ def test_dense_fm_parity(enc, pem_small):
     torch.testing.assert_close(pf, pem_small["dense_fm"], atol=1e-5, rtol=1e-5)
 
 
-def test_features_at_equals_full_upsampling():
-    """Features computed only at the touched cells equal the full map upsampled then gathered, borders included."""
+@pytest.mark.parametrize("dense_fraction", [0.0, 1.1])   # always the whole map / always only touched cells
+def test_features_at_equals_full_upsampling(monkeypatch, dense_fraction):
+    """Features at chosen pixels equal the full map upsampled then gathered, on both paths, borders included."""
+    monkeypatch.setattr(fe_module, "_DENSE_CELL_FRACTION", dense_fraction)
     g = torch.Generator().manual_seed(0)
     enc = ViTEncoder(vit_depth=4, vit_heads=2, embed_dim=16, out_dim=5).eval()
     rgb = torch.randn(2, 3, 224, 224, generator=g)
     border = torch.tensor([0, 1, 2, 223, 224, 225, 224 * 223, 224 * 224 - 1, 224 * 112 + 113])
     choose = torch.stack([torch.cat([border, torch.randint(0, 224 * 224, (500,), generator=g)]) for _ in range(2)])
+    dense = torch.arange(0, 224 * 224, 3).repeat(2, 1)
     with torch.no_grad():
         full = enc.feature_map(rgb).flatten(2).transpose(1, 2)              # (2, 224², 5)
-        ours = enc.point_features(rgb, choose)
         image = torch.tensor([1, 0, 1])                                     # any image order, repeats allowed
         some = enc.rgb_net.features_at(rgb, image, torch.tensor([5, 5, 224 * 224 - 1]))
         none = enc.rgb_net.features_at(rgb, image[:0], image[:0])
-        rows = enc.rgb_net.tokens_at(rgb, image, torch.tensor([0, 195, 7]))
-        tokens = enc.rgb_net.tokens(rgb)
-    ref = torch.gather(full, 1, choose[..., None].expand(-1, -1, 5))
-    torch.testing.assert_close(ours, ref, atol=1e-6, rtol=1e-6)
+        for pix in (choose, dense):
+            ref = torch.gather(full, 1, pix[..., None].expand(-1, -1, 5))
+            torch.testing.assert_close(enc.point_features(rgb, pix), ref, atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(some, torch.stack([full[1, 5], full[0, 5], full[1, -1]]), atol=1e-6, rtol=1e-6)
     assert none.shape == (0, 5)
+
+
+def test_tokens_at_equals_all_tokens():
+    """The last block's MLP on selected rows only gives those rows of the full forward."""
+    enc = ViTEncoder(vit_depth=4, vit_heads=2, embed_dim=16, out_dim=5).eval()
+    rgb = torch.randn(2, 3, 224, 224, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        rows = enc.rgb_net.tokens_at(rgb, torch.tensor([1, 0, 1]), torch.tensor([0, 195, 7]))
+        tokens = enc.rgb_net.tokens(rgb)
     torch.testing.assert_close(rows, torch.stack([tokens[1, 0], tokens[0, 195], tokens[1, 7]]), atol=1e-6, rtol=1e-6)
 
 

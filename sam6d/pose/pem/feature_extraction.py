@@ -19,6 +19,8 @@ from ...errors import InputError
 from .ops import furthest_point_sample, gather_points
 
 _SHUFFLE = 4  # each patch token becomes a 4x4 block of feature pixels (14x14 -> 56x56)
+# Above this fraction of the 56x56 cells touched, building the whole map is faster than selecting.
+_DENSE_CELL_FRACTION = 0.5
 
 
 def _vision_transformer(**kwargs) -> nn.Module:
@@ -118,13 +120,17 @@ class ViTAutoEncoder(nn.Module):
         rgb (B,3,224,224); image (M,) which of the B images, pix (M,) flat row*224+col pixel indices
         -> (M, out_dim). Equal (to rounding) to `forward` then gather: each pixel blends 4 cells of
         the 56x56 map, and a cell is one out_dim-slice of the up-scaling Linear applied to one patch
-        token, so only those slices of those tokens are computed (`tokens_at`).
+        token, so only those slices of those tokens are computed (`tokens_at`). When most cells are
+        touched (dense instance sampling) the whole map is built instead, which is then faster.
         """
         s, C, side = _SHUFFLE, self.out_dim, self.grid * _SHUFFLE
         if pix.numel() == 0:
             return self.output_upscaling.bias.new_zeros(0, C)
         cells, wy, wx = bilinear_cells(pix, side, self.img_size)   # (M, 4) flat ids into side²
         unique, inverse = torch.unique(image[:, None] * side * side + cells, return_inverse=True)
+        if unique.numel() > _DENSE_CELL_FRACTION * rgb.shape[0] * side * side:   # most of the map: build it
+            coarse = self.coarse_map(rgb).reshape(-1, C)                          # (B·side², C)
+            return blend_cells(coarse[image[:, None] * side * side + cells], wy, wx)
         b, cell = torch.div(unique, side * side, rounding_mode="floor"), unique % side ** 2
         row, col = torch.div(cell, side, rounding_mode="floor"), cell % side
         patch = torch.div(row, s, rounding_mode="floor") * self.grid + torch.div(col, s, rounding_mode="floor")
