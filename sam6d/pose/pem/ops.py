@@ -58,7 +58,8 @@ def furthest_point_sample(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
     if int(npoint) < 1:
         raise InputError(f"furthest_point_sample: npoint must be >= 1, got {npoint}")
     npoint = int(npoint)
-    if xyz.device.type == "cpu" and N >= _FPS_BLOCKED_MIN_POINTS and bool(torch.isfinite(xyz).all()):
+    if xyz.device.type == "cpu" and xyz.dtype in (torch.float32, torch.float64) and N >= _FPS_BLOCKED_MIN_POINTS \
+            and bool(torch.isfinite(xyz).all()):
         from .fps_cpu import furthest_point_sample_blocked
         clouds = xyz.detach().numpy()
         return torch.stack([torch.from_numpy(furthest_point_sample_blocked(c, npoint)) for c in clouds])
