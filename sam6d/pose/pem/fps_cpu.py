@@ -1,7 +1,7 @@
 """Farthest point sampling for large CPU point sets, with exactly the reference result.
 
 The reference loop (`ops.furthest_point_sample`) updates every point's running distance at every
-step: O(npoint · N) work and a dozen passes over N floats per step, 0.6 s for the 42 x 5000
+step: O(npoint · N) work and a dozen passes over N floats per step, 0.7 s for the 42 x 5000
 template points here. This version groups the points into small spatial blocks (consecutive
 points along a Morton curve) and skips, at each step, the blocks whose bounding box is farther
 from the new centre than their farthest point's running distance: no distance in them can
