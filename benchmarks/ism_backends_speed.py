@@ -57,7 +57,11 @@ def _timed(fn, device: torch.device, repeats: int) -> list[float]:
     return times
 
 
-def _emit(row: dict) -> dict:
+def _emit(row: dict, device: torch.device) -> dict:
+    """Print one result line; on CUDA add (and reset) the peak allocated memory."""
+    if device.type == "cuda":
+        row["peak_cuda_gb"] = torch.cuda.max_memory_allocated(device) / 2 ** 30
+        torch.cuda.reset_peak_memory_stats(device)
     print("  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
     return row
 
@@ -94,10 +98,7 @@ def bench_dinov2(args) -> list[dict]:
             row = {"backend": "dinov2", "arch": arch, "precision": precision, "device": str(device),
                    "threads": torch.get_num_threads(), "crops": args.crops, "chunk": args.chunk,
                    "build_s": build, "call_s": med, "per_crop_ms": 1000 * med / args.crops}
-            if device.type == "cuda":
-                row["peak_cuda_gb"] = torch.cuda.max_memory_allocated(device) / 2 ** 30
-                torch.cuda.reset_peak_memory_stats(device)
-            rows.append(_emit(row))
+            rows.append(_emit(row, device))
             del desc
         del sd
     return rows
@@ -158,10 +159,7 @@ def bench_sam(args) -> list[dict]:
                    "threads": torch.get_num_threads(), "image": f"{width}x{height}",
                    "points_per_side": args.sam_points_per_side, "keep_all": bool(args.sam_keep_all),
                    "build_s": build, "call_s": call, "cpu_s": cpu, "encoder_s": enc, "proposals": len(p)}
-            if device.type == "cuda":
-                row["peak_cuda_gb"] = torch.cuda.max_memory_allocated(device) / 2 ** 30
-                torch.cuda.reset_peak_memory_stats(device)
-            rows.append(_emit(row))
+            rows.append(_emit(row, device))
             del seg
         del model
     return rows
@@ -209,10 +207,7 @@ def bench_fastsam(args) -> list[dict]:
                            "threads": torch.get_num_threads(), "image": f"{width}x{height}", "imgsz": imgsz,
                            "retina_masks": bool(args.fastsam_retina), "load_s": load,
                            "call_s": statistics.median(walls), "cpu_s": statistics.median(cpus), "proposals": n}
-                    if device.type == "cuda":
-                        row["peak_cuda_gb"] = torch.cuda.max_memory_allocated(device) / 2 ** 30
-                        torch.cuda.reset_peak_memory_stats(device)
-                    rows.append(_emit(row))
+                    rows.append(_emit(row, device))
                     del seg
     return rows
 
