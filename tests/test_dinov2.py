@@ -209,7 +209,7 @@ def test_bad_checkpoints_name_the_keys(vits, tmp_path):
     with pytest.raises(InputError, match=r"arch='vits14'"):          # ViT-S file, ViT-B model
         Dinov2Descriptor(Dinov2Config(arch="vitb14", weights=str(path)))
     resized = dict(sd, **{"blocks.2.mlp.fc1.weight": torch.zeros(10, 384)})
-    with pytest.raises(InputError, match=r"blocks.2.mlp.fc1.weight \(10, 384\)"):
+    with pytest.raises(InputError, match=r"blocks.2.mlp.fc1.weight \(model \(1536, 384\), file \(10, 384\)\)"):
         Dinov2Descriptor(cfg, state_dict=resized)
     torch.save([1, 2, 3], tmp_path / "list.pth")
     with pytest.raises(InputError, match="not a DINOv2 state_dict"):

@@ -115,7 +115,7 @@ def test_corrupted_checkpoint_names_the_keys(vit_b_file, tmp_path):
     msg = str(e.value)
     assert "1 missing: mask_decoder.iou_token.weight" in msg
     assert "1 unexpected: mask_decoder.iou_tokn.weight" in msg
-    assert "image_encoder.neck.0.weight (128, 768, 1, 1) != (256, 768, 1, 1)" in msg
+    assert "1 mis-shaped: image_encoder.neck.0.weight (model (256, 768, 1, 1), file (128, 768, 1, 1))" in msg
     assert str(path) in msg
 
 

@@ -39,7 +39,8 @@ from typing import Mapping
 import torch
 import torch.nn.functional as F
 
-from ..errors import InputError, name_list
+from ..errors import InputError
+from ..state_dict import compare_state_dict
 from ..types import Descriptors
 from .crops import IMAGENET_MEAN, IMAGENET_STD
 from .ism import normalize_patches, patch_validity
@@ -201,10 +202,6 @@ def _guess_arch(sd: Mapping[str, torch.Tensor]) -> str | None:
     return None
 
 
-def _list(keys, n: int = 8) -> str:
-    return name_list(sorted(keys), n)
-
-
 def _timm():
     try:
         import timm
@@ -226,21 +223,12 @@ def build_dinov2(arch: str, state_dict: Mapping[str, torch.Tensor], img_size: in
     with torch.device("meta"):   # no random init: every tensor comes from the checkpoint
         model = timm.create_model(a.timm_name, pretrained=False, img_size=img_size, num_classes=0)
     want = model.state_dict()
-    missing, unexpected = set(want) - set(sd), set(sd) - set(want)
-    bad = [f"{k} {tuple(sd[k].shape)} (expected {tuple(want[k].shape)})"
-           for k in want if k in sd and tuple(sd[k].shape) != tuple(want[k].shape)]
-    if missing or unexpected or bad:
-        parts = []
-        if missing:
-            parts.append(f"missing keys: {_list(missing)}")
-        if unexpected:
-            parts.append(f"unexpected keys: {_list(unexpected)}")
-        if bad:
-            parts.append(f"shape mismatches: {'; '.join(bad[:5])}" + (f" ({len(bad)} in all)" if len(bad) > 5 else ""))
+    report = compare_state_dict(want, sd)
+    if not report.ok:
         guess = _guess_arch(state_dict)
         hint = (f"; it looks like a DINOv2 {guess} checkpoint: use arch='{guess}'" if guess and guess != arch
                 else "; pass an official dinov2_<arch>_pretrain.pth (facebookresearch/dinov2, without registers)")
-        raise InputError(f"{source} does not match DINOv2 {arch} ({'; '.join(parts)}){hint}")
+        raise InputError(f"{source} does not match DINOv2 {arch} ({report.summary()}){hint}")
     sd = {k: v.to(torch.float32) for k, v in sd.items()}
     model.load_state_dict(sd, strict=True, assign=True)
     for name, buf in model.named_buffers():

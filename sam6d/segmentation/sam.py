@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, name_list
+from ..state_dict import compare_state_dict
 from ..types import Observation, Proposals
 from ..weights import WeightsMissing, weights_path
 
@@ -129,29 +130,16 @@ class SamSegmenterConfig:
 
 
 def check_sam_state_dict(expected: dict, state_dict, model_type: str, source: str = "checkpoint") -> None:
-    """Raise InputError naming every missing, unexpected or wrongly shaped key (up to 8 of each).
+    """Raise InputError naming every missing, unexpected or wrongly shaped key (up to 10 of each).
 
     ``expected`` maps key -> shape (the model's state_dict), ``state_dict`` is what the file holds.
     """
     if not isinstance(state_dict, dict):
         raise InputError(f"SAM {source} holds a {type(state_dict).__name__}, not a state_dict; the official "
                          "sam_vit_*.pth files are raw state_dicts")
-    bad_values = [k for k, v in state_dict.items() if not hasattr(v, "shape")]
-    missing = [k for k in expected if k not in state_dict]
-    unexpected = [k for k in state_dict if k not in expected]
-    wrong = [f"{k} {tuple(state_dict[k].shape)} != {tuple(expected[k])}" for k in expected
-             if k in state_dict and k not in bad_values and tuple(state_dict[k].shape) != tuple(expected[k])]
-    if not (missing or unexpected or wrong or bad_values):
+    report = compare_state_dict(expected, state_dict)
+    if report.ok:
         return
-    parts = []
-    if missing:
-        parts.append(f"{len(missing)} missing: {name_list(missing)}")
-    if unexpected:
-        parts.append(f"{len(unexpected)} unexpected: {name_list(unexpected)}")
-    if wrong:
-        parts.append(f"{len(wrong)} with the wrong shape: {name_list(wrong)}")
-    if bad_values:
-        parts.append(f"{len(bad_values)} not tensors: {name_list(bad_values)}")
     hint = ""
     w = state_dict.get("image_encoder.patch_embed.proj.weight")
     other = _EMBED_TO_TYPE.get(int(w.shape[0])) if hasattr(w, "shape") and w.ndim == 4 else None
@@ -159,7 +147,7 @@ def check_sam_state_dict(expected: dict, state_dict, model_type: str, source: st
         hint = f"; the file looks like a SAM {other} checkpoint: use model_type={other!r}"
     elif len(state_dict) <= 4 and any(k in state_dict for k in ("model", "state_dict")):
         hint = "; the file wraps its weights in a dict: save the raw state_dict as the official files do"
-    raise InputError(f"SAM {model_type} {source} does not match the official layout: " + "; ".join(parts) + hint)
+    raise InputError(f"SAM {model_type} {source} does not match the official layout: {report.summary()}{hint}")
 
 
 def _read_state_dict(path: Path):

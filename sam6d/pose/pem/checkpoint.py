@@ -12,7 +12,6 @@ import os
 import pickle
 import warnings
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -20,7 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ...errors import InputError, name_list
+from ...errors import InputError
+from ...state_dict import StateDictReport, compare_state_dict
 
 if TYPE_CHECKING:
     from .model import PemConfig, PoseEstimationModel
@@ -30,43 +30,11 @@ PEM_CHECKPOINT_SOURCE = ("sam-6d-pem-base.pth is published on Google Drive, id 1
                          "Pose_Estimation_Model/download_sam6d-pem.py)")
 MAE_URL = "https://dl.fbaipublicfiles.com/mae/pretrain/mae_pretrain_vit_base.pth"
 _HEAD_KEYS = ("rgb_net.vit.head.weight", "rgb_net.vit.head.bias")
-_LIST_LIMIT = 10
 
 
 def _is_tolerated(key: str) -> bool:
     """The unused classifier head and BatchNorm step counters may be absent or differ."""
     return key.endswith("num_batches_tracked") or any(key == h or key.endswith("." + h) for h in _HEAD_KEYS)
-
-
-@dataclass
-class StateDictReport:
-    """How a state dict matches a module. Keys are as in the module's own `state_dict()`."""
-
-    missing: list[str] = field(default_factory=list)        # in the module, not in the state
-    unexpected: list[str] = field(default_factory=list)     # in the state, not in the module
-    mismatched: list[tuple[str, tuple, Any]] = field(default_factory=list)  # (key, expected shape, got)
-    tolerated: list[str] = field(default_factory=list)      # head / num_batches_tracked, ignored
-    matched: int = 0                                         # keys with the right shape
-
-    @property
-    def ok(self) -> bool:
-        return not (self.missing or self.unexpected or self.mismatched)
-
-    def summary(self, limit: int = _LIST_LIMIT) -> str:
-        """One paragraph listing the first `limit` bad keys of each kind with their counts."""
-        def block(name: str, items: list[str]) -> str:
-            return f"{len(items)} {name}: " + name_list(items, limit)
-
-        parts = [f"{self.matched} keys match"]
-        if self.missing:
-            parts.append(block("missing", self.missing))
-        if self.unexpected:
-            parts.append(block("unexpected", self.unexpected))
-        if self.mismatched:
-            parts.append(block("mis-shaped", [f"{k} (model {tuple(e)}, file {g})" for k, e, g in self.mismatched]))
-        if self.tolerated:
-            parts.append(f"{len(self.tolerated)} ignored (classifier head / num_batches_tracked)")
-        return "; ".join(parts)
 
 
 def official_state_dict(obj: Any) -> dict[str, torch.Tensor]:
@@ -85,26 +53,8 @@ def official_state_dict(obj: Any) -> dict[str, torch.Tensor]:
 
 
 def check_state_dict(model: nn.Module, state: Mapping[str, Any]) -> StateDictReport:
-    """Compare `state` with `model.state_dict()` key by key (names and shapes)."""
-    own = model.state_dict()
-    report = StateDictReport()
-    for key, ref in own.items():
-        if key not in state:
-            (report.tolerated if _is_tolerated(key) else report.missing).append(key)
-            continue
-        val = state[key]
-        got = tuple(val.shape) if isinstance(val, torch.Tensor) else type(val).__name__
-        if got != tuple(ref.shape):
-            if _is_tolerated(key):
-                report.tolerated.append(key)
-            else:
-                report.mismatched.append((key, tuple(ref.shape), got))
-        else:
-            report.matched += 1
-    for key in state:
-        if key not in own:
-            (report.tolerated if _is_tolerated(key) else report.unexpected).append(key)
-    return report
+    """Compare `state` with `model.state_dict()` key by key (names and shapes); head and step counters tolerated."""
+    return compare_state_dict(model.state_dict(), state, _is_tolerated)
 
 
 def _load_matching(model: nn.Module, state: Mapping[str, Any]) -> None:

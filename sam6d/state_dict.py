@@ -1,0 +1,73 @@
+"""Comparing a checkpoint's state_dict with a model's, key by key, for loaders that name bad keys.
+
+Every weights loader (PEM, SAM, DINOv2, MAE) checks a file the same way before loading it:
+missing, unexpected and mis-shaped keys are collected into one report whose summary goes into
+the loader's error message, next to its own hint about what the file looks like.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from .errors import name_list
+
+_LIST_LIMIT = 10
+
+
+@dataclass
+class StateDictReport:
+    """How a state dict matches a model. Keys are as in the model's own `state_dict()`."""
+
+    missing: list[str] = field(default_factory=list)        # in the model, not in the state
+    unexpected: list[str] = field(default_factory=list)     # in the state, not in the model
+    mismatched: list[tuple[str, tuple, Any]] = field(default_factory=list)  # (key, expected shape, got)
+    tolerated: list[str] = field(default_factory=list)      # allowed to be absent or to differ, ignored
+    matched: int = 0                                         # keys with the right shape
+
+    @property
+    def ok(self) -> bool:
+        return not (self.missing or self.unexpected or self.mismatched)
+
+    def summary(self, limit: int = _LIST_LIMIT) -> str:
+        """One paragraph listing the first `limit` bad keys of each kind with their counts."""
+        def block(name: str, items: list[str]) -> str:
+            return f"{len(items)} {name}: " + name_list(items, limit)
+
+        parts = [f"{self.matched} keys match"]
+        if self.missing:
+            parts.append(block("missing", self.missing))
+        if self.unexpected:
+            parts.append(block("unexpected", self.unexpected))
+        if self.mismatched:
+            parts.append(block("mis-shaped", [f"{k} (model {tuple(e)}, file {g})" for k, e, g in self.mismatched]))
+        if self.tolerated:
+            parts.append(block("ignored", self.tolerated))
+        return "; ".join(parts)
+
+
+def compare_state_dict(expected: Mapping[str, Any], state: Mapping[str, Any],
+                       tolerated: Callable[[str], bool] = lambda key: False) -> StateDictReport:
+    """Compare `state` with `expected` (key -> tensor or shape, e.g. `model.state_dict()`).
+
+    A value without a shape (not a tensor) counts as mis-shaped, reported by its type name.
+    Keys for which `tolerated(key)` is true never make the report fail.
+    """
+    report = StateDictReport()
+    for key, ref in expected.items():
+        want = tuple(getattr(ref, "shape", ref))
+        if key not in state:
+            (report.tolerated if tolerated(key) else report.missing).append(key)
+            continue
+        val = state[key]
+        got = tuple(val.shape) if hasattr(val, "shape") else type(val).__name__
+        if got == want:
+            report.matched += 1
+        elif tolerated(key):
+            report.tolerated.append(key)
+        else:
+            report.mismatched.append((key, want, got))
+    for key in state:
+        if key not in expected:
+            (report.tolerated if tolerated(key) else report.unexpected).append(key)
+    return report
