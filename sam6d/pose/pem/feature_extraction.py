@@ -251,11 +251,10 @@ class ViTEncoder(nn.Module):
             starts = tqdm(starts, desc="template features", unit="chunk")
         rows, feats = [], []
         for s in starts:
-            used = torch.unique(view[(view >= s) & (view < s + chunk)])           # views with sampled points
-            if not used.numel():
-                continue
             sel = torch.nonzero((view >= s) & (view < s + chunk))[:, 0]
-            local = torch.searchsorted(used, view[sel])                          # index into `used`
+            if not sel.numel():
+                continue
+            used, local = torch.unique(view[sel], return_inverse=True)          # views with sampled points
             rows.append(sel)
             feats.append(self.rgb_net.features_at(tem_rgb[used], local, pix[sel]))
         rows_t, feats_t = torch.cat(rows), torch.cat(feats)
