@@ -10,6 +10,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
+
 from .errors import name_list
 
 _LIST_LIMIT = 10
@@ -71,3 +73,15 @@ def compare_state_dict(expected: Mapping[str, Any], state: Mapping[str, Any],
         if key not in expected:
             (report.tolerated if tolerated(key) else report.unexpected).append(key)
     return report
+
+
+def state_hash(weights) -> str:
+    """Short content hash of a module's state_dict or of a state_dict (names and bytes), for cache keys
+    of weights that come from memory rather than from a file."""
+    import hashlib
+    h = hashlib.sha1()
+    state = weights.state_dict() if hasattr(weights, "state_dict") else weights
+    for key, value in state.items():
+        h.update(key.encode())
+        h.update(value.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()[:16]

@@ -160,6 +160,29 @@ def weights_path(name: str, directory: str | Path | None = None, *,
     return path
 
 
+def resolve_weights(name: str, explicit: str | Path | None = None, directory: str | Path | None = None) -> Path:
+    """The checkpoint a backend loads: ``explicit`` when given, else the registered file ``name``.
+
+    Raises :class:`WeightsMissing` naming the file and where it is published when it is not there.
+    """
+    if explicit is None:
+        return weights_path(name, directory)
+    path = Path(explicit).expanduser()
+    if not path.is_file():
+        entry = _lookup(name, None)
+        raise WeightsMissing(f"{entry.description}: checkpoint '{path}' not found; pass an existing file, or none "
+                             f"to use '{entry.filename}' from the weights directory (`sam6d weights download "
+                             f"{entry.name}`; published at {entry.source})")
+    return path
+
+
+def file_key(path: str | Path) -> str:
+    """Cache-key part for a weights file: resolved path, size and modification time."""
+    path = Path(path)
+    st = path.stat()
+    return f"{path.resolve()}:{st.st_size}:{int(st.st_mtime)}"
+
+
 # ----------------------------------------------------------------------------------------- checking
 @dataclass(frozen=True)
 class WeightsStatus:
