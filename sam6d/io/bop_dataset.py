@@ -57,6 +57,9 @@ def _image_size(path: Path) -> tuple[int, int]:
         raise InputError(f"cannot read image '{path}' ({e}); it is not a readable image") from e
 
 
+# BOP19: ground truth less than 10 % visible is not a target and is not counted in recall.
+VISIB_MIN = 0.1
+
 @dataclass
 class BopGt:
     """One annotated instance: R (3,3) object->camera, t (3,) metres, gt_index = position in scene_gt."""
@@ -294,7 +297,7 @@ class BopDataset:
                 self._targets = self._targets_from_gt()
         return list(self._targets)
 
-    def _targets_from_gt(self, min_visib: float = 0.1) -> list[BopTarget]:
+    def _targets_from_gt(self, min_visib: float = VISIB_MIN) -> list[BopTarget]:
         out = []
         for s in self.scene_ids():
             _, gts, infos = self._scene(s)
