@@ -40,6 +40,12 @@ def test_missing_checkpoint_names_file_folder_and_source(tmp_path, monkeypatch):
         PemPoseEstimator(PemEstimatorConfig(precision="int8"), model=torch.nn.Linear(1, 1))
 
 
+def test_missing_explicit_checkpoint_names_the_path(tmp_path):
+    missing = tmp_path / "my-pem.pth"
+    with pytest.raises(WeightsMissing, match="my-pem.pth"):
+        PemPoseEstimator(PemEstimatorConfig(checkpoint=str(missing)))
+
+
 def test_onboarding_stores_template_points_on_the_object(pem_pipeline, tiny_scene, tmp_path):
     objects, _ = tiny_scene
     tpl = pem_pipeline.onboard(objects[0], cache_dir=tmp_path)
@@ -58,6 +64,12 @@ def test_onboarding_stores_template_points_on_the_object(pem_pipeline, tiny_scen
     assert (span > 0.9 * full).all()
     again = pem_pipeline.onboard(objects[0], cache_dir=tmp_path)     # from the cache
     assert np.array_equal(again.extras[EXTRA_KEY]["dense_fo"], ex["dense_fo"].astype(np.float32))
+    # the per-frame memo key is computed once, survives the cache and equals the one computed on demand
+    from sam6d.pose.pem.estimator import _object_key
+    assert str(again.extras[EXTRA_KEY]["key"]) == ex["key"] == _object_key(tpl, ex)
+    est = pem_pipeline.pose_estimator
+    del ex["key"]                                        # an older cache: computed as before
+    assert est._object(again) is est._object(tpl)
 
 
 def test_pipeline_poses_every_detection_deterministically(pem_pipeline, tiny_scene):

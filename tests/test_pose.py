@@ -65,6 +65,19 @@ def test_diverse_top_skips_near_duplicates():
     score = torch.tensor([0.9, 0.8, 0.7, 0.6])
     keep = diverse_top(R, t, score, 3, min_deg=10, min_trans=0.01)
     assert keep.tolist() == [0, 2, 3]          # 1 duplicates 0
+    if torch.cuda.is_available():             # hypotheses on the GPU: same choice, on their device
+        on_gpu = diverse_top(R.cuda(), t.cuda(), score.cuda(), 3, min_deg=10, min_trans=0.01)
+        assert on_gpu.device.type == "cuda" and on_gpu.tolist() == [0, 2, 3]
+
+
+def test_grid_to_moves_every_tensor_once():
+    rng = np.random.default_rng(0)
+    pts = rng.normal(0, 0.05, (200, 3)).astype(np.float32)
+    grid = ModelPointGrid.build(pts, pts, np.abs(pts), 0.2, resolution=8)
+    assert grid.to("cpu") is grid
+    moved = grid.to("meta")
+    assert all(getattr(moved, k).device.type == "meta" for k in ("points", "normals", "colors", "index", "origin"))
+    assert moved.cell == grid.cell and grid.points.device.type == "cpu"
 
 
 def test_estimator_recovers_pose_from_a_true_mask(renderer, tiny_scene, tiny_templates):

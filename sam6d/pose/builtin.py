@@ -56,7 +56,7 @@ def diverse_top(R: torch.Tensor, t: torch.Tensor, score: torch.Tensor, k: int, m
     cos_min = math.cos(math.radians(min_deg))
     Ro, to = R[order], t[order]
     cos = ((torch.einsum("aij,bij->ab", Ro, Ro) - 1) / 2)              # cos of relative angle
-    near = (cos > cos_min) & (torch.cdist(to, to) < min_trans)
+    near = ((cos > cos_min) & (torch.cdist(to, to) < min_trans)).cpu()     # the loop below runs on the CPU
     keep: list[int] = []
     suppressed = torch.zeros(len(order), dtype=torch.bool)
     for i in range(len(order)):
@@ -66,7 +66,7 @@ def diverse_top(R: torch.Tensor, t: torch.Tensor, score: torch.Tensor, k: int, m
         if len(keep) == k:
             break
         suppressed |= near[i]
-    return order[torch.tensor(keep, dtype=torch.long)]
+    return order[torch.tensor(keep, dtype=torch.long, device=order.device)]
 
 
 def prepare_pose_grid(templates: ObjectTemplates, config: BuiltinPoseConfig = BuiltinPoseConfig()) -> ModelPointGrid:
@@ -129,11 +129,9 @@ class BuiltinPoseEstimator:
         self.config = config
         self.device = torch.device(device)
 
-    def prepare(self, templates: ObjectTemplates) -> None:
-        prepare_pose_grid(templates, self.config)
-
-    def _grid(self, templates: ObjectTemplates) -> ModelPointGrid:
-        return prepare_pose_grid(templates, self.config)    # zero-copy view of the stored arrays
+    def prepare(self, templates: ObjectTemplates) -> ModelPointGrid:
+        """The object's model point grid (CPU, a zero-copy view of ``templates.extras``), built once."""
+        return prepare_pose_grid(templates, self.config)
 
     def __call__(self, obs: Observation, detections: Detections,
                  templates: dict[int, ObjectTemplates]) -> PoseEstimates:
@@ -159,7 +157,7 @@ class BuiltinPoseEstimator:
         """
         cfg = self.config
         diameter = tpl.object.diameter
-        grid = self._grid(tpl)
+        grid = self.prepare(tpl).to(self.device)
         results: list = [None] * len(masks)
         samples, active = [], []
         for d, mask in enumerate(masks):
@@ -210,9 +208,9 @@ class BuiltinPoseEstimator:
                                      self.device)
         if sample is None:
             return int(np.argmax(poses.scores))
+        grid = self.prepare(tpl).to(self.device)
         fit = pose_fitness(torch.from_numpy(poses.R).to(self.device), torch.from_numpy(poses.t).to(self.device),
-                           *sample, self._grid(tpl), tpl.object.diameter, *frame_tensors(obs, self.device),
-                           self.config.fitness)
+                           *sample, grid, tpl.object.diameter, *frame_tensors(obs, self.device), self.config.fitness)
         return int(torch.argmax(fit["fitness"]))
 
     def initial_hypotheses(self, obs: torch.Tensor, tpl: ObjectTemplates, grid: ModelPointGrid
@@ -228,7 +226,7 @@ class BuiltinPoseEstimator:
         Rv = torch.from_numpy(np.asarray(tpl.rotations, np.float32))
         R = (align.cpu()[None, None] @ Rz[None] @ Rv[:, None]).reshape(-1, 3, 3).to(obs)
         # place each hypothesis so that the mean of its camera-facing surface meets the centroid
-        step = max(1, grid.points.shape[0] // 500)
+        step = max(1, grid.points.shape[0] // self.config.fitness.free_space_points)
         pts, nrm = grid.points[::step].to(obs), grid.normals[::step].to(obs)
         facing = ((torch.einsum("hij,pj->hpi", R, nrm) @ ray) < 0).float()
         m_vis = (facing @ pts) / facing.sum(1, keepdim=True).clamp_min(1)

@@ -49,6 +49,14 @@ class ModelPointGrid:
         return cls(*(torch.from_numpy(np.asarray(a[k])) for k in ("points", "normals", "colors", "index", "origin")),
                    float(a["cell"]))
 
+    def to(self, device: str | torch.device) -> "ModelPointGrid":
+        """The grid with all its tensors on ``device`` (this grid itself when they already are)."""
+        device = torch.device(device)
+        if self.points.device == device:
+            return self
+        return ModelPointGrid(self.points.to(device), self.normals.to(device), self.colors.to(device),
+                              self.index.to(device), self.origin.to(device), self.cell)
+
     def lookup(self, q: torch.Tensor, candidates: int | None = None) -> torch.Tensor:
         """Model-frame queries (..., 3) -> index (...,) of the nearest of the cell's candidate points.
 

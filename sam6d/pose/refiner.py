@@ -38,7 +38,7 @@ class DepthIcpRefiner:
         R_out, t_out, s_out = poses.R.copy(), poses.t.copy(), poses.pose_scores.copy()
         for i in range(len(poses)):
             tpl = templates[int(poses.object_ids[i])]
-            grid = prepare_pose_grid(tpl)
+            grid = prepare_pose_grid(tpl).to(self.device)
             diameter = tpl.object.diameter
             sample = sampled_observation(obs, poses.masks[i], diameter, self._points_config, cfg.points, self.device)
             if sample is None:

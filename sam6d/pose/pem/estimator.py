@@ -7,20 +7,18 @@ of ``chunk_size`` instances so memory stays bounded whatever their number.
 """
 from __future__ import annotations
 
-import contextlib
 from collections import OrderedDict
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from ...errors import InputError
+from ...precision import autocast, check_precision, torch_dtype
 from ...types import Detections, ObjectTemplates, Observation, PoseEstimates
 
 EXTRA_KEY = "pem"
 _MAX_PREPARED = 8        # objects whose network-side template tensors stay in memory
-_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
 @dataclass(frozen=True)
@@ -39,11 +37,6 @@ class PemEstimatorConfig:
     seed: int = 1
 
 
-def _checkpoint_key(path: Path) -> str:
-    st = path.stat()
-    return f"{path.resolve()}:{st.st_size}:{int(st.st_mtime)}"
-
-
 class PemPoseEstimator:
     """Pose stage of the presets that use the official PEM. Call with (observation, detections, {id: templates}).
 
@@ -56,26 +49,23 @@ class PemPoseEstimator:
 
     def __init__(self, config: PemEstimatorConfig = PemEstimatorConfig(), device: str | torch.device = "cpu",
                  model: torch.nn.Module | None = None):
-        if config.precision not in _DTYPES:
-            raise InputError(f"unknown precision '{config.precision}'; use one of {', '.join(_DTYPES)}")
+        check_precision(config.precision, "precision")
         if config.chunk_size < 1:
             raise InputError(f"chunk_size must be >= 1, got {config.chunk_size}")
         self.config = config
         self.device = torch.device(device)
         if model is None:
-            from ...weights import weights_path
+            from ...weights import file_key, resolve_weights
             from .checkpoint import load_pem_checkpoint
-            path = Path(config.checkpoint) if config.checkpoint else weights_path("sam6d-pem", config.weights_dir)
-            if not path.is_file():
-                raise InputError(f"PEM checkpoint '{path}' not found; pass an existing file or put "
-                                 "sam-6d-pem-base.pth in the weights directory")
+            path = resolve_weights("sam6d-pem", config.checkpoint or None, config.weights_dir)
             model = load_pem_checkpoint(path)
-            self._model_key = _checkpoint_key(path)
+            self._model_key = file_key(path)
         else:
-            self._model_key = "module:" + _state_hash(model)
+            from ...state_dict import state_hash
+            self._model_key = "module:" + state_hash(model)
         self.model = model.to(self.device).eval()
         if config.precision != "float32":
-            cast_matmul_weights(self.model, _DTYPES[config.precision])
+            cast_matmul_weights(self.model, torch_dtype(config.precision))
         self._prepared: OrderedDict[str, tuple] = OrderedDict()
 
     @property
@@ -86,14 +76,12 @@ class PemPoseEstimator:
                 f"{c.seed}")
 
     def _autocast(self):
-        dtype = _DTYPES[self.config.precision]
-        if dtype == torch.float32:
-            return contextlib.nullcontext()
-        return torch.autocast(self.device.type, dtype=dtype)
+        return autocast(self.device.type, self.config.precision)
 
     # --- per object -------------------------------------------------------------------------
     def prepare(self, templates: ObjectTemplates) -> None:
-        """Template features of one object, stored in ``templates.extras["pem"]`` (cached on disk)."""
+        """Template features of one object, stored in ``templates.extras["pem"]`` (cached on disk):
+        dense_po (2048, 3) m, dense_fo (2048, C) and key, their memo key (see :func:`_object_key`)."""
         from .preprocess import prepare_templates
         gen = torch.Generator().manual_seed(self.config.seed)
         rgb, pts, choose = prepare_templates(templates, generator=gen, n_points=self.config.n_template_points)
@@ -101,19 +89,16 @@ class PemPoseEstimator:
             dense_po, dense_fo = self.model.feature_extraction.object_features(
                 rgb.to(self.device), pts.to(self.device), choose.to(self.device),
                 npoint=self.config.n_object_points)
-        templates.extras[EXTRA_KEY] = {"dense_po": dense_po[0].float().cpu().numpy(),
-                                       "dense_fo": dense_fo[0].float().cpu().numpy()}
+        ex = {"dense_po": dense_po[0].float().cpu().numpy(), "dense_fo": dense_fo[0].float().cpu().numpy()}
+        ex["key"] = _object_key(templates, ex)
+        templates.extras[EXTRA_KEY] = ex
 
     def _object(self, templates: ObjectTemplates):
         """Object-side network work and CAD samples, memoised by the object and its template features."""
-        import hashlib
         if EXTRA_KEY not in templates.extras:
             self.prepare(templates)
         ex = templates.extras[EXTRA_KEY]
-        h = hashlib.sha1(templates.object.content_hash().encode())
-        for name in ("dense_po", "dense_fo"):
-            h.update(np.ascontiguousarray(ex[name], np.float32).tobytes())
-        key = h.hexdigest()
+        key = str(ex["key"]) if "key" in ex else _object_key(templates, ex)
         if key in self._prepared:
             self._prepared.move_to_end(key)
         else:
@@ -198,13 +183,13 @@ def run_chunked(model: torch.nn.Module, batch: dict[str, torch.Tensor], model_pt
     return torch.cat(Rs).numpy(), torch.cat(ts).numpy(), torch.cat(ss).numpy()
 
 
-def _state_hash(model: torch.nn.Module) -> str:
+def _object_key(templates: ObjectTemplates, ex: dict) -> str:
+    """Memo key of an object's network-side tensors: sha1 of the mesh and its template features."""
     import hashlib
-    h = hashlib.sha1()
-    for k, v in model.state_dict().items():
-        h.update(k.encode())
-        h.update(v.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()[:16]
+    h = hashlib.sha1(templates.object.content_hash().encode())
+    for name in ("dense_po", "dense_fo"):
+        h.update(np.ascontiguousarray(ex[name], np.float32).tobytes())
+    return h.hexdigest()
 
 
 def _model_points(templates: ObjectTemplates, n: int, seed: int) -> np.ndarray:

@@ -140,14 +140,12 @@ class CoarsePointMatching(nn.Module):
         f = self.in_proj(feats)
         return torch.cat([self.bg_token.expand(f.shape[0], -1, -1).to(f.dtype), f], dim=1)
 
-    def forward(self, tokens_m: torch.Tensor, geo_m: torch.Tensor, tokens_o: torch.Tensor, geo_o: torch.Tensor,
-                return_all: bool = False) -> torch.Tensor | list[torch.Tensor]:
-        f1, f2, out = tokens_m, tokens_o, []
-        for i, block in enumerate(self.transformers):
+    def forward(self, tokens_m: torch.Tensor, geo_m: torch.Tensor, tokens_o: torch.Tensor,
+                geo_o: torch.Tensor) -> torch.Tensor:
+        f1, f2 = tokens_m, tokens_o
+        for block in self.transformers:
             f1, f2 = block(f1, geo_m, f2, geo_o)
-            if return_all or i == len(self.transformers) - 1:
-                out.append(feature_similarity(self.out_proj(f1), self.out_proj(f2), self.temp))
-        return out if return_all else out[-1]
+        return feature_similarity(self.out_proj(f1), self.out_proj(f2), self.temp)
 
 
 class FinePointMatching(nn.Module):
@@ -170,14 +168,11 @@ class FinePointMatching(nn.Module):
         return torch.cat([self.bg_token.expand(f.shape[0], -1, -1).to(f.dtype), f], dim=1)
 
     def forward(self, tokens_m: torch.Tensor, geo_m: torch.Tensor, fps_idx_m: torch.Tensor,
-                tokens_o: torch.Tensor, geo_o: torch.Tensor, fps_idx_o: torch.Tensor,
-                return_all: bool = False) -> torch.Tensor | list[torch.Tensor]:
-        f1, f2, out = tokens_m, tokens_o, []
-        for i, block in enumerate(self.transformers):
+                tokens_o: torch.Tensor, geo_o: torch.Tensor, fps_idx_o: torch.Tensor) -> torch.Tensor:
+        f1, f2 = tokens_m, tokens_o
+        for block in self.transformers:
             f1, f2 = block(f1, geo_m, fps_idx_m, f2, geo_o, fps_idx_o)
-            if return_all or i == len(self.transformers) - 1:
-                out.append(feature_similarity(self.out_proj(f1), self.out_proj(f2), self.temp))
-        return out if return_all else out[-1]
+        return feature_similarity(self.out_proj(f1), self.out_proj(f2), self.temp)
 
 
 @dataclass
@@ -335,11 +330,10 @@ class PoseEstimationModel(nn.Module):
         c_logits, cp = self.coarse(obs, obj, model_n, generator=generator, uniforms=uniforms,
                                    sample_idx=coarse_sample_idx, return_details=return_details)
         f_logits, fp, f_extra = self.fine(obs, obj, model_n, cp.R, cp.t, return_details=return_details)
-        fine_ok = fp.valid if fp.valid is not None else torch.ones_like(cp.valid)
-        valid = cp.valid & fine_ok
+        valid = cp.valid & fp.valid
         # no fine foreground: keep the coarse hypothesis (its score stays the fine score, 0)
-        pred_R = torch.where(fine_ok[:, None, None], fp.R, cp.R)
-        pred_t = torch.where(fine_ok[:, None], fp.t, cp.t) * scale[:, None]
+        pred_R = torch.where(fp.valid[:, None, None], fp.R, cp.R)
+        pred_t = torch.where(fp.valid[:, None], fp.t, cp.t) * scale[:, None]
         out: dict[str, Any] = {"pred_R": pred_R, "pred_t": pred_t, "pred_pose_score": fp.score,
                                "init_R": cp.R, "init_t": cp.t, "valid": valid}
         if return_details:

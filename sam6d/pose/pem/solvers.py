@@ -41,8 +41,8 @@ class FinePose:
     R: torch.Tensor
     t: torch.Tensor
     score: torch.Tensor
+    valid: torch.Tensor
     details: dict[str, torch.Tensor] | None = None
-    valid: torch.Tensor | None = None
 
 
 def weighted_procrustes(src: torch.Tensor, ref: torch.Tensor, weights: torch.Tensor | None = None,
