@@ -10,6 +10,7 @@ the per-image write time (PNG + JSON), and the end-to-end seconds per image.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -45,8 +46,8 @@ def main() -> int:
     cfg = SynthConfig(n_scenes=args.scenes, images_per_scene=args.images_per_scene, n_distractors=args.distractors,
                       width=args.width, height=args.height, noise=args.noise)
     renderer = make_renderer(args.renderer)
-    warm = build_scene(objects, 10_000, SynthConfig(**{**cfg.__dict__, "images_per_scene": 1}))
-    render_scene(warm, SynthConfig(**{**cfg.__dict__, "images_per_scene": 1}), renderer)   # context, uploads
+    one = dataclasses.replace(cfg, images_per_scene=1)
+    render_scene(build_scene(objects, 10_000, one), one, renderer)   # context, uploads
 
     physics, steps, render, write = [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:

@@ -245,3 +245,41 @@ def test_real_bop_folder_ground_truth(tmp_path):
             for i, img in enumerate(images) for g in img.gt if g.visib_fract >= 0.1]
     res = score_coco(ds, dets, "bbox")
     assert res["mAP"] == pytest.approx(1.0) and res["n_images"] == 2 and res["gt"] == "modal (bbox_visib)"
+
+
+@pytest.mark.parametrize("backend", ["auto", "torch"])
+def test_vsd_renders_each_pose_once_and_matches_pairwise_vsd_error(backend):
+    from sam6d.eval.bop_scoring import VSD_THETAS, _ObjectCache, _vsd_matrix, score_image
+    from sam6d.eval.vsd import VSD_TAUS, image_distance, vsd_error
+    from sam6d.onboarding.renderer import make_renderer
+    r = make_renderer(backend)
+    ds = make_dataset()
+    img = ds.image(0, 0)
+    img.depth_map = _scene_depth(r, ds, img)[0]
+    gts = [g for g in img.gt if g.obj_id == 2]
+    rng = np.random.default_rng(1)
+    rows = [{"score": 0.9 - 0.1 * k, "R": g.R @ rz(a), "t": g.t + d}
+            for k, (g, a, d) in enumerate([(gts[0], 0, [0, 0, 0]), (gts[1], 8, [0.004, 0, 0.003]),
+                                           (gts[2], 25, [0.0, 0.01, -0.01]), (gts[0], 0, [0.2, 0, 0]),
+                                           (gts[1], 0, [0, 0, 0.02]), (gts[2], rng.uniform(0, 90), [0, 0, 0])])]
+    R_e, t_e = np.stack([x["R"] for x in rows]), np.stack([x["t"] for x in rows])
+    model, diameter = ds.object_model(2), ds.models[2].diameter
+    pair = np.stack([np.stack([vsd_error(R_e[e], t_e[e], g.R, g.t, img.depth_map, K, model, diameter, VSD_TAUS,
+                                         renderer=r) for g in gts]) for e in range(len(rows))])
+    calls = []
+
+    class Counting:
+        name = r.name
+
+        def render(self, *a, **k):
+            calls.append(1)
+            return r.render(*a, **k)
+    once = _vsd_matrix(image_distance(img.depth_map, K), K, model, R_e, t_e, np.stack([g.R for g in gts]),
+                       np.stack([g.t for g in gts]), diameter, 0.015, Counting())
+    assert len(calls) == len(rows) + len(gts)                        # one render per pose, not per pair
+    assert pair.shape == (6, 3, len(VSD_TAUS)) and 0 < pair.mean() < 1
+    assert np.array_equal(once, pair)
+    counted = np.array([g.visib_fract >= 0.1 for g in gts])
+    rec = score_image(ds, 0, 0, {2: len(rows)}, {2: rows}, ("vsd",), r, _ObjectCache(ds, 0.01))[2]
+    expected = [[greedy_match(pair[:, :, k], th, counted) for th in VSD_THETAS] for k in range(len(VSD_TAUS))]
+    assert rec["vsd"].tolist() == expected

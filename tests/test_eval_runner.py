@@ -24,12 +24,7 @@ def two_scenes(tmp_path_factory):
     for s in range(2):
         objs, ims = make_demo_images(DemoSceneConfig(n_images=1, width=160, height=120, fx=143, fy=143,
                                                      n_distractors=1, instances=(1, 2), seed=s))
-        tmp = root.parent / f"tmp{s}"
-        write_bop_scene(tmp, objs, ims)
-        (root / "test").mkdir(parents=True, exist_ok=True)
-        shutil.move(str(tmp / "test" / "000000"), str(root / "test" / f"{s:06d}"))
-        if not (root / "models").exists():
-            shutil.move(str(tmp / "models"), str(root / "models"))
+        write_bop_scene(root, objs, ims, scene_id=s)
     return root
 
 
@@ -83,6 +78,22 @@ def test_resume_skips_finished_images(first_run, two_scenes, tmp_path):
     with pytest.raises(InputError, match="another run"):
         run_dataset(two_scenes, run, objects=[2], preset="builtin", method="other", progress=False,
                     score=False, overrides=FAST)
+
+
+def test_finished_run_builds_no_pipeline(first_run, two_scenes, tmp_path, monkeypatch):
+    from sam6d.pipeline import SAM6D
+    out, paths = first_run
+    run = tmp_path / "done"
+    shutil.copytree(out, run)
+
+    def refuse(*a, **k):
+        raise AssertionError("nothing is left to run: the pipeline must not be built")
+    monkeypatch.setattr(SAM6D, "from_preset", staticmethod(refuse))
+    again = run_dataset(two_scenes, run, objects=[2], scenes=[], progress=False, score=False, overrides=FAST)
+    assert again["n_run"] == 0 and again["n_images"] == 2                 # empty scenes = all scenes
+    assert again["csv"].read_text() == paths["csv"].read_text()
+    one = run_dataset(two_scenes, run, objects=[2], scenes=[1], progress=False, score=False, overrides=FAST)
+    assert one["n_images"] == 1 and {r["scene_id"] for r in read_bop_results_csv(one["csv"])} == {1}
 
 
 def test_process_pool_matches_single_process(first_run, two_scenes, tmp_path):

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..geometry.boxes import mask_bbox_xywh
 from ..geometry.transforms import look_at_rotation, rotation_about_axis
 from ..types import ObjectModel
 from . import procedural
@@ -35,12 +36,25 @@ class GroundTruthInstance:
     object_id: int
     R: np.ndarray          # (3, 3) object -> camera
     t: np.ndarray          # (3,) metres
-    visib_fract: float
-    px_count_all: int
-    px_count_visib: int
-    bbox_visib: list[int]  # x, y, w, h
     mask: np.ndarray       # (H, W) bool, full (amodal) mask
     mask_visib: np.ndarray  # (H, W) bool, visible mask
+
+    @property
+    def px_count_all(self) -> int:
+        return int(self.mask.sum())
+
+    @property
+    def px_count_visib(self) -> int:
+        return int(self.mask_visib.sum())
+
+    @property
+    def visib_fract(self) -> float:
+        return self.px_count_visib / max(self.px_count_all, 1)
+
+    @property
+    def bbox_visib(self) -> list[int]:
+        """[x, y, w, h] of the visible mask; [-1, -1, -1, -1] when not visible."""
+        return mask_bbox_xywh(self.mask_visib)
 
 
 @dataclass
@@ -103,40 +117,38 @@ def make_demo_images(config: DemoSceneConfig = DemoSceneConfig(), renderer=None,
         gt = []
         for k, m in enumerate(targets):
             alone = render_views(renderer, m, R_cam[:, k + 1], t_cam[:, k + 1], K, config.width, config.height)
-            full = int(alone.mask[0].sum())
-            vis_mask = scene.instance[0] == k + 1
-            vis = int(vis_mask.sum())
-            ys, xs = np.nonzero(vis_mask)
-            bbox = [int(xs.min()), int(ys.min()), int(np.ptp(xs) + 1), int(np.ptp(ys) + 1)] if vis else [-1, -1, -1, -1]
             gt.append(GroundTruthInstance(m.object_id, R_cam[0, k + 1].astype(np.float32),
-                                          t_cam[0, k + 1].astype(np.float32), vis / max(full, 1), full, vis, bbox,
-                                          alone.mask[0].astype(bool), vis_mask))
+                                          t_cam[0, k + 1].astype(np.float32), alone.mask[0].astype(bool),
+                                          scene.instance[0] == k + 1))
         rgb = np.clip(scene.rgb[0].astype(np.float32) + rng.normal(0, 2.0, scene.rgb[0].shape), 0, 255).astype(np.uint8)
-        depth = _noisy_depth(scene.depth[0], rng, config)
+        depth = noisy_depth(scene.depth[0], rng, config.depth_noise_m, config.dropout)
         images.append(DemoImage(rgb, depth, K, gt))
     return objects, images
 
 
-def _noisy_depth(depth: np.ndarray, rng: np.random.Generator, config: DemoSceneConfig) -> np.ndarray:
-    """RealSense-like depth: z^2-growing noise, 1 mm quantisation, random and edge dropouts."""
+def noisy_depth(depth: np.ndarray, rng: np.random.Generator, sigma: float, dropout: float) -> np.ndarray:
+    """RealSense-like (H, W) depth m: noise of ``sigma`` m at 0.7 m growing with z^2, 1 mm quantisation,
+    random dropouts (fraction ``dropout``) and edge dropouts; float32, 0 = missing."""
     d = depth.astype(np.float64)
     valid = d > 0
-    d = d + rng.normal(0, 1, d.shape) * config.depth_noise_m * (d / 0.7) ** 2
+    d = d + rng.normal(0, 1, d.shape) * sigma * (d / 0.7) ** 2
     d = np.round(d * 1000) / 1000
     gy, gx = np.gradient(depth.astype(np.float64))
     edge = np.hypot(gx, gy) > 0.01
-    drop = (rng.random(d.shape) < config.dropout) | (edge & (rng.random(d.shape) < 0.5))
+    drop = (rng.random(d.shape) < dropout) | (edge & (rng.random(d.shape) < 0.5))
     d[~valid | drop] = 0
     return d.astype(np.float32)
 
 
-def write_bop_scene(out_dir: str | Path, objects: list[ObjectModel], images: list[DemoImage]) -> Path:
-    """Write the images as BOP scene 0 (the ``sam6d synth`` writer: masks, gt_info, targets, models)."""
+def write_bop_scene(out_dir: str | Path, objects: list[ObjectModel], images: list[DemoImage],
+                    scene_id: int = 0) -> Path:
+    """Write the images as BOP scene ``scene_id`` (the ``sam6d synth`` writer: masks, gt_info, models, and
+    targets of every scene on disk)."""
     from .bop_writer import SynthImage, SynthInstance, write_models, write_scene, write_targets
     write_models(out_dir, objects)
     frames = [SynthImage(img.rgb, img.depth, img.K,
                          [SynthInstance(g.object_id, g.R, g.t, g.mask, g.mask_visib) for g in img.gt])
               for img in images]
-    scene = write_scene(out_dir, 0, frames, depth_scale=1.0)    # the demo depth is already 1 mm quantised
+    scene = write_scene(out_dir, scene_id, frames, depth_scale=1.0)    # the demo depth is already 1 mm quantised
     write_targets(out_dir)
     return scene

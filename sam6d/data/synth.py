@@ -217,7 +217,7 @@ def render_scene(layout: SceneLayout, config: SynthConfig, renderer, on_image=No
     """``config.images_per_scene`` images of a settled pile with ground truth for its targets
     (``on_image()`` is called after each image, e.g. to advance a progress bar)."""
     from ..onboarding.renderer import render_views
-    from .demo_scene import _noisy_depth
+    from .demo_scene import noisy_depth
     rng, K, W, H = layout.rng, config.K(), config.width, config.height
     V = config.images_per_scene
     R_wc, eyes = _cameras(layout, config, V)
@@ -239,7 +239,7 @@ def render_scene(layout: SceneLayout, config: SynthConfig, renderer, on_image=No
         rgb *= rng.uniform(0.75, 1.15) * rng.uniform(0.95, 1.05, 3)
         if config.noise:
             rgb += rng.normal(0, 2.0, rgb.shape)
-            depth = _noisy_depth(scene.depth[0], rng, config)
+            depth = noisy_depth(scene.depth[0], rng, config.depth_noise_m, config.dropout)
         else:
             depth = scene.depth[0].astype(np.float32)
         instances = [SynthInstance(layout.models[k].object_id, R_cam[v, k], t_cam[v, k], full[k - 1][v], inst == k)

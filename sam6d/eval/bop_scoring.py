@@ -16,18 +16,24 @@ from typing import Iterable
 import numpy as np
 
 from ..errors import InputError
+from ..io.bop_dataset import VISIB_MIN
 from .pose_errors import SymmetricPoints, mspd_matrix, mssd_matrix
 from .symmetry import symmetry_transforms
-from .vsd import VSD_DELTA, VSD_TAUS, vsd_error
+from .vsd import VSD_DELTA, VSD_TAUS, image_distance, render_distance, vsd_from_renders
 
 __all__ = ["score_bop19", "score_image", "greedy_match", "MSSD_THRESHOLDS", "MSPD_THRESHOLDS",
-           "VSD_THETAS", "VISIB_GT_MIN", "ALL_METRICS"]
+           "VSD_THETAS", "ALL_METRICS"]
 
 MSSD_THRESHOLDS = np.round(np.arange(0.05, 0.501, 0.05), 2)   # x object diameter
 MSPD_THRESHOLDS = np.arange(5.0, 50.01, 5.0)                  # px at a 640-pixel-wide image
 VSD_THETAS = np.round(np.arange(0.05, 0.501, 0.05), 2)        # correctness thresholds on e_VSD
-VISIB_GT_MIN = 0.1
 ALL_METRICS = ("vsd", "mssd", "mspd")
+_THRESHOLDS = {"mssd": MSSD_THRESHOLDS, "mspd": MSPD_THRESHOLDS, "vsd": VSD_THETAS}
+
+
+def _curve_shape(metric: str) -> tuple[int, ...]:
+    """Shape of a metric's counts: (thresholds,), or (taus, thetas) for VSD."""
+    return (len(VSD_TAUS), len(VSD_THETAS)) if metric == "vsd" else (len(_THRESHOLDS[metric]),)
 
 
 def greedy_match(errors: np.ndarray, threshold: float, counted: np.ndarray) -> int:
@@ -66,18 +72,21 @@ class _ObjectCache:
 def score_image(dataset, scene_id: int, im_id: int, targets: dict[int, int], ests: dict[int, list[dict]],
                 metrics: Iterable[str], renderer=None, cache: _ObjectCache | None = None,
                 vsd_delta: float = VSD_DELTA) -> dict[int, dict]:
-    """Counts of one image: {obj_id: {"n_gt": int, "mssd": (10,), "mspd": (10,), "vsd": (10 tau, 10 theta)}}."""
+    """Counts of one image: {obj_id: {"n_gt": int, "mssd": (10,), "mspd": (10,), "vsd": (10 tau, 10 theta)}}.
+
+    VSD renders every estimate and GT pose once (in its own region) and the test distance once."""
     cache = cache or _ObjectCache(dataset, 0.01)
     img = dataset.image(scene_id, im_id)
     depth = img.depth() if "vsd" in metrics else None
+    dist_test = None
     out = {}
     for obj_id, n_top in sorted(targets.items()):
         gts = [g for g in img.gt if g.obj_id == obj_id]
-        counted = np.array([g.visib_fract is None or g.visib_fract >= VISIB_GT_MIN for g in gts], bool)
+        counted = np.array([g.visib_fract is None or g.visib_fract >= VISIB_MIN for g in gts], bool)
         rows = sorted(ests.get(obj_id, []), key=lambda r: -float(r["score"]))[:max(int(n_top), 0)]
         rec: dict = {"n_gt": int(counted.sum())}
         if not gts or not rows:
-            rec.update({m: np.zeros((len(VSD_TAUS), len(VSD_THETAS)) if m == "vsd" else 10, int) for m in metrics})
+            rec.update({m: np.zeros(_curve_shape(m), int) for m in metrics})
             out[obj_id] = rec
             continue
         R_e = np.stack([np.asarray(r["R"], np.float64).reshape(3, 3) for r in rows])
@@ -92,14 +101,30 @@ def score_image(dataset, scene_id: int, im_id: int, targets: dict[int, int], est
             err = mspd_matrix(R_e, t_e, R_g, t_g, cache.points(obj_id), img.K) * (640.0 / img.width)
             rec["mspd"] = np.array([greedy_match(err, th, counted) for th in MSPD_THRESHOLDS])
         if "vsd" in metrics:
-            model = cache.render_model(obj_id)
-            err = np.stack([np.stack([vsd_error(R_e[e], t_e[e], R_g[g], t_g[g], depth, img.K, model, diameter,
-                                                VSD_TAUS, vsd_delta, renderer) for g in range(len(gts))])
-                            for e in range(len(rows))])                     # (E, G, tau)
+            if dist_test is None:
+                dist_test = image_distance(depth, img.K)
+                if renderer is None:
+                    from ..onboarding.renderer import make_renderer
+                    renderer = make_renderer("auto")
+            err = _vsd_matrix(dist_test, img.K, cache.render_model(obj_id), R_e, t_e, R_g, t_g, diameter,
+                              vsd_delta, renderer)
             rec["vsd"] = np.array([[greedy_match(err[:, :, k], th, counted) for th in VSD_THETAS]
                                    for k in range(len(VSD_TAUS))])
         out[obj_id] = rec
     return out
+
+
+def _vsd_matrix(dist_test: np.ndarray, K, model, R_e, t_e, R_g, t_g, diameter: float, delta: float,
+                renderer) -> np.ndarray:
+    """(E, G, tau) VSD errors; each pose rendered once, dist_test (H, W) m of the whole image."""
+    if not diameter > 0:
+        raise InputError(f"diameter must be > 0 metres, got {diameter}")
+    K = np.asarray(K, np.float64)
+    H, W = dist_test.shape
+    est = [render_distance(model, R, t, K, W, H, renderer) for R, t in zip(R_e, t_e)]
+    gt = [render_distance(model, R, t, K, W, H, renderer) for R, t in zip(R_g, t_g)]
+    return np.stack([np.stack([vsd_from_renders(dist_test, e, g, diameter, VSD_TAUS, delta) for g in gt])
+                     for e in est])
 
 
 def _check_metrics(metrics) -> tuple[str, ...]:
@@ -164,21 +189,20 @@ def score_bop19(dataset, results: list[dict], *, metrics=ALL_METRICS, renderer=N
 
 def _summarise(totals: dict[int, dict], metrics: tuple[str, ...], avg_time: float, n_images: int) -> dict:
     n_gt = sum(t["n_gt"] for t in totals.values())
-    thresholds = {"mssd": MSSD_THRESHOLDS, "mspd": MSPD_THRESHOLDS, "vsd": VSD_THETAS}
     out: dict = {"metrics": list(metrics), "n_images": n_images, "n_targets": int(n_gt)}
     curves, ars = {}, []
     for m in metrics:
-        empty = np.zeros((len(VSD_TAUS), len(VSD_THETAS)) if m == "vsd" else len(thresholds[m]))
+        empty = np.zeros(_curve_shape(m))
         correct = sum(t[m] for t in totals.values()) if totals else empty
         recall = np.asarray(correct, np.float64) / max(n_gt, 1)
         ar = float(recall.mean())
         ars.append(ar)
         out[f"bop19_average_recall_{m}"] = ar
         if m == "vsd":
-            curves[m] = {"thresholds": thresholds[m].tolist(), "recall": recall.mean(0).tolist(),
+            curves[m] = {"thresholds": _THRESHOLDS[m].tolist(), "recall": recall.mean(0).tolist(),
                          "taus": VSD_TAUS.tolist(), "recall_grid": recall.tolist()}
         else:
-            curves[m] = {"thresholds": thresholds[m].tolist(), "recall": recall.tolist(),
+            curves[m] = {"thresholds": _THRESHOLDS[m].tolist(), "recall": recall.tolist(),
                          "unit": "x diameter" if m == "mssd" else "px (640-wide image)"}
     out["bop19_average_recall"] = float(np.mean(ars))
     out["bop19_average_time_per_image"] = avg_time

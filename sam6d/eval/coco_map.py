@@ -10,23 +10,16 @@ from __future__ import annotations
 import contextlib
 import io
 
-import numpy as np
-
 from ..errors import InputError
-from .bop_scoring import VISIB_GT_MIN
+from ..geometry.boxes import mask_bbox_xywh
+from ..io.bop_dataset import VISIB_MIN
+from ..io.rle import mask_to_compressed_rle
 
 __all__ = ["score_coco", "coco_image_id"]
 
 
 def coco_image_id(scene_id: int, im_id: int) -> int:
     return int(scene_id) * 1_000_000 + int(im_id)
-
-
-def _encode(mask: np.ndarray) -> dict:
-    from pycocotools import mask as mu
-    rle = mu.encode(np.asfortranarray(mask.astype(np.uint8)))
-    rle["counts"] = rle["counts"].decode("ascii")
-    return rle
 
 
 def _det_rle(seg: dict) -> dict:
@@ -46,18 +39,16 @@ def _gt_annotations(dataset, ann_type: str) -> tuple[list[dict], list[dict]]:
         iid = coco_image_id(scene_id, im_id)
         images.append({"id": iid, "width": img.width, "height": img.height})
         for g in img.gt:
-            crowd = int(g.visib_fract is not None and g.visib_fract < VISIB_GT_MIN)
+            crowd = int(g.visib_fract is not None and g.visib_fract < VISIB_MIN)
             ann = {"id": len(anns) + 1, "image_id": iid, "category_id": int(g.obj_id), "iscrowd": crowd}
             mask = img.mask_visib(g.gt_index) if ann_type == "segm" else None
             if ann_type == "segm":
                 if mask is None:
                     raise InputError(f"scene {scene_id} image {im_id} gt {g.gt_index} has no mask_visib file; "
                                      "segm mAP needs mask_visib/<im>_<gt>.png (use ann_type='bbox')")
-                ann["segmentation"] = _encode(mask)
+                ann["segmentation"] = mask_to_compressed_rle(mask)
                 ann["area"] = float(mask.sum())
-                ys, xs = np.nonzero(mask)
-                ann["bbox"] = ([float(xs.min()), float(ys.min()), float(np.ptp(xs) + 1), float(np.ptp(ys) + 1)]
-                               if xs.size else [0.0, 0.0, 0.0, 0.0])
+                ann["bbox"] = [float(v) for v in mask_bbox_xywh(mask)] if mask.any() else [0.0, 0.0, 0.0, 0.0]
             else:
                 box = g.bbox_visib
                 if box is None:
@@ -65,8 +56,7 @@ def _gt_annotations(dataset, ann_type: str) -> tuple[list[dict], list[dict]]:
                     if m is None:
                         raise InputError(f"scene {scene_id} image {im_id} gt {g.gt_index} has neither bbox_visib "
                                          "(scene_gt_info.json) nor a mask_visib file")
-                    ys, xs = np.nonzero(m)
-                    box = [xs.min(), ys.min(), np.ptp(xs) + 1, np.ptp(ys) + 1] if xs.size else [-1, -1, -1, -1]
+                    box = mask_bbox_xywh(m)
                 box = [float(v) for v in box]
                 if box[2] <= 0 or box[3] <= 0:      # not visible at all: nothing to detect
                     ann["iscrowd"], box = 1, [0.0, 0.0, 0.0, 0.0]

@@ -23,7 +23,7 @@ class SymmetricPoints:
     """Model points (N, 3) m and their images under the symmetries, stored coordinate-major:
     coords (3, S, N) float32 with coords[:, s, n] = R_s p_n + t_s (fast BLAS / contiguous slices)."""
 
-    def __init__(self, points: np.ndarray, syms: np.ndarray | list | None = None) -> None:
+    def __init__(self, points: np.ndarray, syms: np.ndarray | None = None) -> None:
         pts = np.asarray(points, np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
             raise InputError(f"points must be (N, 3) metres with N > 0, got {pts.shape}")
@@ -35,17 +35,8 @@ class SymmetricPoints:
             (np.einsum("sij,nj->isn", self.R, pts) + self.t.T[:, :, None]).astype(np.float32))
 
     @property
-    def sym_points(self) -> np.ndarray:
-        """(S, N, 3) float32 view of the symmetric point sets."""
-        return self.coords.transpose(1, 2, 0)
-
-    @property
     def n_syms(self) -> int:
         return int(self.R.shape[0])
-
-
-def _poses(R, t, name: str) -> tuple[np.ndarray, np.ndarray]:
-    return pose_batch(R, t, f"{name} poses")
 
 
 def _min_max(diff_sq_fn, n_rows: int, S: int, N: int) -> np.ndarray:
@@ -60,8 +51,8 @@ def _min_max(diff_sq_fn, n_rows: int, S: int, N: int) -> np.ndarray:
 
 def mssd_matrix(R_est, t_est, R_gt, t_gt, sp: SymmetricPoints) -> np.ndarray:
     """(E, G) MSSD in metres between E estimates and G GT poses of one object."""
-    R_est, t_est = _poses(R_est, t_est, "estimated")
-    R_gt, t_gt = _poses(R_gt, t_gt, "ground-truth")
+    R_est, t_est = pose_batch(R_est, t_est, "estimated poses")
+    R_gt, t_gt = pose_batch(R_gt, t_gt, "ground-truth poses")
     E, G, S, N = len(R_est), len(R_gt), sp.n_syms, len(sp.points)
     if E == 0 or G == 0:
         return np.zeros((E, G))
@@ -83,8 +74,8 @@ def mssd_matrix(R_est, t_est, R_gt, t_gt, sp: SymmetricPoints) -> np.ndarray:
 
 def mspd_matrix(R_est, t_est, R_gt, t_gt, sp: SymmetricPoints, K: np.ndarray) -> np.ndarray:
     """(E, G) MSPD in pixels between E estimates and G GT poses of one object (camera ``K``)."""
-    R_est, t_est = _poses(R_est, t_est, "estimated")
-    R_gt, t_gt = _poses(R_gt, t_gt, "ground-truth")
+    R_est, t_est = pose_batch(R_est, t_est, "estimated poses")
+    R_gt, t_gt = pose_batch(R_gt, t_gt, "ground-truth poses")
     K = np.asarray(K, np.float64)
     if K.shape != (3, 3):
         raise InputError(f"K must be (3, 3), got {K.shape}")

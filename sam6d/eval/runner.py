@@ -54,10 +54,11 @@ def read_journal(path: Path) -> dict[tuple[int, int], dict]:
 
 def _append(path: Path, entry: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = path.read_bytes() if path.is_file() else b""
-    with open(path, "ab") as f:
-        if data and not data.endswith(b"\n"):
-            f.write(b"\n")            # seal a torn line left by an interruption
+    with open(path, "ab+") as f:
+        if f.seek(0, os.SEEK_END) > 0:
+            f.seek(-1, os.SEEK_END)
+            if f.read(1) != b"\n":
+                f.write(b"\n")        # seal a torn line left by an interruption
         f.write((json.dumps(entry) + "\n").encode())
         f.flush()
         os.fsync(f.fileno())
@@ -77,18 +78,28 @@ def _check_run_record(out_dir: Path, record: dict) -> None:
         atomic_write_json(p, record, indent=1)
 
 
-def _work(dataset: BopDataset, objects: list[int] | None, scenes: list[int] | None
-          ) -> dict[int, list[tuple[int, list[int]]]]:
+def _work(dataset: BopDataset) -> dict[int, list[tuple[int, list[int]]]]:
     """{scene_id: [(im_id, [obj_ids to look for]), ...]} from the targets."""
     per_image: dict[tuple[int, int], set[int]] = {}
-    keep = set(objects) if objects else None
     for t in dataset.targets():
-        if (keep is None or t.obj_id in keep) and (scenes is None or t.scene_id in scenes):
-            per_image.setdefault((t.scene_id, t.im_id), set()).add(t.obj_id)
+        per_image.setdefault((t.scene_id, t.im_id), set()).add(t.obj_id)
     work: dict[int, list[tuple[int, list[int]]]] = {}
     for (s, i), objs in sorted(per_image.items()):
         work.setdefault(s, []).append((i, sorted(objs)))
     return work
+
+
+def _todo(out_dir: Path, work: dict) -> list[tuple[int, int, list[int]]]:
+    """The (scene_id, im_id, obj_ids) of ``work`` that no journal holds yet."""
+    todo = []
+    for s, items in sorted(work.items()):
+        done = read_journal(_journal_path(out_dir, s))
+        todo += [(s, i, objs) for i, objs in items if (s, i) not in done]
+    return todo
+
+
+def _needed(todo: list[tuple[int, int, list[int]]]) -> list[int]:
+    return sorted({o for _, _, objs in todo for o in objs})
 
 
 def _onboard(model, dataset: BopDataset, obj_ids: list[int], cache: Path, progress: bool) -> dict:
@@ -121,16 +132,12 @@ def _run_scenes(dataset: BopDataset, out_dir: Path, preset: str, work: dict, pro
     if n_threads:
         import torch
         torch.set_num_threads(n_threads)
-    todo = []
-    for s, items in sorted(work.items()):
-        done = read_journal(_journal_path(out_dir, s))
-        todo += [(s, i, objs) for i, objs in items if (s, i) not in done]
+    todo = _todo(out_dir, work)
     if not todo:
         return 0
     model = model or SAM6D.from_preset(preset, **(overrides or {}))
     if templates is None:
-        need = sorted({o for _, _, objs in todo for o in objs})
-        templates = _onboard(model, dataset, need, out_dir / "cache", progress=False)
+        templates = _onboard(model, dataset, _needed(todo), out_dir / "cache", progress=False)
     for s, i, objs in tqdm(todo, desc="images", disable=not progress, unit="img"):
         _append(_journal_path(out_dir, s), _run_image(model, dataset, templates, s, i, objs))
     return len(todo)
@@ -181,12 +188,14 @@ def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: s
     from ..pipeline import SAM6D
     ds = dataset if isinstance(dataset, BopDataset) else BopDataset(dataset)
     out = Path(out_dir)
+    objects, scenes = (list(objects) if objects else None), (list(scenes) if scenes else None)   # empty = all
     if objects:
         missing = sorted(set(objects) - set(ds.models))
         if missing:
             raise InputError(f"objects {missing} are not in {ds.root}/models/models_info.json "
                              f"(objects: {sorted(ds.models)})")
-    work = _work(ds, objects, scenes)
+    view = ds.restrict(objects, scenes)
+    work = _work(view)
     if not work:
         raise InputError(f"no target images in {ds.split_dir} for objects={objects} scenes={scenes}; "
                          "check --objects / the targets file")
@@ -194,26 +203,27 @@ def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: s
                             "dataset": str(ds.root), "split": ds.split_dir.name,
                             "overrides": repr(sorted((overrides or {}).items()))})
     t0 = time.perf_counter()
-    model = SAM6D.from_preset(preset, **(overrides or {}))
-    need = sorted({o for items in work.values() for _, objs in items for o in objs})
-    templates = _onboard(model, ds, need, out / "cache", progress)   # once, before any worker starts
-    workers = max(1, min(int(workers), len(work)))
-    if workers == 1:
-        n_run = _run_scenes(ds, out, preset, work, progress, model=model, templates=templates)
-        # (workers > 1: each worker builds its own pipeline and loads the templates from the cache)
-    else:
-        threads = max(1, (os.cpu_count() or 1) // workers)
-        n_run = 0
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-            futs = [pool.submit(_worker, str(ds.root), ds.split, ds.split_type, str(out), preset, {s: items},
-                                threads, overrides) for s, items in sorted(work.items())]
-            for f in tqdm(futs, desc="scenes", disable=not progress):
-                n_run += f.result()
+    todo = _todo(out, work)
+    n_run = 0
+    if todo:
+        model = SAM6D.from_preset(preset, **(overrides or {}))
+        templates = _onboard(model, ds, _needed(todo), out / "cache", progress)   # once, before any worker starts
+        pending = {s: work[s] for s in sorted({s for s, _, _ in todo})}
+        workers = max(1, min(int(workers), len(pending)))
+        if workers == 1:
+            n_run = _run_scenes(ds, out, preset, pending, progress, model=model, templates=templates)
+            # (workers > 1: each worker builds its own pipeline and loads the templates from the cache)
+        else:
+            threads = max(1, (os.cpu_count() or 1) // workers)
+            with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+                futs = [pool.submit(_worker, str(ds.root), ds.split, ds.split_type, str(out), preset, {s: items},
+                                    threads, overrides) for s, items in pending.items()]
+                for f in tqdm(futs, desc="scenes", disable=not progress):
+                    n_run += f.result()
     run_s = time.perf_counter() - t0
     csv, det, n = _merge(ds, out, work, method)
     paths = {"csv": csv, "detections": det, "n_images": n, "n_run": n_run, "seconds": run_s}
     if score:
-        view = ds.restrict(objects, scenes) if objects or scenes else ds
         paths.update(score_and_report(view, csv, det, out, metrics=metrics, progress=progress))
     return paths
 
@@ -237,13 +247,6 @@ def _coco(ds: BopDataset, det_path: Path | None) -> dict:
     return out
 
 
-def _get(d: dict, *keys, default=None):
-    for k in keys:
-        if k in d and d[k] is not None:
-            return d[k]
-    return default
-
-
 def _fmt(v) -> str:
     return "-" if v is None else f"{float(v):.3f}"
 
@@ -253,35 +256,29 @@ def _report_md(ds: BopDataset, scores: dict, csv: Path) -> str:
     seg = coco.get("segm", {})
     lines = [f"# {csv.stem}", "", f"Dataset `{ds.root}` split `{ds.split_dir.name}`, results `{csv.name}`.", "",
              "| object | AR_VSD | AR_MSSD | AR_MSPD | AR | mAP (segm) |", "|---|---|---|---|---|---|"]
-    seg_po = seg.get("per_object", {}) or {}
     for obj, po in sorted((bop.get("per_object") or {}).items(), key=lambda kv: int(kv[0])):
-        ars = [_get(po, f"recall_{m}", f"ar_{m}") for m in ("vsd", "mssd", "mspd")]
+        ars = [po.get(f"recall_{m}") for m in ("vsd", "mssd", "mspd")]
         have = [a for a in ars if a is not None]
-        ar = _get(po, "recall", "ar", default=float(np.mean(have)) if have else None)
-        m = seg_po.get(obj, seg_po.get(str(obj), seg_po.get(int(obj), None)))
-        m = _get(m, "mAP", "map") if isinstance(m, dict) else m
-        lines.append(f"| {obj} | " + " | ".join(_fmt(a) for a in ars) + f" | {_fmt(ar)} | {_fmt(m)} |")
+        ar = float(np.mean(have)) if have else None
+        lines.append(f"| {obj} | " + " | ".join(_fmt(a) for a in ars) + f" | {_fmt(ar)} | - |")   # mAP: all only
     lines.append(f"| **all** | {_fmt(bop.get('bop19_average_recall_vsd'))} | "
                  f"{_fmt(bop.get('bop19_average_recall_mssd'))} | {_fmt(bop.get('bop19_average_recall_mspd'))} | "
-                 f"{_fmt(bop.get('bop19_average_recall'))} | {_fmt(_get(seg, 'mAP', 'map'))} |")
+                 f"{_fmt(bop.get('bop19_average_recall'))} | {_fmt(seg.get('mAP'))} |")
     lines += ["", f"Mean time per image: {_fmt(bop.get('bop19_average_time_per_image'))} s."]
     if coco.get("bbox"):
         b = coco["bbox"]
-        lines.append(f"Box mAP@[.5:.95] {_fmt(_get(b, 'mAP', 'map'))}, AP50 {_fmt(b.get('AP50'))}, "
+        lines.append(f"Box mAP@[.5:.95] {_fmt(b.get('mAP'))}, AP50 {_fmt(b.get('AP50'))}, "
                      f"AP75 {_fmt(b.get('AP75'))}.")
     return "\n".join(lines) + "\n"
 
 
 def _plot_curve(path: Path, title: str, thresholds, recall, xlabel: str) -> Path:
-    """Recall (y, 0..1) against threshold (x) as a PNG drawn with OpenCV (no matplotlib needed)."""
+    """Recall (T,) in 0..1 (y) against thresholds (T,) (x) as a PNG drawn with OpenCV (no matplotlib needed)."""
     import cv2
 
     from ..io.atomic import atomic_save_png
     x = np.asarray(thresholds, np.float64).ravel()
-    y = np.asarray(recall, np.float64)
-    if y.ndim == 2:                                   # VSD: (tau, theta) -> mean over the other axis
-        y = y.mean(0) if y.shape[1] == len(x) else y.mean(1)
-    y = y.ravel()[: len(x)]
+    y = np.asarray(recall, np.float64).ravel()[: len(x)]
     W, H, m = 480, 360, 50
     img = np.full((H, W, 3), 255, np.uint8)
     x0, x1 = (float(x.min()), float(x.max())) if len(x) else (0.0, 1.0)

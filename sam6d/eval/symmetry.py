@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from ..geometry.transforms import rotation_about_axis
 
 __all__ = ["symmetry_transforms", "continuous_steps", "split_rt"]
 
@@ -23,14 +24,6 @@ def continuous_steps(max_disc_step: float) -> int:
     if not 0 < max_disc_step < 1:
         raise InputError(f"max_disc_step={max_disc_step}; give a fraction of the diameter in (0, 1), e.g. 0.01")
     return int(np.ceil(np.pi / max_disc_step))
-
-
-def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    """(3, 3) rotation by ``angle`` (rad) about unit ``axis`` (Rodrigues)."""
-    x, y, z = axis
-    c, s = np.cos(angle), np.sin(angle)
-    k = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
-    return np.eye(3) + s * k + (1 - c) * (k @ k)
 
 
 def _continuous(sym: dict, n: int) -> list[np.ndarray]:
@@ -43,7 +36,7 @@ def _continuous(sym: dict, n: int) -> list[np.ndarray]:
     out = []
     for k in range(n):
         T = np.eye(4)
-        T[:3, :3] = _axis_rotation(axis, 2.0 * np.pi * k / n)
+        T[:3, :3] = rotation_about_axis(axis, 2.0 * np.pi * k / n)
         T[:3, 3] = offset - T[:3, :3] @ offset     # rotation about the axis through ``offset``
         out.append(T)
     return out
@@ -73,10 +66,6 @@ def symmetry_transforms(info: Any, max_disc_step: float = 0.01) -> np.ndarray:
 
 
 def split_rt(syms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(S, 4, 4) -> R (S, 3, 3), t (S, 3); also accepts a list of (R, t) pairs."""
-    if isinstance(syms, (list, tuple)) and syms and isinstance(syms[0], (list, tuple)):
-        R = np.stack([np.asarray(r, np.float64) for r, _ in syms])
-        t = np.stack([np.asarray(t, np.float64).reshape(3) for _, t in syms])
-        return R, t
+    """(S, 4, 4) -> R (S, 3, 3), t (S, 3) float64."""
     T = np.asarray(syms, np.float64).reshape(-1, 4, 4)
     return T[:, :3, :3], T[:, :3, 3]

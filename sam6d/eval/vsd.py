@@ -9,7 +9,9 @@ depth D, the model at the GT pose G and at the estimated pose E, and the toleran
 * e_tau = (sum(cost) + |union| - |intersection|) / |union|   (1 when the union is empty)
 
 Only the bounding region of both projected model boxes is rendered (pixels outside it are empty in
-both renders), so the cost does not grow with the image size.
+both renders), so the cost does not grow with the image size. The scorer renders each pose once in
+its own region (``render_distance``) and compares pairs in the union of the two regions
+(``vsd_from_renders``), which is the region ``vsd_error`` renders the pair in.
 """
 from __future__ import annotations
 
@@ -18,8 +20,10 @@ import numpy as np
 from ..errors import InputError
 from ..types import ObjectModel
 
-__all__ = ["vsd_error", "vsd_from_depths", "depth_to_distance", "visib_mask_gt", "visib_mask_est",
-           "VSD_TAUS", "VSD_DELTA"]
+__all__ = ["vsd_error", "vsd_from_depths", "vsd_from_renders", "render_distance", "image_distance",
+           "depth_to_distance", "visib_mask_gt", "visib_mask_est", "VSD_TAUS", "VSD_DELTA"]
+
+Region = tuple[int, int, int, int]   # pixel box [x0, x1) x [y0, y1)
 
 VSD_TAUS = np.round(np.arange(0.05, 0.501, 0.05), 2)   # fractions of the diameter
 VSD_DELTA = 0.015                                        # metres (BOP: 15 mm; ITODD 5 mm)
@@ -91,6 +95,45 @@ def render_distance_pair(model: ObjectModel, Rs: np.ndarray, ts: np.ndarray, K: 
     out = render_views(renderer, model, Rs, ts, Kc, x1 - x0, y1 - y0)
     dist = np.stack([depth_to_distance(d, K, x0, y0) for d in out.depth])
     return (x0, x1, y0, y1), dist
+
+
+def render_distance(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, W: int, H: int,
+                    renderer) -> tuple[Region, np.ndarray | None]:
+    """Render the model at one pose in its own region -> (region, (h, w) distance image m, None if empty)."""
+    region, dist = render_distance_pair(model, np.asarray(R, np.float64).reshape(1, 3, 3),
+                                        np.asarray(t, np.float64).reshape(1, 3), K, W, H, renderer)
+    return region, None if dist is None else dist[0]
+
+
+def image_distance(depth_test: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W) test depth m (0 = missing) -> (H, W) float64 distance image m of the whole image."""
+    depth_test = np.asarray(depth_test, np.float32)
+    if depth_test.ndim != 2:
+        raise InputError(f"depth_test must be (H, W) metres, got shape {depth_test.shape}")
+    return depth_to_distance(depth_test, np.asarray(K, np.float64))
+
+
+def _paste(render: tuple[Region, np.ndarray | None], box: Region) -> np.ndarray:
+    """A per-pose render placed in ``box`` (zeros outside the pose's region)."""
+    (rx0, rx1, ry0, ry1), dist = render
+    x0, x1, y0, y1 = box
+    out = np.zeros((y1 - y0, x1 - x0))
+    if dist is not None:
+        out[ry0 - y0:ry1 - y0, rx0 - x0:rx1 - x0] = dist
+    return out
+
+
+def vsd_from_renders(dist_test: np.ndarray, est: tuple[Region, np.ndarray | None],
+                     gt: tuple[Region, np.ndarray | None], diameter: float, taus=VSD_TAUS,
+                     delta: float = VSD_DELTA) -> np.ndarray:
+    """(len(taus),) VSD errors from the image's test distance (H, W) m and two ``render_distance`` results,
+    compared in the union of their regions (= the region ``vsd_error`` renders the pair in)."""
+    (ex0, ex1, ey0, ey1), (gx0, gx1, gy0, gy1) = est[0], gt[0]
+    box = (min(ex0, gx0), max(ex1, gx1), min(ey0, gy0), max(ey1, gy1))
+    x0, x1, y0, y1 = box
+    if x1 <= x0 or y1 <= y0:
+        return np.ones(len(np.atleast_1d(taus)))
+    return vsd_from_depths(dist_test[y0:y1, x0:x1], _paste(est, box), _paste(gt, box), diameter, taus, delta)
 
 
 def vsd_error(R_est, t_est, R_gt, t_gt, depth_test: np.ndarray, K: np.ndarray, model: ObjectModel,
