@@ -102,10 +102,7 @@ def _contact_sheet(rgb, cols: int = 7, size: int = 128):
 
 def cmd_run(args) -> int:
     from .io.bop import pose_rows, write_bop_results_csv, write_coco_detections, detection_records
-    from .io.bop import write_detection_ism_json, write_detection_pem_json
-    from .io.images import write_rgb
-    from .pipeline import SAM6D
-    from .viz import draw_detections, draw_poses
+    from .pipeline import SAM6D, write_frame_outputs
     obs = _observation(args)
     model = SAM6D.from_preset(args.preset, **_stage_overrides(args))
     objs = _load_objects(args.mesh, args.units)
@@ -113,14 +110,10 @@ def cmd_run(args) -> int:
     res = model.run(obs, templates)
     out = args.out
     sid, iid, tt = obs.scene_id, obs.image_id, res.total_time
-    write_detection_ism_json(out / "detection_ism.json", res.instance_detections, sid, iid, res.timings.get("matching", 0.0))
-    write_detection_pem_json(out / "detection_pem.json", res.poses, res.detections, sid, iid, tt)
+    write_frame_outputs(out, obs, res, templates, vis_threshold=args.vis_threshold)
     write_coco_detections(out / "detections_coco.json", detection_records(res.instance_detections, sid, iid, tt))
     write_bop_results_csv(out / "sam6d_custom-test.csv", pose_rows(res.poses, sid, iid, tt))
     labels = {t.object_id: t.object.label for t in templates}
-    write_rgb(out / "vis_ism.png", draw_detections(obs.rgb, res.instance_detections, labels))
-    write_rgb(out / "vis_pem.png", draw_poses(obs.rgb, res.poses, {t.object_id: t for t in templates}, obs.K,
-                                              threshold=args.vis_threshold))
     stages = ", ".join(f"{k} {v:.2f}s" for k, v in res.timings.items())
     print(f"{len(res.proposals)} proposals, {len(res.instances)} instances, {len(res.poses)} poses ({stages})")
     for i in range(len(res.poses)):

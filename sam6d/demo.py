@@ -13,21 +13,22 @@ from pathlib import Path
 import numpy as np
 
 
-def _procedural_scene(out: Path, n_images: int, renderer) -> Path:
-    """The default scene: rendered procedural clutter (no physics), written in the BOP layout."""
+def _procedural_scene(out: Path, n_images: int, renderer) -> tuple[Path, list]:
+    """The default scene: rendered procedural clutter (no physics), written in the BOP layout;
+    returns the dataset folder and the target ObjectModels."""
     from .data.demo_scene import DemoSceneConfig, make_demo_images, write_bop_scene
     objects, images = make_demo_images(DemoSceneConfig(n_images=n_images), renderer=renderer)
     write_bop_scene(out, objects, images)
-    return out
+    return out, objects
 
 
-def _synth_scene(out: Path, n_images: int, renderer) -> Path:
+def _synth_scene(out: Path, n_images: int, renderer) -> tuple[Path, list]:
     """A pybullet-settled pile of the three demo objects plus distractors (``sam6d synth``)."""
     from .data import procedural
     from .data.synth import SynthConfig, synthesize
     objects = procedural.demo_objects()
     return synthesize(objects, out, SynthConfig(images_per_scene=n_images, noise=True), renderer=renderer,
-                      progress=False)
+                      progress=False), objects
 
 
 def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images: int = 3,
@@ -37,11 +38,9 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
     from .eval.metrics import mssd
     from .io.bop_dataset import BopDataset
     from .geometry.transforms import rotation_angle_deg
-    from .io.bop import pose_rows, write_bop_results_csv, write_detection_ism_json, write_detection_pem_json
-    from .io.images import write_rgb
-    from .pipeline import SAM6D
+    from .io.bop import pose_rows, write_bop_results_csv
+    from .pipeline import SAM6D, write_frame_outputs
     from .types import ObjectModel
-    from .viz import draw_detections, draw_poses
 
     out = Path(out_dir)
     t0 = time.perf_counter()
@@ -49,14 +48,14 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
     makers = {"procedural": _procedural_scene, "synth": _synth_scene}
     if scene not in makers:
         raise InputError(f"unknown demo scene '{scene}'; use one of {', '.join(makers)}")
-    data = BopDataset(makers[scene](out / "data", n_images, model.renderer))   # read back as a user would
+    root, objects = makers[scene](out / "data", n_images, model.renderer)
+    data = BopDataset(root)   # read back as a user would
     frames = [data.image(sid, iid) for sid in data.scene_ids() for iid in data.image_ids(sid)]
     echo(f"scene ({scene}): {len(frames)} images with {sum(len(f.gt) for f in frames)} object instances "
          f"written to {data.root} ({time.perf_counter() - t0:.2f}s)")
 
     templates = []
-    from .data.procedural import demo_objects
-    labels_by_id = {o.object_id: o.label for o in demo_objects()}
+    labels_by_id = {o.object_id: o.label for o in objects}
     for oid, info in sorted(data.models.items()):
         t1 = time.perf_counter()
         obj = ObjectModel.from_mesh(info.path, units="mm", object_id=oid, label=labels_by_id.get(oid))
@@ -64,7 +63,6 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
         echo(f"onboard {obj.label}: {templates[-1].n_views} views, diameter {obj.diameter * 1000:.0f} mm "
              f"({time.perf_counter() - t1:.2f}s)")
     by_id = {t.object_id: t for t in templates}
-    labels = {t.object_id: t.object.label for t in templates}
 
     rows, times, n_inst, n_found = [], [], 0, 0
     for i, frame in enumerate(frames):
@@ -92,12 +90,7 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
                  f"mssd {min(errs) / obj.diameter:.3f} x diam, score {res.poses.scores[j]:.2f} {'ok' if ok else 'MISS'}")
         sid, iid = frame.scene_id, frame.im_id
         rows += pose_rows(res.poses, scene_id=sid, im_id=iid, time_s=res.total_time)
-        write_detection_ism_json(out / f"detection_ism_{i:06d}.json", res.instance_detections, sid, iid,
-                                 res.timings.get("matching", 0.0))
-        write_detection_pem_json(out / f"detection_pem_{i:06d}.json", res.poses, res.detections, sid, iid,
-                                 res.total_time)
-        write_rgb(out / f"vis_ism_{i:06d}.png", draw_detections(obs.rgb, res.instance_detections, labels))
-        write_rgb(out / f"vis_pem_{i:06d}.png", draw_poses(obs.rgb, res.poses, by_id, obs.K))
+        write_frame_outputs(out, obs, res, templates, suffix=f"_{i:06d}")
     write_bop_results_csv(out / "sam6d_demo-test.csv", rows)
     recall = n_found / max(n_inst, 1)
     mean_t = float(np.mean(times)) if times else 0.0

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -31,13 +32,33 @@ class PipelineResult:
     instances: np.ndarray
     timings: dict[str, float] = field(default_factory=dict)
 
-    @property
+    @cached_property
     def instance_detections(self) -> Detections:
+        """The detections taken as instances (selected once, on first access)."""
         return self.detections.select(self.instances)
 
     @property
     def total_time(self) -> float:
         return float(sum(self.timings.values()))
+
+
+def write_frame_outputs(out: str | Path, observation: Observation, result: PipelineResult,
+                        templates: list[ObjectTemplates], suffix: str = "", vis_threshold: float = 0.0) -> None:
+    """SAM-6D per-frame files in ``out``: detection_ism{suffix}.json, detection_pem{suffix}.json and
+    the vis_ism{suffix}.png / vis_pem{suffix}.png drawings (poses scoring >= ``vis_threshold``)."""
+    from .io.bop import write_detection_ism_json, write_detection_pem_json
+    from .io.images import write_rgb
+    from .viz import draw_detections, draw_poses
+    out, obs, res = Path(out), observation, result
+    sid, iid = obs.scene_id, obs.image_id
+    write_detection_ism_json(out / f"detection_ism{suffix}.json", res.instance_detections, sid, iid,
+                             res.timings.get("matching", 0.0))
+    write_detection_pem_json(out / f"detection_pem{suffix}.json", res.poses, res.detections, sid, iid,
+                             res.total_time)
+    labels = {t.object_id: t.object.label for t in templates}
+    write_rgb(out / f"vis_ism{suffix}.png", draw_detections(obs.rgb, res.instance_detections, labels))
+    write_rgb(out / f"vis_pem{suffix}.png", draw_poses(obs.rgb, res.poses, {t.object_id: t for t in templates},
+                                                     obs.K, threshold=vis_threshold))
 
 
 def _variant(name: str, family: str, default: str) -> str | None:
@@ -127,13 +148,13 @@ class SAM6D:
     def onboard(self, obj: ObjectModel | str | Path, cache_dir: str | Path | None = None,
                 units: str = "mm", object_id: int = 1) -> ObjectTemplates:
         """Render, describe and prepare one object (cached in ``cache_dir`` when given)."""
-        from .onboarding.templates import onboard
+        from .onboarding.templates import component_key, onboard
         if not isinstance(obj, ObjectModel):
             obj = ObjectModel.from_mesh(obj, units=units, object_id=object_id)
         pose = self.pose_estimator
         prepare = [pose.prepare] if hasattr(pose, "prepare") else []
-        key = getattr(pose, "cache_key", None) or f"{pose.name}:{getattr(pose, 'config', None)!r}"
-        return onboard(obj, self.renderer, self.descriptor, self.config.onboarding, cache_dir, prepare, key)
+        return onboard(obj, self.renderer, self.descriptor, self.config.onboarding, cache_dir, prepare,
+                       component_key(pose))
 
     def __call__(self, observation: Observation, templates: list[ObjectTemplates]) -> PoseEstimates:
         return self.run(observation, templates).poses
@@ -196,24 +217,26 @@ class SAM6D:
         the primary (a mug with or without its handle) and may support a better pose.
         """
         cfg = self.config
-        claimed = np.zeros(det.masks.shape[1:], bool)
+        masks, scores, oids = det.masks, det.scores, det.object_ids
+        areas = np.count_nonzero(masks, axis=(1, 2))
+        order = np.argsort(-scores, kind="stable")
+        order = order[~(scores[order] < cfg.detection_threshold) & (areas[order] > 0)]
+        claimed = np.zeros(masks.shape[1:], bool)
         groups: list[list[int]] = []
-        for i in np.argsort(-det.scores, kind="stable"):
-            oid = int(det.object_ids[i])
-            area = det.masks[i].sum()
-            if det.scores[i] < cfg.detection_threshold or area == 0:
-                continue
-            if (det.masks[i] & claimed).sum() <= cfg.max_overlap * area:
-                if sum(int(det.object_ids[g[0]]) == oid for g in groups) < cfg.max_instances_per_object:
-                    claimed |= det.masks[i]
+        per_object: dict[int, int] = {}
+        for i in order:
+            oid, area = int(oids[i]), areas[i]
+            if np.count_nonzero(masks[i] & claimed) <= cfg.max_overlap * area:
+                if per_object.get(oid, 0) < cfg.max_instances_per_object:
+                    claimed |= masks[i]
                     groups.append([int(i)])
+                    per_object[oid] = per_object.get(oid, 0) + 1
                 continue
             for g in groups:
                 p = g[0]
-                inter = (det.masks[i] & det.masks[p]).sum()
-                if (int(det.object_ids[p]) == oid and len(g) <= cfg.max_alternatives and
-                        det.scores[i] >= cfg.alternative_ratio * det.scores[p] and
-                        inter > cfg.max_overlap * min(area, det.masks[p].sum())):
+                if (int(oids[p]) == oid and len(g) <= cfg.max_alternatives and
+                        scores[i] >= cfg.alternative_ratio * scores[p] and
+                        np.count_nonzero(masks[i] & masks[p]) > cfg.max_overlap * min(area, areas[p])):
                     g.append(int(i))
                     break
         return groups

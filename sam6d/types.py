@@ -55,6 +55,7 @@ class ObjectModel:
     points: np.ndarray = field(init=False, repr=False)
     point_normals: np.ndarray = field(init=False, repr=False)
     diameter: float = field(init=False)
+    _content_hash: str | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float32)
@@ -100,11 +101,17 @@ class ObjectModel:
         return (self.vertices.min(0) + self.vertices.max(0)) / 2
 
     def content_hash(self) -> str:
-        """Stable hash of geometry and appearance, used as the onboarding cache key."""
-        h = hashlib.sha256()
-        for a in (self.vertices, self.faces, self.vertex_colors, self.uv, self.texture):
-            h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
-        return h.hexdigest()[:16]
+        """Stable hash of geometry and appearance (16 hex chars), the onboarding and renderer cache key.
+
+        Computed once, on the first call, and memoised on the object: treat the arrays as read-only
+        after construction (build a new ObjectModel for a changed mesh).
+        """
+        if self._content_hash is None:
+            h = hashlib.sha256()
+            for a in (self.vertices, self.faces, self.vertex_colors, self.uv, self.texture):
+                h.update(b"-" if a is None else np.ascontiguousarray(a).tobytes())
+            self._content_hash = h.hexdigest()[:16]
+        return self._content_hash
 
 
 @dataclass

@@ -60,10 +60,6 @@ class WeightsFile:
     md5_prefix: str | None = None   # leading hex digits of the md5 (SAM file names carry them)
     manual: str | None = None       # how to get the file by hand when url is None
 
-    @property
-    def verifiable(self) -> bool:
-        return self.size is not None or self.sha256 is not None or self.md5_prefix is not None
-
 
 _SAM = "https://dl.fbaipublicfiles.com/segment_anything/"
 _SAM_SRC = "github.com/facebookresearch/segment-anything (Model Checkpoints)"

@@ -143,3 +143,33 @@ def test_clear_errors(tiny, tmp_path):
         ds.object_model(9)
     with pytest.raises(InputError, match="image 5 is not in"):
         ds.image(0, 5)
+
+
+def test_camera_entries_and_masks_are_checked(tiny, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny[0], bad)
+    scene = bad / "test" / "000000"
+    (scene / "mask_visib" / "000000_000001.png").write_bytes(b"")
+    with pytest.raises(InputError, match="cannot decode mask"):
+        BopDataset(bad).image(0, 0).mask_visib(1)
+    cams = json.loads((scene / "scene_camera.json").read_text())
+    cams["0"]["depth_scale"] = 0
+    del cams["1"]["cam_K"]
+    (scene / "scene_camera.json").write_text(json.dumps(cams))
+    ds = BopDataset(bad)
+    with pytest.raises(InputError, match="'depth_scale' in image 0 of .* must be > 0"):
+        ds.image(0, 0)
+    with pytest.raises(InputError, match="image 1 of .* has no 'cam_K'"):
+        ds.image(0, 1)
+
+
+def test_write_targets_is_the_readers_gt_targets(tiny, tmp_path):
+    from sam6d.data.bop_writer import write_targets
+    copy = tmp_path / "tiny"
+    shutil.copytree(tiny[0], copy)
+    write_targets(copy)
+    ds = BopDataset(copy)
+    want = [BopTarget(0, 0, 1, 2), BopTarget(0, 0, 2, 1), BopTarget(0, 1, 1, 1), BopTarget(0, 1, 2, 1)]
+    assert ds.targets() == ds.targets_from_gt() == want
+    write_targets(copy, visib_min=0.0)
+    assert BopDataset(copy).targets()[2] == BopTarget(0, 1, 1, 2)

@@ -135,3 +135,14 @@ def test_cli_reports_bad_input_with_exit_code_2(tmp_path, tiny_scene, capsys):
                    "--camera", str(tmp_path / "camera.json"), "--mesh", str(tmp_path / "toolbox.ply"),
                    "--out", str(tmp_path / "out")])
     assert rc == 2 and "missing.png" in capsys.readouterr().err
+
+
+def test_component_key_rule():
+    from sam6d.onboarding.templates import component_key
+
+    class Plain:
+        name, config = "x", (1, 2)
+
+    class Keyed(Plain):
+        cache_key = "custom"
+    assert component_key(Plain()) == "x:(1, 2)" and component_key(Keyed()) == "custom"

@@ -193,6 +193,32 @@ def test_auto_falls_back_to_torch_without_egl(monkeypatch):
     assert make_renderer("auto").name == "torch"
 
 
+def test_framebuffer_cache_is_bounded():
+    """Crops of ever-changing sizes (VSD) keep at most max_cached_framebuffers framebuffers alive."""
+    r = _moderngl()
+    r._max_fbos = 3
+    first = None
+    for k, size in enumerate(range(8, 20)):
+        out = render_views(r, quad(5.0), np.eye(3)[None], np.array([[0, 0, 1.0]]), K_of(100.0, 4.0, 4.0),
+                           size, size + 1)
+        assert out.mask.shape == (1, size + 1, size) and out.mask.all()
+        if k == 0:
+            first = r._fbos[(size, size + 1)][0]
+        assert len(r._fbos) <= 3
+    assert list(r._fbos) == [(17, 18), (18, 19), (19, 20)]
+    assert type(first.mglo).__name__ == "InvalidObject"   # dropped framebuffers are released
+    out = render_views(r, quad(5.0), np.eye(3)[None], np.array([[0, 0, 1.0]]), K_of(100.0, 4.0, 4.0), 8, 9)
+    assert out.mask.all() and list(r._fbos)[-1] == (8, 9) and len(r._fbos) == 3
+
+
+def test_content_hash_is_memoised():
+    m = quad(1.0)
+    h = m.content_hash()
+    assert m._content_hash == h and m.content_hash() is h
+    assert quad(1.0).content_hash() == h and quad(2.0).content_hash() != h
+    assert "_content_hash" not in repr(m)
+
+
 @pytest.mark.parametrize("scale", [0.05, 1.0, 300.0])
 def test_scale_invariance(renderer, scale):
     """A 1 cm object 2 cm away ... a 60 m object 120 m away: same mask, depth and xyz scaled."""

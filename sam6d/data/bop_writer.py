@@ -10,17 +10,16 @@ Layout written::
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..geometry.boxes import mask_bbox_xywh
+from ..io.bop_dataset import VISIB_MIN
 from ..types import ObjectModel
 
-__all__ = ["SynthInstance", "SynthImage", "mask_bbox", "write_models", "write_scene", "write_targets"]
-
-VISIB_MIN = 0.1     # BOP19 targets: instances at least 10 % visible
+__all__ = ["SynthInstance", "SynthImage", "write_models", "write_scene", "write_targets"]
 
 
 @dataclass
@@ -44,19 +43,11 @@ class SynthImage:
     instances: list[SynthInstance]
 
 
-def mask_bbox(mask: np.ndarray) -> list[int]:
-    """[x, y, w, h] of the True pixels of an (H,W) mask; [-1, -1, -1, -1] when empty."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
-        return [-1, -1, -1, -1]
-    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
-
-
 def gt_info(inst: SynthInstance, depth: np.ndarray) -> dict:
     """scene_gt_info.json record: pixel counts, visible fraction and boxes of one instance."""
     n_all = int(inst.mask.sum())
     n_vis = int(inst.mask_visib.sum())
-    return {"bbox_obj": mask_bbox(inst.mask), "bbox_visib": mask_bbox(inst.mask_visib),
+    return {"bbox_obj": mask_bbox_xywh(inst.mask), "bbox_visib": mask_bbox_xywh(inst.mask_visib),
             "px_count_all": n_all, "px_count_valid": int((inst.mask & (depth > 0)).sum()),
             "px_count_visib": n_vis, "visib_fract": float(n_vis / n_all) if n_all else 0.0}
 
@@ -82,6 +73,7 @@ def write_scene(out_dir: str | Path, scene_id: int, images: list[SynthImage], de
                 split: str = "test") -> Path:
     """Write one scene's images, masks, cameras and ground truth; returns the scene folder."""
     from ..io.atomic import atomic_save_png, atomic_write_json
+    from ..io.camera import write_scene_camera
     from ..io.images import write_depth_png, write_rgb
     scene = Path(out_dir) / split / f"{scene_id:06d}"
     cams, gts, infos = {}, {}, {}
@@ -90,7 +82,7 @@ def write_scene(out_dir: str | Path, scene_id: int, images: list[SynthImage], de
         write_depth_png(scene / "depth" / f"{i:06d}.png", img.depth, depth_scale=depth_scale)
         # the depth a reader gets back, so that px_count_valid matches the file
         stored = np.round(img.depth.astype(np.float64) * 1000 / depth_scale)
-        cams[str(i)] = {"cam_K": np.asarray(img.K, np.float64).reshape(-1).tolist(), "depth_scale": depth_scale}
+        cams[i] = (img.K, depth_scale)
         gts[str(i)] = [{"cam_R_m2c": np.asarray(g.R, np.float64).reshape(-1).tolist(),
                         "cam_t_m2c": (np.asarray(g.t, np.float64) * 1000).tolist(), "obj_id": int(g.obj_id)}
                        for g in img.instances]
@@ -98,28 +90,17 @@ def write_scene(out_dir: str | Path, scene_id: int, images: list[SynthImage], de
         for k, g in enumerate(img.instances):
             atomic_save_png(scene / "mask" / f"{i:06d}_{k:06d}.png", g.mask.astype(np.uint8) * 255)
             atomic_save_png(scene / "mask_visib" / f"{i:06d}_{k:06d}.png", g.mask_visib.astype(np.uint8) * 255)
-    atomic_write_json(scene / "scene_camera.json", cams, indent=1)
+    write_scene_camera(scene / "scene_camera.json", cams)
     atomic_write_json(scene / "scene_gt.json", gts, indent=1)
     atomic_write_json(scene / "scene_gt_info.json", infos, indent=1)
     return scene
 
 
 def write_targets(out_dir: str | Path, split: str = "test", visib_min: float = VISIB_MIN) -> Path:
-    """test_targets_bop19.json from every scene on disk: per (scene, image, object) the number of
-    instances with visib_fract >= ``visib_min``."""
+    """test_targets_bop19.json from every scene on disk (``BopDataset.targets_from_gt``): per (scene,
+    image, object) the number of instances with visib_fract >= ``visib_min``. Needs models_info.json."""
     from ..io.atomic import atomic_write_json
-    out = Path(out_dir)
-    targets = []
-    for scene in sorted(p for p in (out / split).iterdir() if p.is_dir() and p.name.isdigit()):
-        info_path, gt_path = scene / "scene_gt_info.json", scene / "scene_gt.json"
-        if not (info_path.is_file() and gt_path.is_file()):
-            continue
-        infos, gts = json.loads(info_path.read_text()), json.loads(gt_path.read_text())
-        for im in sorted(gts, key=int):
-            counts: dict[int, int] = {}
-            for g, inf in zip(gts[im], infos[im]):
-                if inf["visib_fract"] >= visib_min:
-                    counts[int(g["obj_id"])] = counts.get(int(g["obj_id"]), 0) + 1
-            targets += [{"im_id": int(im), "inst_count": n, "obj_id": o, "scene_id": int(scene.name)}
-                        for o, n in sorted(counts.items())]
-    return atomic_write_json(out / "test_targets_bop19.json", targets, indent=1)
+    from ..io.bop_dataset import BopDataset
+    targets = [{"im_id": t.im_id, "inst_count": t.inst_count, "obj_id": t.obj_id, "scene_id": t.scene_id}
+               for t in BopDataset(out_dir, split).targets_from_gt(visib_min)]
+    return atomic_write_json(Path(out_dir) / "test_targets_bop19.json", targets, indent=1)

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..geometry.boxes import mask_boxes
 from ..types import Detections, PoseEstimates
 from .atomic import atomic_write_json, atomic_write_text
 from .rle import mask_to_compressed_rle, mask_to_rle, rle_to_mask
@@ -188,13 +189,6 @@ def write_detection_ism_json(path: str | Path, detections: Detections, scene_id:
     return atomic_write_json(path, detection_records(detections, scene_id, image_id, time_s, rle="uncompressed"))
 
 
-def _mask_box(mask: np.ndarray) -> np.ndarray:
-    ys, xs = np.nonzero(mask)
-    if xs.size == 0:
-        return np.zeros(4, np.float64)
-    return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float64)
-
-
 def write_detection_pem_json(path: str | Path, poses: PoseEstimates, detections: Detections | None = None,
                              scene_id: int = 0, image_id: int = 0, time_s: float | None = 0.0) -> Path:
     """SAM-6D ``detection_pem.json``: the ISM record of each pose plus "R" (3x3) and "t" (mm).
@@ -209,7 +203,7 @@ def write_detection_pem_json(path: str | Path, poses: PoseEstimates, detections:
             box, mask = detections.boxes[k], detections.masks[k]
         else:
             mask = poses.masks[i]
-            box = _mask_box(mask)
+            box = mask_boxes(mask[None])[0]
         out.append({"scene_id": int(scene_id), "image_id": int(image_id),
                     "category_id": int(poses.object_ids[i]), "bbox": _xywh(box),
                     "score": float(_f64(poses.scores[i])), "time": _time(time_s),
@@ -227,9 +221,7 @@ def _decode_records(data: list[dict], p: Path, height: int | None, width: int | 
         if height is not None and width is not None and mask.shape != (height, width):
             raise InputError(f"record {i} of '{p}' is for a {mask.shape[1]}x{mask.shape[0]} image but the "
                              f"observation is {width}x{height}; use the detections made on this image")
-        x, y, w, h = (float(v) for v in d["bbox"])
-        out.append({**d, "object_id": int(d["category_id"]), "mask": mask,
-                    "box": np.array([x, y, x + w, y + h], np.float32)})
+        out.append({**d, "object_id": int(d["category_id"]), "mask": mask, "box": _xywh_to_xyxy(d["bbox"])})
     return out
 
 
@@ -268,13 +260,14 @@ def detections_from_records(records: list[dict], height: int, width: int, scene_
     if masks.shape[1:] != (height, width):
         raise InputError(f"detections are {masks.shape[2]}x{masks.shape[1]} but the image is {width}x{height}")
     nan = np.full(len(sel), np.nan, np.float32)
-    boxes = np.stack([r["box"] if "box" in r else np.array(_xywh_to_xyxy(r["bbox"])) for r in sel]).astype(np.float32)
+    boxes = np.stack([r["box"] if "box" in r else _xywh_to_xyxy(r["bbox"]) for r in sel]).astype(np.float32)
     return Detections(object_ids=np.array([int(r["category_id"]) for r in sel], np.int64), masks=masks,
                       boxes=boxes, scores=np.array([float(r["score"]) for r in sel], np.float32),
                       semantic=nan, appearance=nan.copy(), geometric=nan.copy(), visible_ratio=nan.copy(),
                       best_template=np.full(len(sel), -1, np.int64), proposal_index=np.array(idx, np.int64))
 
 
-def _xywh_to_xyxy(b) -> list[float]:
+def _xywh_to_xyxy(b) -> np.ndarray:
+    """BOP/COCO [x, y, w, h] -> (4,) float32 xyxy (sums in float64, then rounded once)."""
     x, y, w, h = (float(v) for v in b)
-    return [x, y, x + w, y + h]
+    return np.array([x, y, x + w, y + h], np.float32)

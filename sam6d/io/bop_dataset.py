@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..types import ObjectModel, Observation
-from .camera import parse_K
+from .camera import camera_entry
 
 __all__ = ["BopGt", "BopImage", "BopModelInfo", "BopTarget", "BopDataset", "TARGETS_FILE"]
 
@@ -116,10 +116,8 @@ class BopImage:
         p = _find_file(self.mask_dir, f"{self.im_id:06d}_{int(gt_index):06d}", (".png", ".tif"))
         if p is None:
             return None
-        import cv2
-        m = cv2.imdecode(np.frombuffer(p.read_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
-        if m is None:
-            raise InputError(f"cannot decode mask '{p}'; BOP masks are single-channel PNGs")
+        from .images import decode_image
+        m = decode_image(p, "mask")
         if m.ndim == 3:
             m = m[:, :, 0]
         return m > 0
@@ -243,11 +241,7 @@ class BopDataset:
         if key not in cams:
             raise InputError(f"image {im_id} is not in '{d / 'scene_camera.json'}'; BOP expects an entry "
                              f"\"{im_id}\": {{\"cam_K\": [...], \"depth_scale\": ...}}")
-        cam = cams[key]
-        if "cam_K" not in cam:
-            raise InputError(f"entry {im_id} of '{d / 'scene_camera.json'}' has no 'cam_K'")
-        K = parse_K(cam["cam_K"], f"cam_K of image {im_id} in '{d / 'scene_camera.json'}'")
-        depth_scale = float(cam.get("depth_scale", 1.0))
+        K, depth_scale = camera_entry(cams[key], f"image {im_id} of '{d / 'scene_camera.json'}'")
         stem = f"{im_id:06d}"
         rgb_path = _find_file(d / "rgb", stem, _IMAGE_EXTS) or _find_file(d / "gray", stem, _IMAGE_EXTS)
         depth_path = _find_file(d / "depth", stem, _DEPTH_EXTS)
@@ -294,10 +288,12 @@ class BopDataset:
                     raise InputError(f"'{path}' must be a list of {{scene_id, im_id, obj_id, inst_count}} "
                                      f"({e})") from e
             else:
-                self._targets = self._targets_from_gt()
+                self._targets = self.targets_from_gt()
         return list(self._targets)
 
-    def _targets_from_gt(self, min_visib: float = VISIB_MIN) -> list[BopTarget]:
+    def targets_from_gt(self, min_visib: float = VISIB_MIN) -> list[BopTarget]:
+        """Per (scene, image, object) with ground truth, the number of instances whose visib_fract is
+        >= ``min_visib`` (every instance where scene_gt_info.json or the value is missing); sorted."""
         out = []
         for s in self.scene_ids():
             _, gts, infos = self._scene(s)

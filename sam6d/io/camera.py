@@ -14,7 +14,7 @@ import numpy as np
 from ..errors import InputError
 from .atomic import atomic_write_json
 
-__all__ = ["read_camera", "write_camera", "write_scene_camera", "parse_K"]
+__all__ = ["read_camera", "write_camera", "write_scene_camera", "parse_K", "camera_entry"]
 
 
 def parse_K(value, where: str = "K") -> np.ndarray:
@@ -32,7 +32,9 @@ def parse_K(value, where: str = "K") -> np.ndarray:
     return K
 
 
-def _entry(d: dict, where: str) -> tuple[np.ndarray, float]:
+def camera_entry(d: dict, where: str) -> tuple[np.ndarray, float]:
+    """One camera record (``cam_K`` or fx/fy/cx/cy, optional ``depth_scale``) -> K (3, 3) float64 and
+    depth_scale (mm per depth unit, finite and > 0); ``where`` names the record in error messages."""
     if "cam_K" in d:
         K = parse_K(d["cam_K"], f"'cam_K' in {where}")
     elif all(k in d for k in ("fx", "fy", "cx", "cy")):
@@ -70,7 +72,7 @@ def read_camera(path: str | Path, image_id: int | None = None) -> tuple[np.ndarr
     if not isinstance(d, dict):
         raise InputError(f"camera file '{p}' holds a {type(d).__name__}, expected a JSON object with 'cam_K'")
     if "cam_K" in d or not _is_scene_camera(d):
-        return _entry(d, f"camera file '{p}'")
+        return camera_entry(d, f"camera file '{p}'")
     ids = sorted(d, key=lambda k: int(k))
     if image_id is None:
         if len(ids) != 1:
@@ -82,7 +84,7 @@ def read_camera(path: str | Path, image_id: int | None = None) -> tuple[np.ndarr
         if key not in d:
             shown = ", ".join(ids[:10]) + (", ..." if len(ids) > 10 else "")
             raise InputError(f"image {image_id} is not in '{p}' (image ids: {shown}); pass one of these ids")
-    return _entry(d[key], f"image {key} of '{p}'")
+    return camera_entry(d[key], f"image {key} of '{p}'")
 
 
 def _record(K: np.ndarray, depth_scale: float) -> dict:

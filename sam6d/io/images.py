@@ -5,6 +5,8 @@ RGB comes back as (H, W, 3) uint8 in RGB order. Depth comes back as (H, W) float
 """
 from __future__ import annotations
 
+import io
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,22 +14,30 @@ import numpy as np
 from ..errors import InputError
 from .atomic import atomic_save_png, atomic_write_bytes, encode_image
 
-__all__ = ["read_rgb", "read_depth", "write_rgb", "write_depth_png", "as_rgb_uint8"]
+__all__ = ["read_rgb", "read_depth", "write_rgb", "write_depth_png", "as_rgb_uint8", "decode_image"]
 
 _EXR_HINT = "install an EXR reader with `pip install sam6d[exr]`, or save the depth as .npy (metres)"
 
 
-def _read_file(path: str | Path, what: str) -> bytes:
+def _readable(path: str | Path, what: str) -> Path:
+    """``path`` as a Path; InputError if it is not an existing, readable file."""
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{what} file not found: '{p}'; check the path")
+    if not os.access(p, os.R_OK):
+        raise InputError(f"cannot read {what} file '{p}' (permission denied); check its permissions")
+    return p
+
+
+def _read_file(path: str | Path, what: str) -> bytes:
+    p = _readable(path, what)
     try:
         return p.read_bytes()
     except OSError as e:
         raise InputError(f"cannot read {what} file '{p}' ({e}); check its permissions") from e
 
 
-def _decode(path: str | Path, what: str) -> np.ndarray:
+def decode_image(path: str | Path, what: str) -> np.ndarray:
     """Decode an image file with OpenCV, unchanged (bit depth and channels kept), BGR order."""
     import cv2
 
@@ -64,7 +74,7 @@ def as_rgb_uint8(img: np.ndarray, name: str = "image") -> np.ndarray:
 
 def read_rgb(path: str | Path) -> np.ndarray:
     """Read a colour image (png/jpg/...) as (H, W, 3) uint8 RGB; grey -> 3 channels, alpha dropped."""
-    img = _decode(path, "RGB image")
+    img = decode_image(path, "RGB image")
     if img.ndim == 3 and img.shape[2] == 3:
         img = img[:, :, ::-1]
     elif img.ndim == 3 and img.shape[2] == 4:
@@ -86,7 +96,7 @@ def _read_exr(path: Path) -> np.ndarray:
         import OpenEXR  # type: ignore
     except ImportError as e:
         raise InputError(f"cannot read EXR depth '{path}': no EXR reader is installed; {_EXR_HINT}") from e
-    _read_file(path, "depth")
+    _readable(path, "depth")
     names = ("Z", "depth", "Depth", "Y", "R", "V")
     if hasattr(OpenEXR, "File"):            # OpenEXR >= 3.3
         with OpenEXR.File(str(path)) as f:
@@ -125,9 +135,9 @@ def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
     scale = _check_scale(depth_scale)
     suffix = p.suffix.lower()
     if suffix == ".npy":
-        _read_file(p, "depth")
+        data = _read_file(p, "depth")
         try:
-            arr = np.load(p, allow_pickle=False)
+            arr = np.load(io.BytesIO(data), allow_pickle=False)
         except Exception as e:
             raise InputError(f"cannot read depth '{p}' as a numpy .npy file ({e}); save it with np.save") from e
         if arr.dtype.kind != "f":
@@ -136,7 +146,7 @@ def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
     elif suffix == ".exr":
         arr = _read_exr(p)
     else:
-        arr = _single_channel(_decode(p, "depth"), p)
+        arr = _single_channel(decode_image(p, "depth"), p)
         if arr.dtype == np.uint8:
             raise InputError(f"depth '{p}' is an 8-bit image; depth must be a 16-bit PNG in BOP units "
                              "(value * depth_scale = millimetres) or a float .npy in metres. 8-bit depth "

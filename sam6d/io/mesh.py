@@ -17,9 +17,8 @@ from ..types import ObjectModel
 from .atomic import atomic_write_bytes
 from .images import as_rgb_uint8
 
-__all__ = ["load_mesh", "save_mesh_ply", "units_divisor", "SUPPORTED_MESH_SUFFIXES"]
+__all__ = ["load_mesh", "save_mesh_ply", "units_divisor"]
 
-SUPPORTED_MESH_SUFFIXES = (".ply", ".obj", ".stl", ".glb", ".gltf", ".off")
 _CONVERT_HINT = "convert it to .ply/.obj/.glb (e.g. with MeshLab or Blender)"
 
 

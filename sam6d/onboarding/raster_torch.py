@@ -129,7 +129,7 @@ class TorchRenderer:
             for k, val in zip(("rgb", "z", "xyz", "inst"), res):
                 out[k].index_copy_(0, at, val.cpu())
         as_np = lambda k, *shape: out[k].numpy().reshape(V, H, W, *shape)  # noqa: E731
-        return finish(as_np("rgb", 3), as_np("z"), as_np("xyz", 3), as_np("inst"), background, zeroed=True)
+        return finish(as_np("rgb", 3), as_np("z"), as_np("xyz", 3), as_np("inst"), background)
 
     def _rasterise(self, cam: torch.Tensor, near: torch.Tensor, Kt: torch.Tensor, W: int, H: int,
                    n_faces: int, zbuf: torch.Tensor) -> None:

@@ -18,7 +18,6 @@ Conventions shared by both backends:
 from __future__ import annotations
 
 import logging
-import weakref
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Protocol, Sequence
@@ -75,20 +74,6 @@ class MeshArrays:
 
 
 _ARRAYS: OrderedDict[str, MeshArrays] = OrderedDict()
-_HASHES: dict[int, tuple[weakref.ref, str]] = {}
-
-
-def model_key(model: ObjectModel) -> str:
-    """Content hash of a model, memoised per live object (do not edit a model's arrays in place)."""
-    entry = _HASHES.get(id(model))
-    if entry is not None and entry[0]() is model:
-        return entry[1]
-    key = model.content_hash()
-    if len(_HASHES) > 1024:   # forget models that no longer exist
-        for k in [k for k, (ref, _) in _HASHES.items() if ref() is None]:
-            del _HASHES[k]
-    _HASHES[id(model)] = (weakref.ref(model), key)
-    return key
 
 
 def _corner_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -111,7 +96,7 @@ def _corner_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 def mesh_arrays(model: ObjectModel) -> MeshArrays:
     """Corner arrays of ``model`` (cached by content hash, 64 models at most)."""
-    key = model_key(model)
+    key = model.content_hash()
     if key in _ARRAYS:
         _ARRAYS.move_to_end(key)
         return _ARRAYS[key]
@@ -172,14 +157,11 @@ def clip_planes(arrays: Sequence[MeshArrays], R: np.ndarray, t: np.ndarray) -> n
 
 
 def finish(rgb: np.ndarray, depth: np.ndarray, xyz: np.ndarray, instance: np.ndarray,
-           background: tuple[int, int, int], zeroed: bool = False) -> RenderOutput:
-    """Apply the background colour (and, unless ``zeroed``, zero the float maps) outside the mask."""
+           background: tuple[int, int, int]) -> RenderOutput:
+    """Apply the background colour outside the mask (the backends leave depth/xyz zero there)."""
     mask = instance >= 0
-    if tuple(background) != (0, 0, 0) or not zeroed:
+    if tuple(background) != (0, 0, 0):
         rgb[~mask] = np.asarray(background, np.uint8)
-    if not zeroed:
-        depth[~mask] = 0.0
-        xyz[~mask] = 0.0
     return RenderOutput(rgb, depth, xyz, mask, instance.astype(np.int32, copy=False))
 
 
@@ -231,12 +213,13 @@ class ModernGLRenderer:
 
     name = "moderngl"
 
-    def __init__(self, max_cached_models: int = 32):
+    def __init__(self, max_cached_models: int = 32, max_cached_framebuffers: int = 4):
         self._ctx = None
         self._prog = None
-        self._fbos: dict[tuple[int, int], object] = {}
+        self._fbos: OrderedDict[tuple[int, int], tuple] = OrderedDict()
         self._meshes: OrderedDict[str, tuple] = OrderedDict()
         self._max_cached = max_cached_models
+        self._max_fbos = max(1, int(max_cached_framebuffers))
 
     def _context(self):
         """Create the EGL context on first use; RendererUnavailable if it cannot start."""
@@ -256,13 +239,20 @@ class ModernGLRenderer:
         return self._ctx
 
     def _fbo(self, width: int, height: int):
+        """Framebuffer of one image size; the least recently used sizes beyond the limit are released."""
         key = (width, height)
-        if key not in self._fbos:
-            ctx = self._ctx
-            att = [ctx.texture(key, 4, dtype="f1"), ctx.texture(key, 4, dtype="f4"),
-                   ctx.texture(key, 1, dtype="f4"), ctx.texture(key, 1, dtype="f4")]
-            self._fbos[key] = ctx.framebuffer(color_attachments=att, depth_attachment=ctx.depth_renderbuffer(key))
-        return self._fbos[key]
+        if key in self._fbos:
+            self._fbos.move_to_end(key)
+            return self._fbos[key][0]
+        ctx = self._ctx
+        att = [ctx.texture(key, 4, dtype="f1"), ctx.texture(key, 4, dtype="f4"),
+               ctx.texture(key, 1, dtype="f4"), ctx.texture(key, 1, dtype="f4"), ctx.depth_renderbuffer(key)]
+        self._fbos[key] = (ctx.framebuffer(color_attachments=att[:4], depth_attachment=att[4]), att)
+        while len(self._fbos) > self._max_fbos:
+            _, (old_fbo, old_att) = self._fbos.popitem(last=False)
+            for obj in (old_fbo, *old_att):
+                obj.release()
+        return self._fbos[key][0]
 
     def _mesh(self, arrays: MeshArrays):
         """(vao, n_vertices, texture or None) uploaded once per model content."""
@@ -329,7 +319,7 @@ class ModernGLRenderer:
                     fbo.read_into(arr[v], components=comp, attachment=k, dtype=dt)
         instance = inst.astype(np.int32)
         instance -= 1
-        return finish(rgb, depth, xyz, instance, background, zeroed=True)
+        return finish(rgb, depth, xyz, instance, background)
 
 
 _LOGGED: set[str] = set()

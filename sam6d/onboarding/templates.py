@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from ..types import Descriptors, ObjectModel, ObjectTemplates
-from ..scoring.describe import mask_boxes
+from ..geometry.boxes import mask_boxes
 from .viewpoints import object_poses
 
 log = logging.getLogger(__name__)
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -55,9 +55,15 @@ def render_templates(model: ObjectModel, renderer, config: OnboardingConfig = On
                            xyz=out.xyz, depth=out.depth, boxes=mask_boxes(out.mask))
 
 
+def component_key(component) -> str:
+    """Cache-key text of a stage backend: its ``cache_key`` if it has one, else "name:repr(config)"."""
+    return getattr(component, "cache_key", None) or f"{component.name}:{getattr(component, 'config', None)!r}"
+
+
 def cache_key(model: ObjectModel, config: OnboardingConfig, descriptor, extra_key: str = "") -> str:
-    desc_cfg = getattr(descriptor, "cache_key", None) or repr(getattr(descriptor, "config", None))
-    text = f"v{CACHE_VERSION}|{model.content_hash()}|{asdict(config)}|{descriptor.name}|{desc_cfg}|{extra_key}"
+    """20 hex chars naming the templates of ``model`` under ``config``, ``descriptor`` and ``extra_key``."""
+    text = (f"v{CACHE_VERSION}|{model.content_hash()}|{asdict(config)}|{descriptor.name}|"
+            f"{component_key(descriptor)}|{extra_key}")
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
