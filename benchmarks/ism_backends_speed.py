@@ -116,16 +116,21 @@ def _sam_image(width: int, height: int):
     return rgb
 
 
-def bench_sam(args) -> list[dict]:
+def _synthetic_observation(size: str):
+    """Observation of ``_sam_image`` for a "WIDTHxHEIGHT" string: flat 0.7 m depth, 600 px focal length.
+    Returns (observation, width, height)."""
     import numpy as np
+    from sam6d.types import Observation
+    width, height = (int(v) for v in size.lower().split("x"))
+    K = np.array([[600.0, 0, (width - 1) / 2], [0, 600.0, (height - 1) / 2], [0, 0, 1]])
+    return Observation(_sam_image(width, height), np.full((height, width), 0.7, np.float32), K), width, height
+
+
+def bench_sam(args) -> list[dict]:
     from segment_anything import sam_model_registry
     from sam6d.segmentation.sam import SamSegmenter, SamSegmenterConfig
-    from sam6d.types import Observation
     device = torch.device(args.device)
-    width, height = (int(v) for v in args.sam_size.lower().split("x"))
-    rgb = _sam_image(width, height)
-    K = np.array([[600.0, 0, (width - 1) / 2], [0, 600.0, (height - 1) / 2], [0, 0, 1]])
-    obs = Observation(rgb, np.full((height, width), 0.7, np.float32), K)
+    obs, width, height = _synthetic_observation(args.sam_size)
     keep = {"pred_iou_thresh": 0.0, "stability_score_thresh": 0.0} if args.sam_keep_all else {}
     rows = []
     for model_type in args.sam_models:
@@ -171,17 +176,11 @@ def bench_fastsam(args) -> list[dict]:
     --repeats after one warm-up call, which also sets up ultralytics' predictor and fuses Conv+BN).
     The random weights give --fastsam-max-det proposals, so the mask post-processing is at its
     upper bound."""
-    import statistics
     import tempfile
 
-    import numpy as np
     from sam6d.segmentation.fastsam import FastSamConfig, FastSamSegmenter, write_random_checkpoint
-    from sam6d.types import Observation
     device = torch.device(args.device)
-    width, height = (int(v) for v in args.fastsam_size.lower().split("x"))
-    rgb = _sam_image(width, height)
-    K = np.array([[600.0, 0, (width - 1) / 2], [0, 600.0, (height - 1) / 2], [0, 0, 1]])
-    obs = Observation(rgb, np.full((height, width), 0.7, np.float32), K)
+    obs, width, height = _synthetic_observation(args.fastsam_size)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for model in args.fastsam_models:

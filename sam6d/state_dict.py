@@ -1,8 +1,9 @@
-"""Comparing a checkpoint's state_dict with a model's, key by key, for loaders that name bad keys.
+"""Checkpoint contents shared by the weights loaders: reading, comparing with a model, hashing.
 
-Every weights loader (PEM, SAM, DINOv2, MAE) checks a file the same way before loading it:
-missing, unexpected and mis-shaped keys are collected into one report whose summary goes into
-the loader's error message, next to its own hint about what the file looks like.
+Every loader (PEM, SAM, DINOv2, MAE) checks a file the same way before loading it: missing,
+unexpected and mis-shaped keys are collected into one report whose summary goes into the
+loader's error message, next to its own hint about what the file looks like. torch is imported
+only inside the functions that need it.
 """
 from __future__ import annotations
 
@@ -10,9 +11,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-import torch
-
-from .errors import name_list
+from .errors import InputError, name_list
 
 _LIST_LIMIT = 10
 
@@ -79,9 +78,28 @@ def state_hash(weights) -> str:
     """Short content hash of a module's state_dict or of a state_dict (names and bytes), for cache keys
     of weights that come from memory rather than from a file."""
     import hashlib
+
+    import torch
     h = hashlib.sha1()
     state = weights.state_dict() if hasattr(weights, "state_dict") else weights
     for key, value in state.items():
         h.update(key.encode())
         h.update(value.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
     return h.hexdigest()[:16]
+
+
+def read_checkpoint(path, what: str):
+    """``torch.load`` of a weights file on the CPU, memory-mapped where the format allows
+    (legacy non-zip files are read whole), ``weights_only``. Any failure raises InputError
+    "cannot read {what} checkpoint '{path}': ..." with a hint to re-download it."""
+    import torch
+    try:
+        try:
+            return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        except RuntimeError as e:   # legacy (non-zip) serialisation cannot be memory-mapped
+            if "mmap" not in str(e):
+                raise
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - truncated download, wrong file, pickled objects
+        raise InputError(f"cannot read {what} checkpoint '{path}': {type(e).__name__}: {e}. Re-download it "
+                         "(`sam6d weights verify` checks the official files)") from e

@@ -141,3 +141,55 @@ def test_crop_resize_pad_bilinear_and_normalisation():
     assert imagenet_normalize(x).abs().max() < 1e-6
     y = imagenet_normalize(torch.ones(1, 3, 1, 1))[0, :, 0, 0]
     assert torch.allclose(y, (1 - torch.tensor(IMAGENET_MEAN)) / torch.tensor(IMAGENET_STD))
+
+
+def _two_pass_prepare_crops(images, masks, boxes, size=224, mode="bilinear"):
+    """prepare_crops before it cropped images and masks in one pass (reference)."""
+    m = crop_resize_pad(masks.to(images.dtype)[:, None], boxes, size, mode)[:, 0]
+    c = crop_resize_pad(images, boxes, size, mode)
+    keep = m if mode == "nearest" else (m >= 0.5).to(c.dtype)
+    return c * keep[:, None], m
+
+
+@pytest.mark.parametrize("mode", ["nearest", "bilinear"])
+def test_prepare_crops_one_pass_equals_two_passes(mode):
+    from sam6d.scoring.describe import prepare_crops
+    g = torch.Generator().manual_seed(0)
+    n, H, W = 6, 97, 131
+    for shared, dtype, size in ((True, torch.float32, 224), (False, torch.float32, 56), (True, torch.float64, 56)):
+        im = torch.rand((1 if shared else n, 3, H, W), generator=g, dtype=dtype)
+        m = torch.rand((n, H, W), generator=g) > 0.4
+        b = torch.rand((n, 4), generator=g) * torch.tensor([W, H, W, H])
+        b = torch.cat([torch.minimum(b[:, :2], b[:, 2:]), torch.maximum(b[:, :2], b[:, 2:]) + 1.5], 1)
+        b[0] = torch.tensor([3.0, 5.0, 12.0, 90.0])
+        c, cm = prepare_crops(im, m, b.numpy(), size, mode)
+        rc, rm = _two_pass_prepare_crops(im, m, b.numpy(), size, mode)
+        assert c.dtype == rc.dtype and torch.equal(c, rc) and torch.equal(cm, rm)
+    e, em = prepare_crops(im, m[:0], np.zeros((0, 4)), 32, mode)
+    assert e.shape == (0, 3, 32, 32) and em.shape == (0, 32, 32)
+
+
+def test_describe_chunks_by_the_descriptors_config(desc):
+    """No chunk given: crops reach the descriptor config.chunk at a time (else 16)."""
+    from types import SimpleNamespace
+    calls = []
+
+    def spy(crops, masks):
+        calls.append(len(crops))
+        return desc(crops, masks)
+
+    im, m = _objects()[1]
+    masks = np.repeat(m[None], 7, 0)
+    spy.config = SimpleNamespace(chunk=3)
+    ref = describe_crops(desc, im, masks)
+    out = describe_crops(spy, im, masks)
+    assert calls == [3, 3, 1] and torch.equal(out.global_, ref.global_)
+    calls.clear()
+    describe_templates(spy, np.repeat(im[None], 7, 0), masks, chunk=5)
+    assert calls == [5, 2]
+    calls.clear()
+    del spy.config
+    describe_crops(spy, im, np.repeat(m[None], 17, 0))
+    assert calls == [16, 1]
+    with pytest.raises(InputError, match="chunk"):
+        describe_crops(desc, im, masks, chunk=0)

@@ -332,3 +332,25 @@ def test_vitl14_official_layout_end_to_end(tmp_path):
     cls, patch = _reference_forward(sd, (crops - MEAN) / STD * masks[:, None], heads=16)
     assert torch.allclose(out.global_, F.normalize(cls, dim=-1), atol=1e-4)
     assert torch.allclose(out.patches, F.normalize(patch * out.patch_valid[..., None], dim=-1), atol=1e-4)
+
+
+def test_cache_key_follows_the_weights_and_output_settings(vits):
+    sd, path, desc = vits
+    other = dict(sd, **{"norm.bias": sd["norm.bias"] + 1})
+    a = Dinov2Descriptor(Dinov2Config(arch="vits14"), state_dict=sd)
+    b = Dinov2Descriptor(Dinov2Config(arch="vits14"), state_dict=other)
+    assert a.cache_key != b.cache_key                                # two in-memory weight sets
+    same = Dinov2Descriptor(Dinov2Config(arch="vits14", chunk=3), state_dict=sd)
+    assert same.cache_key == a.cache_key                             # chunk does not change outputs
+    assert Dinov2Descriptor(Dinov2Config(arch="vits14", precision="bfloat16"), state_dict=sd).cache_key != a.cache_key
+    filed = Dinov2Descriptor(Dinov2Config(arch="vits14", weights=str(path), chunk=4, device="cpu"))
+    assert filed.cache_key == desc.cache_key and str(path.resolve()) in desc.cache_key
+    by_dir = Dinov2Descriptor(Dinov2Config(arch="vits14", weights_dir=str(path.parent)))
+    assert by_dir.cache_key == desc.cache_key                        # where the file was found does not matter
+    assert Dinov2Descriptor(Dinov2Config(arch="vits14", weights=str(path), soft_masks=True)).cache_key != desc.cache_key
+
+
+def test_missing_explicit_checkpoint_is_weights_missing(tmp_path):
+    with pytest.raises(WeightsMissing, match="not found") as e:
+        Dinov2Descriptor(Dinov2Config(arch="vits14", weights=str(tmp_path / "nope.pth")))
+    assert "nope.pth" in str(e.value) and "dinov2_vits14_pretrain.pth" in str(e.value)

@@ -274,3 +274,14 @@ def test_lazy_import():
     code = ("import sys, sam6d, sam6d.segmentation.fastsam, sam6d.pipeline; "
             "assert 'ultralytics' not in sys.modules, 'ultralytics imported eagerly'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_unletterbox_at_the_image_size_only_thresholds():
+    """Retina masks (already H x W): the same threshold as the resize path, for soft and binary masks."""
+    g = torch.Generator().manual_seed(0)
+    soft = torch.rand(3, 24, 32, generator=g)
+    soft[0, :2] = 0.5
+    assert torch.equal(unletterbox_masks(soft, 24, 32), soft >= 0.5)
+    binary = (soft > 0.3).to(torch.uint8)                            # ultralytics' masks are 0/1 uint8
+    assert torch.equal(unletterbox_masks(binary, 24, 32), binary > 0.5)
+    assert unletterbox_masks(binary[:0], 24, 32).shape == (0, 24, 32)

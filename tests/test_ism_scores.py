@@ -201,3 +201,14 @@ def test_appearance_and_visibility_hand_made():
     # per template patch max over query: 1.0, 0.8, 0 (zero query rows) -> 2 valid, 2 visible
     close(visible_ratios(q, t, 0.5), torch.tensor([1.0]), 1e-5)
     close(visible_ratios(q, t, 0.9), torch.tensor([0.5]), 1e-5)
+
+
+def test_template_descriptors_move_to_the_query_device_once(g):
+    from sam6d.scoring.ism import _object_tensors
+    _, _, query, tmpl = _scene(g, [0, 2])
+    cpu = tmpl.descriptors
+    assert _object_tensors([tmpl], query)[0] is cpu                  # same device: used as is
+    meta = Descriptors(query.global_.to("meta"), query.patches.to("meta"), query.patch_valid.to("meta"))
+    moved = _object_tensors([tmpl], meta)[0]
+    assert moved.global_.is_meta and moved.patches.is_meta and moved.patch_valid.is_meta
+    assert tmpl.descriptors is moved and _object_tensors([tmpl], meta)[0] is moved   # kept for later frames

@@ -286,3 +286,10 @@ def test_vit_h_from_file_end_to_end(tmp_path):
     cfg = SamSegmenterConfig(weights_dir=tmp_path, points_per_side=2, pred_iou_thresh=0.0,
                              stability_score_thresh=0.0, precision="bfloat16")
     _check_proposals(SamSegmenter(cfg)(_observation()))
+
+
+def test_pixel_stats_are_sams_constants():
+    from sam6d.segmentation.sam import _pixel_stats
+    mean, std = _pixel_stats()       # derived from the ImageNet statistics; SAM's build_sam.py values
+    assert torch.equal(torch.tensor(mean), torch.tensor((123.675, 116.28, 103.53)))
+    assert torch.equal(torch.tensor(std), torch.tensor((58.395, 57.12, 57.375)))

@@ -262,3 +262,17 @@ def test_config_is_validated():
         BuiltinSegmenterConfig(levels=())
     with pytest.raises(InputError):
         BuiltinSegmenterConfig(min_area_frac=0.6, max_area_frac=0.5)
+
+
+def test_precomputed_points_and_noise_change_nothing(table_scene):
+    depth = np.asarray(table_scene.depth, np.float32)
+    depth = np.where(ops.valid_depth(depth), depth, 0).astype(np.float32)
+    P = ops.backproject_planes(depth, K)
+    n0, ok0 = ops.estimate_normals(depth, K, 2)
+    n1, ok1 = ops.estimate_normals(depth, K, 2, P)
+    assert np.array_equal(n0, n1) and np.array_equal(ok0, ok1)
+    fg = depth > 0
+    noise = ops.depth_noise_scale(depth, 1.0)[fg]
+    a = ops.ransac_plane(P[:, fg].T, np.random.default_rng(3), 50, 1000, 0.004, 1.0)
+    b = ops.ransac_plane(P[:, fg].T, np.random.default_rng(3), 50, 1000, 0.004, 1.0, noise=noise)
+    assert np.array_equal(a.normal, b.normal) and a.offset == b.offset

@@ -11,7 +11,8 @@ import torch.nn.functional as F
 
 from ..errors import InputError
 
-__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "imagenet_normalize", "crop_resize_pad", "integer_box"]
+__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "imagenet_normalize", "crop_resize_pad", "crop_resize_pad_masked",
+           "integer_box"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -82,6 +83,22 @@ def crop_resize_pad(images: torch.Tensor, boxes, size: int = 224, mode: str = "n
     "bilinear" is the antialiased variant used by the built-in descriptor.
     Returns (N, C, size, size) in the images' dtype and device.
     """
+    return _crops(images, None, boxes, size, mode)[0]
+
+
+def crop_resize_pad_masked(images: torch.Tensor, masks: torch.Tensor, boxes, size: int = 224,
+                           mode: str = "nearest") -> tuple[torch.Tensor, torch.Tensor]:
+    """``crop_resize_pad`` of the images and of masks (N, H, W) float in one pass over the boxes.
+
+    Returns crops (N, C, size, size) and mask crops (N, size, size), each exactly what
+    ``crop_resize_pad`` gives for it alone.
+    """
+    return _crops(images, masks, boxes, size, mode)
+
+
+def _crops(images: torch.Tensor, masks: torch.Tensor | None, boxes, size: int,
+           mode: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Crops of images (N or 1, C, H, W) and, when given, masks (N, H, W) at boxes (N, 4)."""
     if images.ndim != 4:
         raise InputError(f"images must be (N, C, H, W), got shape {tuple(images.shape)}; add a batch dim")
     boxes = torch.as_tensor(boxes).reshape(-1, 4).cpu()
@@ -91,12 +108,15 @@ def crop_resize_pad(images: torch.Tensor, boxes, size: int = 224, mode: str = "n
     if mode not in ("nearest", "bilinear"):
         raise InputError(f"crop mode must be 'nearest' or 'bilinear', got {mode!r}")
     C, H, W = images.shape[1:]
+    if masks is not None and tuple(masks.shape) != (n, H, W):
+        raise InputError(f"masks must be ({n}, {H}, {W}), one per box at the images' size; got {tuple(masks.shape)}")
     if n == 0:
-        return images.new_zeros((0, C, size, size))
+        return images.new_zeros((0, C, size, size)), None if masks is None else masks.new_zeros((0, size, size))
     one = _official_one if mode == "nearest" else _bilinear_one
-    out = []
+    out, out_m = [], []
     for i in range(n):
         x1, y1, x2, y2 = integer_box(boxes[i].tolist(), H, W)
-        img = images[i if images.shape[0] == n else 0, :, y1:y2, x1:x2]
-        out.append(one(img, size))
-    return torch.stack(out)
+        out.append(one(images[i if images.shape[0] == n else 0, :, y1:y2, x1:x2], size))
+        if masks is not None:
+            out_m.append(one(masks[i, None, y1:y2, x1:x2], size)[0])
+    return torch.stack(out), None if masks is None else torch.stack(out_m)

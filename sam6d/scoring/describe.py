@@ -6,7 +6,8 @@ preprocessing: square crop of the box (``crop_resize_pad``), background set to 0
 descriptor's own business, applied identically to both.)
 
 A descriptor is any callable ``(crops (n,3,S,S) float [0,1], masks (n,S,S) float) -> Descriptors``
-with optional ``device`` attribute.
+with optional ``device`` attribute; crops are handed to it ``config.chunk`` at a time when it
+has a config with a chunk (else 16).
 """
 from __future__ import annotations
 
@@ -16,31 +17,32 @@ import numpy as np
 import torch
 
 from ..errors import InputError
+from ..geometry.boxes import mask_boxes
 from ..types import Descriptors
-from .crops import crop_resize_pad
+from .crops import crop_resize_pad_masked
 
 __all__ = ["describe_crops", "describe_templates", "prepare_crops", "concat_descriptors", "mask_boxes"]
+
+_CHUNK = 16
 
 
 def _device(descriptor, device):
     return torch.device(device if device is not None else getattr(descriptor, "device", "cpu"))
 
 
+def _chunk(descriptor, chunk: int | None) -> int:
+    """Crops per descriptor call: ``chunk``, else the descriptor's ``config.chunk``, else 16."""
+    if chunk is None:
+        chunk = getattr(getattr(descriptor, "config", None), "chunk", None) or _CHUNK
+    if chunk < 1:
+        raise InputError(f"chunk must be >= 1, got {chunk}")
+    return int(chunk)
+
+
 def concat_descriptors(parts: list[Descriptors]) -> Descriptors:
     """Concatenate Descriptors along N."""
     return Descriptors(torch.cat([p.global_ for p in parts]), torch.cat([p.patches for p in parts]),
                        torch.cat([p.patch_valid for p in parts]))
-
-
-def mask_boxes(masks: np.ndarray) -> np.ndarray:
-    """(N, H, W) bool -> (N, 4) float32 tight xyxy boxes with exclusive max (zeros for empty masks)."""
-    masks = np.asarray(masks, bool)
-    out = np.zeros((len(masks), 4), np.float32)
-    for i, m in enumerate(masks):
-        rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
-        if len(rows):
-            out[i] = (cols[0], rows[0], cols[-1] + 1, rows[-1] + 1)
-    return out
 
 
 def prepare_crops(images: torch.Tensor, masks: torch.Tensor, boxes, size: int = 224,
@@ -52,8 +54,7 @@ def prepare_crops(images: torch.Tensor, masks: torch.Tensor, boxes, size: int = 
     before cropping). "bilinear" resizes image and mask bilinearly and zeroes pixels whose resized
     mask is < 0.5. Returns crops (n, 3, size, size) and masks (n, size, size) float in [0, 1].
     """
-    m = crop_resize_pad(masks.to(images.dtype)[:, None], boxes, size, mode)[:, 0]
-    c = crop_resize_pad(images, boxes, size, mode)
+    c, m = crop_resize_pad_masked(images, masks.to(images.dtype), boxes, size, mode)
     keep = m if mode == "nearest" else (m >= 0.5).to(c.dtype)
     return c * keep[:, None], m
 
@@ -80,14 +81,15 @@ def _to_float_rgb(rgb: np.ndarray, device) -> torch.Tensor:
 
 
 def describe_crops(descriptor: Callable[..., Descriptors], rgb: np.ndarray, masks: np.ndarray, boxes=None,
-                   size: int = 224, chunk: int = 16, mode: str = "bilinear", device=None) -> Descriptors:
+                   size: int = 224, chunk: int | None = None, mode: str = "bilinear", device=None) -> Descriptors:
     """Describe N proposals of one image.
 
     rgb (H, W, 3) uint8; masks (N, H, W) bool; boxes (N, 4) xyxy exclusive max (None: tight mask
-    boxes). The image is shared by all crops (never copied per proposal). Returns Descriptors (N, …).
+    boxes). The image is shared by all crops (never copied per proposal). ``chunk`` crops per
+    descriptor call (None: the descriptor's ``config.chunk``, else 16). Returns Descriptors (N, …).
     """
     rgb, masks, boxes = _check(rgb, masks, boxes, batched=False)
-    dev = _device(descriptor, device)
+    dev, chunk = _device(descriptor, device), _chunk(descriptor, chunk)
     image = _to_float_rgb(rgb, dev)[None]
     parts = []
     for i in range(0, len(masks), chunk):
@@ -100,14 +102,14 @@ def describe_crops(descriptor: Callable[..., Descriptors], rgb: np.ndarray, mask
 
 
 def describe_templates(descriptor: Callable[..., Descriptors], templates_rgb: np.ndarray, masks: np.ndarray,
-                       boxes=None, size: int = 224, chunk: int = 16, mode: str = "bilinear",
+                       boxes=None, size: int = 224, chunk: int | None = None, mode: str = "bilinear",
                        device=None) -> Descriptors:
     """Describe V template views with the same preprocessing as ``describe_crops``.
 
     templates_rgb (V, h, w, 3) uint8; masks (V, h, w) bool; boxes (V, 4) xyxy (None: from masks).
     """
     rgb, masks, boxes = _check(templates_rgb, masks, boxes, batched=True)
-    dev = _device(descriptor, device)
+    dev, chunk = _device(descriptor, device), _chunk(descriptor, chunk)
     parts = []
     for i in range(0, len(masks), chunk):
         images = _to_float_rgb(rgb[i:i + chunk], dev)

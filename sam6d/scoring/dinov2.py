@@ -29,7 +29,6 @@ timm is imported only when a descriptor is built (``pip install sam6d[dinov2]``)
 """
 from __future__ import annotations
 
-import contextlib
 import math
 import re
 from dataclasses import dataclass
@@ -40,7 +39,8 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import InputError
-from ..state_dict import compare_state_dict
+from ..precision import autocast, check_precision
+from ..state_dict import compare_state_dict, read_checkpoint, state_hash
 from ..types import Descriptors
 from .crops import IMAGENET_MEAN, IMAGENET_STD
 from .ism import normalize_patches, patch_validity
@@ -75,7 +75,6 @@ ARCHS: dict[str, Dinov2Arch] = {
     "vitl14": Dinov2Arch("vit_large_patch14_dinov2", 1024, 24, 16),
     "vitg14": Dinov2Arch("vit_giant_patch14_dinov2", 1536, 40, 24, swiglu=True),
 }
-_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
 @dataclass(frozen=True)
@@ -173,15 +172,12 @@ def convert_official_state_dict(state_dict: Mapping[str, torch.Tensor], grid: in
 
 def load_official_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     """Read ``dinov2_<arch>_pretrain.pth`` (a raw state_dict; a ``{'model': ...}`` /
-    ``{'state_dict': ...}`` wrapper is unwrapped) on the CPU, tensors only."""
+    ``{'state_dict': ...}`` wrapper is unwrapped) on the CPU, memory-mapped, tensors only."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"DINOv2 checkpoint '{path}' not found; pass an existing file or put "
                          "dinov2_<arch>_pretrain.pth in the weights directory")
-    try:
-        sd = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure means an unusable file
-        raise InputError(f"cannot read DINOv2 checkpoint '{path}': {exc}") from exc
+    sd = read_checkpoint(path, "DINOv2")
     for wrapper in ("model", "state_dict"):
         if isinstance(sd, dict) and isinstance(sd.get(wrapper), dict) and "cls_token" not in sd:
             sd = sd[wrapper]
@@ -244,31 +240,27 @@ class Dinov2Descriptor:
 
     ``state_dict`` (official layout) may be given instead of a file (e.g. random weights for speed
     tests); otherwise ``config.weights`` or the registry file ``dinov2-<arch>`` in the weights
-    directory is loaded on construction, so a missing file fails before any work is done.
+    directory is loaded on construction, so a missing file fails (WeightsMissing) before any work
+    is done.
     """
 
     def __init__(self, config: Dinov2Config = Dinov2Config(),
                  state_dict: Mapping[str, torch.Tensor] | None = None):
         _arch(config.arch)
-        if config.precision not in _DTYPES:
-            raise InputError(f"unknown precision '{config.precision}'; use one of {', '.join(_DTYPES)}")
+        check_precision(config.precision)
         if config.chunk < 1:
             raise InputError(f"chunk must be >= 1, got {config.chunk}")
         self.config = config
         self.name = f"dinov2-{config.arch}"
         self.device = torch.device(config.device)
         if state_dict is None:
-            if config.weights is not None:
-                path = Path(config.weights)
-            else:
-                from ..weights import weights_path
-                path = weights_path(f"dinov2-{config.arch}", config.weights_dir)
+            from ..weights import file_key, resolve_weights
+            path = resolve_weights(self.name, config.weights, config.weights_dir)
             state_dict = load_official_state_dict(path)
-            st = path.stat()
-            self._weights_key = f"{path.resolve()}:{st.st_size}:{int(st.st_mtime)}"
+            self._weights_key = file_key(path)
             source = f"'{path}'"
         else:
-            self._weights_key = "state_dict"
+            self._weights_key = None          # content hash of the loaded model, on first use
             source = "the given state_dict"
         self.model = build_dinov2(config.arch, state_dict, config.img_size, source).to(self.device)
         self.dim = ARCHS[config.arch].embed_dim
@@ -278,14 +270,14 @@ class Dinov2Descriptor:
 
     @property
     def cache_key(self) -> str:
-        """Template descriptors depend on the weights file (path, size, mtime) and the settings."""
-        return f"{self.name}:{self._weights_key}:{self.config!r}"
-
-    def _autocast(self):
-        dtype = _DTYPES[self.config.precision]
-        if dtype == torch.float32:
-            return contextlib.nullcontext()
-        return torch.autocast(self.device.type, dtype=dtype)
+        """Template descriptors depend on the weights (file path, size, mtime; or the content hash of
+        weights given as a state_dict) and the settings that change outputs (not device, chunk or
+        where the weights were looked up)."""
+        if self._weights_key is None:
+            self._weights_key = f"state_dict:{state_hash(self.model)}"
+        c = self.config
+        return (f"{self.name}:{self._weights_key}:precision={c.precision}:img_size={c.img_size}:"
+                f"valid_thresh={c.valid_thresh!r}:soft_masks={c.soft_masks}")
 
     def normalize(self, crops: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
         """Network input: ImageNet-normalised crops, background exactly 0 in normalised space.
@@ -298,7 +290,7 @@ class Dinov2Descriptor:
 
     def tokens(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Normalised (n, 3, S, S) -> x_norm_clstoken (n, D), x_norm_patchtokens (n, P, D), float32."""
-        with torch.inference_mode(), self._autocast():
+        with torch.inference_mode(), autocast(self.device.type, self.config.precision):
             t = self.model.forward_features(x)
         return t[:, 0].float(), t[:, 1:].float()
 

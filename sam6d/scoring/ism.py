@@ -224,7 +224,11 @@ def nms_per_object(boxes: torch.Tensor, scores: torch.Tensor, object_ids: torch.
 
 
 def _object_tensors(templates: list[ObjectTemplates], query: Descriptors) -> list[Descriptors]:
-    """Each object's template descriptors on the query's device, checked against the query dims."""
+    """Each object's template descriptors on the query's device, checked against the query dims.
+
+    Descriptors on another device are moved once and written back to their ObjectTemplates, so
+    later frames reuse the moved copy."""
+    dev = query.global_.device
     out = []
     for o in templates:
         d = o.descriptors
@@ -239,7 +243,9 @@ def _object_tensors(templates: list[ObjectTemplates], query: Descriptors) -> lis
         if len(d) != o.n_views:
             raise InputError(f"object {o.object_id} has {len(d)} template descriptors for {o.n_views} views; "
                              "re-onboard it")
-        out.append(d.to(query.global_.device))
+        if d.global_.device != dev or d.patches.device != dev or d.patch_valid.device != dev:
+            d = o.descriptors = d.to(dev)
+        out.append(d)
     return out
 
 
@@ -270,8 +276,6 @@ def score_proposals(observation: Observation, proposals: Proposals, query: Descr
         raise InputError(f"{len(query)} query descriptors for {n} proposals; describe every proposal once")
     dev = query.global_.device
     tdesc = _object_tensors(templates, query)
-    boxes = torch.as_tensor(np.asarray(proposals.boxes, np.float64), device=dev)
-    masks = torch.as_tensor(np.asarray(proposals.masks, bool), device=dev)
     ok = torch.as_tensor(size_ok(proposals, config), device=dev)
     # semantic: (Q, O) top-k mean, assign the best object (first max, as torch.max)
     raw = [semantic_scores(query.global_, t.global_) for t in tdesc]
@@ -282,22 +286,30 @@ def score_proposals(observation: Observation, proposals: Proposals, query: Descr
     if len(idx) == 0:
         return Detections.empty(H, W)
     semantic, obj = semantic[idx], obj[idx]
-    best = torch.stack([raw[int(o)][int(q)].argmax() for q, o in zip(idx, obj)])
-    q_patches = query.patches[idx]
-    t_patches = torch.stack([tdesc[int(o)].patches[int(b)] for o, b in zip(obj, best)])
-    appearance = appearance_scores(q_patches, t_patches, config.chunk)
-    visible = visible_ratios(q_patches, t_patches, config.visible_threshold, config.chunk)
-    # geometric: IoU of the proposal box with the CAD points projected at (R_best, t_depth)
-    q_masks, q_boxes = masks[idx], boxes[idx]
+    kept = idx.cpu().numpy()
+    q_masks = torch.as_tensor(np.asarray(proposals.masks, bool)[kept], device=dev)
+    q_boxes = torch.as_tensor(np.asarray(proposals.boxes, np.float64)[kept], device=dev)
     depth = torch.as_tensor(observation.depth, device=dev)
     trans = depth_translation(q_masks, depth, observation.K)
     has_depth = trans[:, 2] > 0  # mean z > 0 iff some mask pixel has depth
+    # per object: best template (argmax of the raw cosines), its patches, and the CAD points
+    # projected at (R_best, t_depth) for the geometric score
+    best = torch.zeros(len(idx), dtype=torch.long, device=dev)
+    t_parts, t_sel = [], []
     proj = torch.zeros((len(idx), 4), dtype=torch.float64, device=dev)
     for o in torch.unique(obj).tolist():
         sel = torch.nonzero(obj == o).flatten()
-        rot = torch.as_tensor(np.asarray(templates[o].rotations, np.float32), device=dev)[best[sel]]
+        b = raw[o][idx[sel]].argmax(1)
+        best[sel] = b
+        t_parts.append(tdesc[o].patches[b])
+        t_sel.append(sel)
+        rot = torch.as_tensor(np.asarray(templates[o].rotations, np.float32), device=dev)[b]
         pts = torch.as_tensor(np.asarray(templates[o].object.points, np.float32), device=dev)
         proj[sel] = project_boxes(pts, rot, trans[sel], observation.K, W, H).double()
+    t_patches = torch.cat(t_parts)[torch.argsort(torch.cat(t_sel))]
+    q_patches = query.patches[idx]
+    appearance = appearance_scores(q_patches, t_patches, config.chunk)
+    visible = visible_ratios(q_patches, t_patches, config.visible_threshold, config.chunk)
     if not config.official_box_iou:
         proj[:, 2:] += 1
     geometric = torch.where(has_depth, box_iou(proj, q_boxes), torch.zeros_like(semantic))

@@ -158,7 +158,8 @@ class BuiltinSegmenter:
         rng = np.random.default_rng(cfg.seed)
         P = ops.backproject_planes(depth, K)
         depth_s = ops.smooth_depth(depth, valid, px(cfg.smooth_px) | 1)
-        normals, n_ok = ops.estimate_normals(depth_s, K, px(cfg.normal_step_px))
+        P_s = ops.backproject_planes(depth_s, K)
+        normals, n_ok = ops.estimate_normals(depth_s, K, px(cfg.normal_step_px), P_s)
         fg, height = self._foreground(P, depth, valid, normals, n_ok, rng)
         e_depth = ops.depth_jump_edges(depth, valid, cfg.depth_jump_m, cfg.depth_jump_rel)
         close = px(cfg.close_px) | 1
@@ -168,7 +169,7 @@ class BuiltinSegmenter:
         cands: list[_Candidate] = []
         cache: dict = {}
         for li, lvl in enumerate(cfg.levels):
-            barrier = self._barrier(lvl, e_depth, normals, n_ok, depth_s, K, rgb, px, cache)
+            barrier = self._barrier(lvl, e_depth, normals, n_ok, P_s, rgb, px, cache)
             region = fg & ~barrier if barrier is not None else fg
             cut = barrier is not None
             cands += self._components(region, fg, cut, li, maps, px(cfg.grow_px) if cut else 0)
@@ -191,7 +192,7 @@ class BuiltinSegmenter:
         fg, height = valid.copy(), None
         for k in range(cfg.max_planes):
             plane = ops.ransac_plane(P[:, fg].T, rng, cfg.ransac_iters, cfg.ransac_samples,
-                                     cfg.plane_inlier_m, cfg.noise_ref_depth_m)
+                                     cfg.plane_inlier_m, cfg.noise_ref_depth_m, noise=noise[fg])
             if plane is None:
                 break
             dist = plane.distance_planes(P)
@@ -219,8 +220,9 @@ class BuiltinSegmenter:
         ok[0] = False
         return ok[lab]
 
-    def _barrier(self, lvl: EdgeLevel, e_depth, normals, n_ok, depth_s, K, rgb, px, cache) -> np.ndarray | None:
-        """Edge pixels that cut the foreground at this level (None: no cut)."""
+    def _barrier(self, lvl: EdgeLevel, e_depth, normals, n_ok, points_s, rgb, px, cache) -> np.ndarray | None:
+        """Edge pixels that cut the foreground at this level (None: no cut); points_s (3, H, W) m
+        is the back-projected smoothed depth."""
         cfg = self.config
         parts = []
         if lvl.depth:
@@ -228,9 +230,7 @@ class BuiltinSegmenter:
         if lvl.normal_deg is not None:
             key = ("n", lvl.normal_deg, lvl.concave_only)
             if key not in cache:
-                if lvl.concave_only and "p" not in cache:
-                    cache["p"] = ops.backproject_planes(depth_s, K)
-                pts = cache["p"] if lvl.concave_only else None
+                pts = points_s if lvl.concave_only else None
                 cache[key] = ops.normal_edges(normals, n_ok, lvl.normal_deg, px(cfg.normal_compare_px), pts)
             parts.append(cache[key])
         if lvl.colour:

@@ -28,10 +28,6 @@ class Plane:
     normal: np.ndarray
     offset: float
 
-    def distance(self, points: np.ndarray) -> np.ndarray:
-        """Signed distance (m) of points (M, 3)."""
-        return points @ self.normal.astype(points.dtype) + np.asarray(self.offset, points.dtype)
-
     def distance_planes(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (H, W) m of channel-first points (3, H, W)."""
         n = self.normal.astype(np.float32)
@@ -58,9 +54,10 @@ def depth_noise_scale(z: np.ndarray, ref_depth: float, max_scale: float = 4.0) -
 def smooth_depth(depth: np.ndarray, valid: np.ndarray, ksize: int) -> np.ndarray:
     """Box-filtered depth over valid pixels only (normalised convolution), (H, W) float32 m.
 
-    Pixels with no valid neighbour in the ``ksize`` window stay 0.
+    ``depth`` must already be 0 wherever ``valid`` is False. Pixels with no valid neighbour in the
+    ``ksize`` window stay 0.
     """
-    d = np.where(valid, depth, 0).astype(np.float32)
+    d = depth.astype(np.float32, copy=False)
     w = valid.astype(np.float32)
     num = cv2.blur(d, (ksize, ksize), borderType=cv2.BORDER_REFLECT)
     den = cv2.blur(w, (ksize, ksize), borderType=cv2.BORDER_REFLECT)
@@ -88,12 +85,14 @@ def backproject_planes(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([z * u[None, :], z * v[:, None], z])
 
 
-def estimate_normals(depth_s: np.ndarray, K: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:
+def estimate_normals(depth_s: np.ndarray, K: np.ndarray, step: int,
+                     points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals, channel-first (3, H, W) float32 pointing towards the camera, and (H, W) validity.
 
-    Central differences of the back-projected (smoothed) depth ``step`` pixels each way.
+    Central differences of the back-projected (smoothed) depth ``step`` pixels each way;
+    ``points`` (3, H, W) is ``backproject_planes(depth_s, K)`` when the caller already has it.
     """
-    P = backproject_planes(depth_s, K)
+    P = backproject_planes(depth_s, K) if points is None else points
     du = np.zeros_like(P)
     dv = np.zeros_like(P)
     du[:, :, step:-step] = P[:, :, 2 * step:] - P[:, :, :-2 * step]
@@ -116,17 +115,21 @@ def _fit_lsq(points: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def ransac_plane(points: np.ndarray, rng: np.random.Generator, n_iter: int, n_samples: int,
-                 inlier_m: float, ref_depth: float, refine_max: int = 20000) -> Plane | None:
+                 inlier_m: float, ref_depth: float, refine_max: int = 20000,
+                 noise: np.ndarray | None = None) -> Plane | None:
     """Dominant plane of camera points (M, 3) m by RANSAC + least-squares refinement.
 
-    A point is an inlier when its distance is below ``inlier_m * depth_noise_scale(z)``.
+    A point is an inlier when its distance is below ``inlier_m * depth_noise_scale(z)``; ``noise``
+    (M,) is that ``depth_noise_scale(points[:, 2], ref_depth)`` of float32 points when the caller
+    already has it.
     Returns None with fewer than 3 points or no non-degenerate hypothesis.
     """
     M = len(points)
     if M < 3:
         return None
-    S = points[rng.choice(M, size=min(n_samples, M), replace=False)].astype(np.float32)
-    thr_s = inlier_m * depth_noise_scale(S[:, 2], ref_depth)
+    pick = rng.choice(M, size=min(n_samples, M), replace=False)
+    S = points[pick].astype(np.float32)
+    thr_s = inlier_m * (depth_noise_scale(S[:, 2], ref_depth) if noise is None else noise[pick])
     tri = rng.integers(0, len(S), size=(n_iter, 3))
     a, b, c = S[tri[:, 0]], S[tri[:, 1]], S[tri[:, 2]]
     n = np.cross(b - a, c - a)
@@ -140,7 +143,7 @@ def ransac_plane(points: np.ndarray, rng: np.random.Generator, n_iter: int, n_sa
     best = int(np.argmax(counts))
     normal, offset = n[best], float(d[best])
     P = points
-    thr = inlier_m * depth_noise_scale(P[:, 2], ref_depth)
+    thr = inlier_m * (depth_noise_scale(P[:, 2], ref_depth) if noise is None else noise)
     for _ in range(2):
         inl = np.flatnonzero(np.abs(P @ normal + offset) < thr)
         if len(inl) < 3:

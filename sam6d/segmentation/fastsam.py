@@ -36,13 +36,13 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..precision import autocast, check_precision
 from ..types import Observation, Proposals
 
 __all__ = ["FastSamConfig", "FastSamSegmenter", "unletterbox_masks", "write_random_checkpoint", "EXTRA"]
 
 EXTRA = "fastsam"
-_MODELS = {"fastsam-x": "fastsam-x", "fastsam-s": "fastsam-s"}   # config model name -> weights registry name
-_PRECISIONS = ("float32", "bfloat16", "float16")
+_MODELS = ("fastsam-x", "fastsam-s")   # lower-cased config model names = their weights registry names
 
 
 @dataclass(frozen=True)
@@ -65,8 +65,7 @@ class FastSamConfig:
     def __post_init__(self) -> None:
         if self.model.lower() not in _MODELS:
             raise InputError(f"unknown FastSAM model '{self.model}'; use 'FastSAM-x' or 'FastSAM-s'")
-        if self.precision not in _PRECISIONS:
-            raise InputError(f"unknown precision '{self.precision}'; use one of {', '.join(_PRECISIONS)}")
+        check_precision(self.precision)
         if self.imgsz < 32:
             raise InputError(f"FastSAM imgsz must be at least 32 (a multiple of the stride 32), got {self.imgsz}")
         if not 0 <= self.conf <= 1 or not 0 < self.iou <= 1:
@@ -115,12 +114,14 @@ def unletterbox_masks(masks, height: int, width: int, chunk: int = 32):
     ``round(height * gain) x round(width * gain)`` and padded it centred (top/left
     ``round(pad / 2 - 0.1)``), as ``ultralytics.data.augment.LetterBox`` and its box rescaling do.
     The padding is cut off, the content resized bilinearly (``align_corners=False``) and thresholded
-    at 0.5.
+    at 0.5. Masks already at (height, width) (ultralytics ``retina_masks``) are only thresholded.
     """
     import torch
     import torch.nn.functional as F
 
     n, h, w = masks.shape
+    if (h, w) == (height, width):    # gain 1, no padding: nothing to cut or resize
+        return masks >= 0.5
     out = torch.zeros((n, height, width), dtype=torch.bool, device=masks.device)
     if n == 0:
         return out
@@ -147,6 +148,7 @@ class FastSamSegmenter:
     name = "fastsam"
 
     def __init__(self, config: FastSamConfig = FastSamConfig(), device=None):
+        """Load ``config``'s checkpoint; ``device`` (if given) overrides ``config.device``."""
         import torch
 
         self.config = config
@@ -166,32 +168,18 @@ class FastSamSegmenter:
 
     @staticmethod
     def _resolve_weights(config: FastSamConfig) -> Path:
-        from ..weights import REGISTRY, WeightsMissing, weights_path
+        from ..weights import resolve_weights
 
-        if config.weights is None:
-            return weights_path(_MODELS[config.model.lower()], config.weights_dir)
-        path = Path(config.weights).expanduser()
-        if not path.is_file():
-            entry = REGISTRY[_MODELS[config.model.lower()]]
-            raise WeightsMissing(f"FastSAM checkpoint '{path}' not found ({entry.description}: file "
-                                 f"'{entry.filename}', published at {entry.source})")
-        if path.suffix.lower() != ".pt":
+        path = resolve_weights(config.model.lower(), config.weights, config.weights_dir)
+        if config.weights is not None and path.suffix.lower() != ".pt":
             raise InputError(f"FastSAM checkpoint '{path}' must be an ultralytics .pt file")
         return path
-
-    def _autocast(self):
-        import torch
-
-        if self.config.precision == "float32":
-            return contextlib.nullcontext()
-        dtype = torch.bfloat16 if self.config.precision == "bfloat16" else torch.float16
-        return torch.autocast(self.device.type, dtype=dtype)
 
     def predict(self, rgb: np.ndarray):
         """The raw ultralytics ``Results`` of one RGB uint8 image (H, W, 3)."""
         cfg = self.config
         image = rgb if cfg.official_channel_swap else rgb[..., ::-1]
-        with self._autocast(), _keep_thread_settings():
+        with autocast(self.device.type, cfg.precision), _keep_thread_settings():
             results = self.model.predict(np.ascontiguousarray(image), imgsz=cfg.imgsz, conf=cfg.conf, iou=cfg.iou,
                                          max_det=cfg.max_det, retina_masks=cfg.retina_masks,
                                          device=str(self.device), verbose=False, save=False, stream=False)
@@ -208,10 +196,7 @@ class FastSamSegmenter:
             return Proposals.empty(H, W)
         data = res.masks.data
         with torch.inference_mode():
-            if data.shape[-2:] == (H, W):   # retina masks: already at the image size (ultralytics unpads)
-                masks = data > 0.5
-            else:
-                masks = unletterbox_masks(data, H, W, self.config.mask_chunk)
+            masks = unletterbox_masks(data, H, W, self.config.mask_chunk)
             boxes = res.boxes.xyxy.float().clone()
             boxes[:, [0, 2]] = boxes[:, [0, 2]].clamp(0, W)
             boxes[:, [1, 3]] = boxes[:, [1, 3]].clamp(0, H)

@@ -36,18 +36,15 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, name_list
-from ..state_dict import compare_state_dict
+from ..precision import check_precision
+from ..state_dict import compare_state_dict, read_checkpoint
 from ..types import Observation, Proposals
-from ..weights import WeightsMissing, weights_path
+from ..weights import resolve_weights
 
 __all__ = ["SamSegmenterConfig", "SamSegmenter", "load_sam", "check_sam_state_dict", "MODEL_TYPES"]
 
 MODEL_TYPES = ("vit_h", "vit_l", "vit_b")
 _EMBED_TO_TYPE = {1280: "vit_h", 1024: "vit_l", 768: "vit_b"}
-_PRECISIONS = ("float32", "bfloat16", "float16")
-# Sam's non-persistent buffers (not in the checkpoint): ImageNet mean/std in 0..255 (build_sam.py).
-_PIXEL_MEAN = (123.675, 116.28, 103.53)
-_PIXEL_STD = (58.395, 57.12, 57.375)
 _INSTALL = "pip install sam6d[sam]"
 
 
@@ -90,9 +87,7 @@ class SamSegmenterConfig:
         if self.model_type not in MODEL_TYPES:
             raise InputError(f"SamSegmenterConfig.model_type must be one of {', '.join(MODEL_TYPES)}; "
                              f"got {self.model_type!r}")
-        if self.precision not in _PRECISIONS:
-            raise InputError(f"SamSegmenterConfig.precision must be one of {', '.join(_PRECISIONS)}; "
-                             f"got {self.precision!r}")
+        check_precision(self.precision, "SamSegmenterConfig.precision")
         if self.score not in ("predicted_iou", "stability_score"):
             raise InputError(f"SamSegmenterConfig.score must be 'predicted_iou' or 'stability_score'; "
                              f"got {self.score!r}")
@@ -116,14 +111,7 @@ class SamSegmenterConfig:
 
     def resolve_weights(self) -> Path:
         """The checkpoint file; raises WeightsMissing naming it when it is not there."""
-        if self.weights is None:
-            return weights_path(self.registry_name, self.weights_dir)
-        path = Path(self.weights).expanduser()
-        if not path.is_file():
-            raise WeightsMissing(f"SAM {self.model_type} checkpoint '{path}' not found; pass an existing file, or "
-                                 f"weights=None to use the official '{self.registry_name}' file from the weights "
-                                 f"directory (`sam6d weights download {self.registry_name}`)")
-        return path
+        return resolve_weights(self.registry_name, self.weights, self.weights_dir)
 
 
 # ----------------------------------------------------------------------------------------- loading
@@ -150,18 +138,11 @@ def check_sam_state_dict(expected: dict, state_dict, model_type: str, source: st
     raise InputError(f"SAM {model_type} {source} does not match the official layout: {report.summary()}{hint}")
 
 
-def _read_state_dict(path: Path):
-    import torch
-    try:
-        try:
-            return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-        except RuntimeError as e:   # legacy (non-zip) serialisation cannot be memory-mapped
-            if "mmap" not in str(e):
-                raise
-            return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated download, wrong file, pickled objects
-        raise InputError(f"cannot read SAM checkpoint '{path}': {type(e).__name__}: {e}. Re-download it "
-                         "(`sam6d weights verify` checks the official files)") from e
+def _pixel_stats() -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Sam's non-persistent buffers (not in the checkpoint, build_sam.py): ImageNet mean and std in
+    0..255, i.e. 255 x ``IMAGENET_MEAN`` / ``IMAGENET_STD`` (equal to SAM's constants in float32)."""
+    from ..scoring.crops import IMAGENET_MEAN, IMAGENET_STD
+    return tuple(255 * v for v in IMAGENET_MEAN), tuple(255 * v for v in IMAGENET_STD)
 
 
 def load_sam(model_type: str, path: str | Path, device="cpu"):
@@ -172,18 +153,20 @@ def load_sam(model_type: str, path: str | Path, device="cpu"):
     Returns the ``Sam`` module in eval mode, float32, on ``device``.
     """
     import torch
+
     if model_type not in MODEL_TYPES:
         raise InputError(f"SAM model_type must be one of {', '.join(MODEL_TYPES)}; got {model_type!r}")
     sam_model_registry, _ = _import_segment_anything()
     path = Path(path)
-    state_dict = _read_state_dict(path)
+    state_dict = read_checkpoint(path, "SAM")
     with torch.device("meta"):
         model = sam_model_registry[model_type](checkpoint=None)
     check_sam_state_dict({k: v.shape for k, v in model.state_dict().items()}, state_dict, model_type,
                          f"checkpoint '{path}'")
     model.load_state_dict(state_dict, strict=True, assign=True)
-    model.register_buffer("pixel_mean", torch.tensor(_PIXEL_MEAN).view(-1, 1, 1), persistent=False)
-    model.register_buffer("pixel_std", torch.tensor(_PIXEL_STD).view(-1, 1, 1), persistent=False)
+    mean, std = _pixel_stats()
+    model.register_buffer("pixel_mean", torch.tensor(mean).view(-1, 1, 1), persistent=False)
+    model.register_buffer("pixel_std", torch.tensor(std).view(-1, 1, 1), persistent=False)
     left = [n for n, t in list(model.named_parameters()) + list(model.named_buffers()) if t.is_meta]
     if left:  # a segment-anything version with tensors the checkpoint does not carry
         raise InputError(f"SAM {model_type}: tensors not set by the checkpoint: {name_list(left)}; this "
@@ -191,9 +174,11 @@ def load_sam(model_type: str, path: str | Path, device="cpu"):
     return model.to(device=device, dtype=torch.float32).eval()
 
 
-def _autocast_encoder(encoder, dtype):
-    """Wrap a SAM image encoder so that it runs under autocast and returns float32."""
+def _autocast_encoder(encoder, precision: str):
+    """Wrap a SAM image encoder so that it runs under autocast (``precision``) and returns float32."""
     import torch
+
+    from ..precision import autocast
 
     class AutocastImageEncoder(torch.nn.Module):
         sam6d_autocast = True
@@ -204,7 +189,7 @@ def _autocast_encoder(encoder, dtype):
             self.img_size = encoder.img_size   # read by Sam.preprocess and the predictor
 
         def forward(self, x):
-            with torch.autocast(device_type=x.device.type, dtype=dtype):
+            with autocast(x.device.type, precision):
                 return self.encoder(x).float()
 
     return AutocastImageEncoder()
@@ -254,8 +239,7 @@ class SamSegmenter:
         if getattr(encoder, "sam6d_autocast", False):       # wrapped by an earlier segmenter
             encoder = encoder.encoder
         if config.precision != "float32":
-            import torch
-            encoder = _autocast_encoder(encoder, getattr(torch, config.precision))
+            encoder = _autocast_encoder(encoder, config.precision)
         model.image_encoder = encoder
         c = config
         self.generator = SamAutomaticMaskGenerator(
@@ -279,7 +263,7 @@ class SamSegmenter:
     def __call__(self, observation: Observation) -> Proposals:
         """Proposals: masks (N, H, W) bool at the observation's size, boxes (N, 4) xyxy float32 with
         exclusive max, tight around the masks, scores (N,) in [0, 1], best first."""
-        from ..scoring.describe import mask_boxes
+        from ..geometry.boxes import mask_boxes
         cfg = self.config
         rgb = observation.rgb
         H, W = rgb.shape[:2]
