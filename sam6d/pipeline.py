@@ -81,7 +81,7 @@ def _build_segmenter(name: str, config: PipelineConfig):
     if fast in ("x", "s"):
         from .segmentation.fastsam import FastSamConfig, FastSamSegmenter
         return FastSamSegmenter(FastSamConfig(model=f"FastSAM-{fast}", weights_dir=config.weights_dir,
-                                              precision=config.precision), device=config.device)
+                                              precision=config.precision, device=config.device))
     raise InputError(f"unknown segmenter '{name}'; available: builtin, sam (= sam-vit-h), sam-vit-l, sam-vit-b, "
                      "fastsam (= fastsam-x), fastsam-s")
 

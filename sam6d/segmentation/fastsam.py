@@ -58,7 +58,7 @@ class FastSamConfig:
     max_det: int = 200                    # at most this many proposals
     retina_masks: bool = False            # True: ultralytics builds masks at full resolution (slower)
     precision: str = "float32"            # autocast dtype of the network: float32 | bfloat16 | float16
-    device: str | None = None             # None = "cpu" (or the device given to the segmenter)
+    device: str | None = None             # None = "cpu"
     official_channel_swap: bool = False   # True: feed RGB where ultralytics expects BGR, as the official code
     mask_chunk: int = 32                  # masks resized to full size per step (bounds the float buffer)
 
@@ -147,12 +147,12 @@ class FastSamSegmenter:
 
     name = "fastsam"
 
-    def __init__(self, config: FastSamConfig = FastSamConfig(), device=None):
-        """Load ``config``'s checkpoint; ``device`` (if given) overrides ``config.device``."""
+    def __init__(self, config: FastSamConfig = FastSamConfig()):
+        """Load ``config``'s checkpoint onto ``config.device``."""
         import torch
 
         self.config = config
-        self.device = torch.device(device if device is not None else (config.device or "cpu"))
+        self.device = torch.device(config.device or "cpu")
         self.weights = self._resolve_weights(config)
         ultralytics = _import_ultralytics()
         try:
