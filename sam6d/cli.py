@@ -141,28 +141,45 @@ def cmd_demo(args) -> int:
 def _add_synth_parser(sub) -> None:
     """``sam6d synth``: physics-based cluttered BOP scenes of the given meshes."""
     s = sub.add_parser("synth", help="make physics-based cluttered RGB-D scenes with ground truth in BOP format")
-    s.add_argument("--meshes", nargs="+", type=Path, required=True, help="object meshes (ids 1..N in order)")
+    s.add_argument("--meshes", nargs="+", type=Path, default=None,
+                   help="object meshes (ids 1..N in order); default with --preset: the preset's objects")
+    s.add_argument("--preset", default=None, help="scene preset (sam6d.data.synth_presets): lmo-like, tless-like, "
+                   "ycbv-like, dense-pile; options given below override it")
     s.add_argument("--out", type=Path, required=True, help="output dataset folder")
     s.add_argument("--units", default="mm", choices=["mm", "m"], help="unit of the mesh files (default: mm)")
-    s.add_argument("--scenes", type=int, default=1, help="number of scenes (default 1)")
-    s.add_argument("--images-per-scene", type=int, default=4, help="camera views per scene (default 4)")
-    s.add_argument("--distractors", type=int, default=3, help="procedural distractors per scene (default 3)")
-    s.add_argument("--instances", type=int, default=1, help="copies of each object per scene (default 1)")
-    s.add_argument("--width", type=int, default=640)
-    s.add_argument("--height", type=int, default=480)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--scenes", type=int, default=None, help="number of scenes (default 1)")
+    s.add_argument("--images-per-scene", type=int, default=None, help="camera views per scene (default 4)")
+    s.add_argument("--distractors", type=int, default=None, help="procedural distractors per scene (default 3)")
+    s.add_argument("--instances", type=int, default=None, help="copies of each object per scene (default 1)")
+    s.add_argument("--width", type=int, default=None, help="(default 640)")
+    s.add_argument("--height", type=int, default=None, help="(default 480)")
+    s.add_argument("--seed", type=int, default=None, help="(default 0)")
     s.add_argument("--noise", action="store_true", help="sensor-like depth noise and dropouts, RGB noise")
     s.add_argument("--scene-ids", type=int, nargs="+", default=None,
                    help="make only these scenes of range(--scenes) (split a run across processes)")
 
 
 def cmd_synth(args) -> int:
+    from dataclasses import replace
+
     from .data.synth import SynthConfig, synthesize
-    cfg = SynthConfig(n_scenes=args.scenes, images_per_scene=args.images_per_scene, n_distractors=args.distractors,
-                      instances_per_object=args.instances, width=args.width, height=args.height, seed=args.seed,
-                      noise=args.noise, scene_ids=tuple(args.scene_ids) if args.scene_ids else None)
+    from .errors import InputError
+    given = {k: v for k, v in (("n_scenes", args.scenes), ("images_per_scene", args.images_per_scene),
+                               ("n_distractors", args.distractors), ("instances_per_object", args.instances),
+                               ("width", args.width), ("height", args.height), ("seed", args.seed)) if v is not None}
+    given.update({"noise": True} if args.noise else {})
+    given["scene_ids"] = tuple(args.scene_ids) if args.scene_ids else None
+    if args.preset is None and not args.meshes:
+        raise InputError("sam6d synth needs --meshes (object mesh files) or --preset (e.g. --preset lmo-like)")
+    if args.preset is not None:
+        from .data.synth_presets import preset_objects, synth_preset
+        base = synth_preset(args.preset, n_scenes=1, images_per_scene=4)
+        objects = _load_objects(args.meshes, args.units) if args.meshes else preset_objects(args.preset)
+    else:
+        base, objects = SynthConfig(), _load_objects(args.meshes, args.units)
+    cfg = replace(base, **given)
     t0 = time.perf_counter()
-    out = synthesize(_load_objects(args.meshes, args.units), args.out, cfg)
+    out = synthesize(objects, args.out, cfg)
     n = len(cfg.scene_ids or range(cfg.n_scenes)) * cfg.images_per_scene
     print(f"{n} images in {time.perf_counter() - t0:.1f}s -> {out}/")
     return 0

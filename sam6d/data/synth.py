@@ -7,6 +7,12 @@ direction, ambient and gain, random plane texture and background), metric depth 
 sensor-like noise and dropouts), visible masks from the instance map and full masks from rendering
 each object alone. Output is BOP (see ``bop_writer``). Each scene draws from its own generator
 seeded by (seed, scene_id), so scenes made by separate processes equal those of one process.
+
+Harder, real-looking scenes (see ``synth_presets``) add: real meshes from pybullet_data as clutter,
+possibly dropped wider than the pile so they sit at the image border; wood/fabric/paper table
+tops and a painted wall behind the pile; absolute camera distances and azimuth ranges; glossy
+targets (highlights in RGB, holes in depth); and a structured-light sensor model (``sensor_noise``)
+in place of the simple ``noise`` flag. Every new field defaults to today's behaviour.
 """
 from __future__ import annotations
 
@@ -20,7 +26,9 @@ from ..errors import InputError
 from ..geometry.transforms import look_at_rotation
 from ..types import ObjectModel
 from . import procedural
+from .assets import DISTRACTOR_ASSETS
 from .bop_writer import SynthImage, SynthInstance, write_models, write_scene, write_targets
+from .sensor_noise import SensorNoiseConfig
 
 __all__ = ["SynthConfig", "SceneLayout", "synthesize", "simulate_pile", "build_scene", "render_scene"]
 
@@ -45,6 +53,8 @@ class SynthConfig:
     elevation_deg: tuple[float, float] = (25.0, 80.0)
     distance_factor: tuple[float, float] = (1.0, 1.5)   # x distance at which the pile fills 80 % of the image
     drop_radius_m: float = 0.08             # xy spread of the drop positions
+    corral_radius_m: float | None = None    # drop into a ring-shaped bin of this radius first (dense
+    #                                         heaps), removed before the rest settles; None: free drop
     time_step: float = 1.0 / 240.0
     max_steps: int = 2400
     settle_speed: float = 0.005             # m/s and rad/s x 0.1 m: all bodies below -> settled
@@ -52,6 +62,24 @@ class SynthConfig:
     collision_margin_m: float = 0.0002      # bullet's default (1 mm) leaves resting objects floating
     scene_ids: tuple[int, ...] | None = None   # subset of range(n_scenes) to make (process pools)
     split: str = "test"
+    # --- harder scenes (defaults keep the behaviour above) ---
+    sensor: SensorNoiseConfig | None = None   # RGB-D sensor model (sensor_noise.py); replaces `noise` when set
+    mesh_distractors: int = 0               # real meshes (pybullet_data) as clutter, on top of n_distractors
+    distractor_assets: tuple[str, ...] = DISTRACTOR_ASSETS   # names they are drawn from (assets.py)
+    distractor_size_m: tuple[float, float] = (0.04, 0.15)     # largest side of a mesh distractor
+    untextured_distractors: bool = False    # mesh distractors get one uniform grey (low-texture scenes)
+    distractor_spread_m: float | None = None   # xy spread of distractor drops (None: drop_radius_m)
+    table: tuple[str, ...] | None = None    # table textures to draw from ("wood", "fabric", "paper");
+    #                                         None: random wood / checker / colour noise
+    wall_distance_m: float | None = None    # a painted wall this far behind the pile, facing the cameras
+    azimuth_deg: tuple[float, float] = (0.0, 360.0)   # camera azimuth range (the wall is opposite its middle)
+    distance_m: tuple[float, float] | None = None     # camera distance (m) to the pile centre; None: distance_factor
+    aim_jitter: float = 0.15                # sigma of the aim point around the pile centre (x pile radius)
+    ambient: tuple[float, float] = (0.25, 0.6)   # ambient light range
+    specular_ids: tuple[int, ...] = ()      # target object ids with a glossy surface
+    specular_strength: float = 0.7          # highlight peak (fraction of 255) on glossy targets
+    shininess: float = 40.0                 # Blinn-Phong exponent of the highlight
+    specular_hole_deg: float = 18.0         # glossy surfaces facing the camera within this lose depth
 
     def K(self) -> np.ndarray:
         """(3, 3) intrinsics."""
@@ -89,10 +117,108 @@ def _random_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
     return q / np.linalg.norm(q, axis=1, keepdims=True)   # uniform on SO(3), xyzw
 
 
-def simulate_pile(models: list[ObjectModel], rng: np.random.Generator, config: SynthConfig
-                  ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Drop ``models`` onto the plane z = 0; returns world poses R (N,3,3), t (N,3) (m) and steps run."""
+def _hull(m: ObjectModel) -> tuple[float, np.ndarray, np.ndarray, float]:
+    """Convex hull of a model: volume m^3, centroid of its vertices (3,), vertices about it (K,3), radius m."""
     from scipy.spatial import ConvexHull
+    v = m.vertices.astype(np.float64)
+    hull = ConvexHull(v)
+    com = v[hull.vertices].mean(0)
+    pts = v[hull.vertices] - com
+    return float(hull.volume), com, pts, float(np.linalg.norm(pts, axis=1).max())
+
+
+def _create_body(p, hull: tuple, pos, quat: np.ndarray, config: SynthConfig, kw: dict) -> int:
+    volume, _, pts, _ = hull
+    shape = p.createCollisionShape(p.GEOM_MESH, vertices=pts.tolist(), **kw)
+    b = p.createMultiBody(config.density * volume, shape, basePosition=[float(c) for c in pos],
+                          baseOrientation=quat.tolist(), **kw)
+    p.changeDynamics(b, -1, lateralFriction=0.7, rollingFriction=1e-3, spinningFriction=1e-3,
+                     restitution=0.05, linearDamping=0.04, angularDamping=0.1,
+                     collisionMargin=config.collision_margin_m, **kw)
+    return b
+
+
+def _settle(p, bodies: list[int], config: SynthConfig, kw: dict, max_steps: int) -> int:
+    """Step until every body is slower than ``config.settle_speed`` (after >= 120 steps); steps run."""
+    steps = 0
+    while steps < max_steps:
+        for _ in range(20):
+            p.stepSimulation(**kw)
+        steps += 20
+        if steps >= 120:
+            vel = [p.getBaseVelocity(b, **kw) for b in bodies]
+            fast = max(max(np.linalg.norm(lin), 0.1 * np.linalg.norm(ang)) for lin, ang in vel)
+            if fast < config.settle_speed:
+                break
+    return steps
+
+
+def _stack_height(xy: np.ndarray, radius: float, placed: list[tuple[np.ndarray, float]]) -> float:
+    """Lowest drop height (m) of a sphere of ``radius`` at ``xy`` above the ``placed`` (centre, radius)
+    spheres it overlaps in plan view."""
+    z = radius + 0.005
+    for c, r in placed:
+        if np.linalg.norm(xy - c[:2]) < radius + r:
+            z = max(z, c[2] + r + radius + 0.005)
+    return z
+
+
+def _corral(p, radius: float, kw: dict, n: int = 16, height: float = 3.0) -> list[int]:
+    """n static boxes in a ring of ``radius`` (m) around the origin (a bin the pile is dropped in)."""
+    half_len = radius * np.tan(np.pi / n) + 0.012
+    shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.01, half_len, height / 2], **kw)
+    walls = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        b = p.createMultiBody(0, shape, basePosition=[(radius + 0.01) * np.cos(a), (radius + 0.01) * np.sin(a),
+                                                      height / 2],
+                              baseOrientation=p.getQuaternionFromEuler([0, 0, a]), **kw)
+        p.changeDynamics(b, -1, lateralFriction=0.2, **kw)
+        walls.append(b)
+    return walls
+
+
+def _corralled_drop(p, hulls: list, xy: np.ndarray, quats: np.ndarray, spread: np.ndarray, config: SynthConfig,
+                    kw: dict) -> tuple[list[int], int]:
+    """Drop the bodies with spread <= ``config.corral_radius_m`` into a ring-shaped bin, settle, widen
+    the bin by half and settle (so the heap slumps gently), take it away and settle, then drop the
+    others (wider clutter) on their spots."""
+    R_c = config.corral_radius_m
+    inner = spread <= R_c + 1e-12
+    bodies: list[int | None] = [None] * len(hulls)
+    placed: list[tuple[np.ndarray, float]] = []
+    walls = _corral(p, R_c, kw)
+    for k in np.flatnonzero(inner):
+        r = hulls[k][3]
+        lim = max(R_c - r - 0.005, 0.0)
+        pxy = xy[k] * min(1.0, lim / max(np.linalg.norm(xy[k]), 1e-9))
+        c = np.array([pxy[0], pxy[1], _stack_height(pxy, r, placed)])
+        bodies[k] = _create_body(p, hulls[k], c, quats[k], config, kw)
+        placed.append((c, r))
+    live = [b for b in bodies if b is not None]
+    steps = _settle(p, live, config, kw, config.max_steps) if live else 0
+    for wider in (1.5, None):
+        for w in walls:
+            p.removeBody(w, **kw)
+        walls = _corral(p, wider * R_c, kw) if wider else []
+        if live:
+            steps += _settle(p, live, config, kw, config.max_steps // 2)
+    placed = [(np.asarray(p.getBasePositionAndOrientation(b, **kw)[0]), hulls[k][3])
+              for k, b in enumerate(bodies) if b is not None]
+    for k in np.flatnonzero(~inner):
+        c = np.array([xy[k][0], xy[k][1], _stack_height(xy[k], hulls[k][3], placed)])
+        bodies[k] = _create_body(p, hulls[k], c, quats[k], config, kw)
+        placed.append((c, hulls[k][3]))
+    if (~inner).any():
+        steps += _settle(p, [b for b in bodies if b is not None], config, kw, config.max_steps)
+    return bodies, steps
+
+
+def simulate_pile(models: list[ObjectModel], rng: np.random.Generator, config: SynthConfig,
+                  spread: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """Drop ``models`` onto the plane z = 0 (xy within +-``spread`` (N,) m each, default
+    ``config.drop_radius_m``; into a bin first when ``config.corral_radius_m`` is set); returns world
+    poses R (N,3,3), t (N,3) (m) and steps run."""
     p = _pybullet()
     cid = p.connect(p.DIRECT)
     try:
@@ -102,40 +228,25 @@ def simulate_pile(models: list[ObjectModel], rng: np.random.Generator, config: S
         p.setGravity(0, 0, -9.81, **kw)
         plane = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE, **kw), **kw)
         p.changeDynamics(plane, -1, lateralFriction=0.8, **kw)
-        xy = rng.uniform(-1, 1, (len(models), 2)) * config.drop_radius_m
+        xy = rng.uniform(-1, 1, (len(models), 2)) * (config.drop_radius_m if spread is None
+                                                     else np.asarray(spread, np.float64)[:, None])
         quats = _random_quaternions(rng, len(models))
-        bodies, coms, z = [], [], 0.01
-        for m, pxy, q in zip(models, xy, quats):
-            v = m.vertices.astype(np.float64)
-            hull = ConvexHull(v)
-            com = v[hull.vertices].mean(0)
-            pts = v[hull.vertices] - com
-            radius = float(np.linalg.norm(pts, axis=1).max())
-            shape = p.createCollisionShape(p.GEOM_MESH, vertices=pts.tolist(), **kw)
-            z += radius
-            b = p.createMultiBody(config.density * hull.volume, shape, basePosition=[pxy[0], pxy[1], z],
-                                  baseOrientation=q.tolist(), **kw)
-            z += radius + 0.005
-            p.changeDynamics(b, -1, lateralFriction=0.7, rollingFriction=1e-3, spinningFriction=1e-3,
-                             restitution=0.05, linearDamping=0.04, angularDamping=0.1,
-                             collisionMargin=config.collision_margin_m, **kw)
-            bodies.append(b)
-            coms.append(com)
-        steps = 0
-        while steps < config.max_steps:
-            for _ in range(20):
-                p.stepSimulation(**kw)
-            steps += 20
-            if steps >= 120:
-                vel = [p.getBaseVelocity(b, **kw) for b in bodies]
-                fast = max(max(np.linalg.norm(lin), 0.1 * np.linalg.norm(ang)) for lin, ang in vel)
-                if fast < config.settle_speed:
-                    break
+        hulls = [_hull(m) for m in models]
+        if config.corral_radius_m is not None:
+            spread_k = np.full(len(models), config.drop_radius_m) if spread is None else np.asarray(spread)
+            bodies, steps = _corralled_drop(p, hulls, xy, quats, spread_k, config, kw)
+        else:
+            bodies, z = [], 0.01
+            for h, pxy, q in zip(hulls, xy, quats):
+                z += h[3]
+                bodies.append(_create_body(p, h, [pxy[0], pxy[1], z], q, config, kw))
+                z += h[3] + 0.005
+            steps = _settle(p, bodies, config, kw, config.max_steps)
         R, t = np.zeros((len(models), 3, 3)), np.zeros((len(models), 3))
-        for k, (b, com) in enumerate(zip(bodies, coms)):
+        for k, (b, h) in enumerate(zip(bodies, hulls)):
             pos, q = p.getBasePositionAndOrientation(b, **kw)
             R[k] = np.array(p.getMatrixFromQuaternion(q)).reshape(3, 3)
-            t[k] = np.asarray(pos) - R[k] @ com
+            t[k] = np.asarray(pos) - R[k] @ h[1]
         return R, t, steps
     finally:
         p.disconnect(cid)
@@ -169,21 +280,70 @@ def _plane(rng: np.random.Generator, size: float = 2.0, texture_px: int = 256) -
                        texture=tex, n_points=64)
 
 
+def _table(rng: np.random.Generator, kinds: tuple[str, ...], size: float = 2.0) -> ObjectModel:
+    """A size x size table top at z = 0 with a texture of one of ``kinds`` (textures.TABLE_KINDS)."""
+    from .textures import table_texture
+    kind = str(kinds[int(rng.integers(len(kinds)))])
+    tile = float(rng.uniform(0.3, 0.8))                      # metres per texture repeat
+    tex = table_texture(kind, rng)
+    h = size / 2
+    verts = np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], np.float32)
+    return ObjectModel(verts, np.array([[0, 1, 2], [0, 2, 3]]), object_id=0, label=f"table_{kind}",
+                       uv=(verts[:, :2] + h) / tile, texture=tex, n_points=64)
+
+
+def _wall(rng: np.random.Generator, config: SynthConfig, width: float = 3.0, height: float = 1.5
+          ) -> tuple[ObjectModel, np.ndarray, np.ndarray]:
+    """A painted wall ``config.wall_distance_m`` from the drop centre, opposite the middle camera
+    azimuth, facing the cameras; returns the model and its world pose R (3,3), t (3,)."""
+    from ..geometry.transforms import rotation_about_axis
+    from .textures import wall
+    w, tile = width / 2, float(rng.uniform(0.5, 1.0))
+    verts = np.array([[-w, 0, 0], [w, 0, 0], [w, 0, height], [-w, 0, height]], np.float32)
+    uv = np.stack([verts[:, 0] + w, verts[:, 2]], 1) / tile
+    model = ObjectModel(verts, np.array([[0, 1, 2], [0, 2, 3]]), object_id=0, label="wall", uv=uv,
+                        texture=wall(rng), n_points=64)
+    az = np.radians(np.mean(config.azimuth_deg))
+    R = rotation_about_axis([0, 0, 1], az + np.pi / 2)       # wall plane x -> perpendicular to the view
+    t = -config.wall_distance_m * np.array([np.cos(az), np.sin(az), 0.0])
+    return model, R, t
+
+
+def _distractors(rng: np.random.Generator, config: SynthConfig) -> list[ObjectModel]:
+    """Procedural blobs (``n_distractors``) then real meshes (``mesh_distractors``), ids 1000+."""
+    from .assets import mesh_distractor
+    out = [procedural.distractor(rng, 1000 + k) for k in range(config.n_distractors)]
+    for k in range(config.mesh_distractors):
+        out.append(mesh_distractor(rng, 1000 + config.n_distractors + k, config.distractor_assets,
+                                   config.distractor_size_m, config.untextured_distractors))
+    return out
+
+
 def build_scene(objects: list[ObjectModel], scene_id: int, config: SynthConfig) -> SceneLayout:
-    """Plane, targets (each object ``instances_per_object`` times) and distractors, settled by physics."""
+    """Plane, targets (each object ``instances_per_object`` times) and distractors, settled by physics
+    (then an optional wall, not simulated, last in ``models``)."""
     rng = np.random.default_rng([config.seed, scene_id])
     targets = [o for o in objects for _ in range(config.instances_per_object)]
-    distractors = [procedural.distractor(rng, 1000 + k) for k in range(config.n_distractors)]
-    plane = _plane(rng)
+    distractors = _distractors(rng, config)
+    plane = _plane(rng) if config.table is None else _table(rng, config.table)
     order = rng.permutation(len(targets) + len(distractors))   # drop order mixes targets and clutter
     dropped = targets + distractors
+    spread = None
+    if config.distractor_spread_m is not None:
+        spread = np.array([config.drop_radius_m] * len(targets) + [config.distractor_spread_m] * len(distractors))
+        spread = spread[order]
     t0 = time.perf_counter()
-    R_o, t_o, steps = simulate_pile([dropped[i] for i in order], rng, config)
+    R_o, t_o, steps = simulate_pile([dropped[i] for i in order], rng, config, spread)
     R, t = np.zeros((len(dropped), 3, 3)), np.zeros((len(dropped), 3))
     R[order], t[order] = R_o, t_o
     physics_s = time.perf_counter() - t0
-    return SceneLayout(scene_id, [plane] + dropped, len(targets), np.concatenate([np.eye(3)[None], R]),
-                       np.concatenate([np.zeros((1, 3)), t]), steps, physics_s, rng)
+    models = [plane] + dropped
+    R, t = np.concatenate([np.eye(3)[None], R]), np.concatenate([np.zeros((1, 3)), t])
+    if config.wall_distance_m is not None:
+        wall, R_w, t_w = _wall(rng, config)
+        models.append(wall)
+        R, t = np.concatenate([R, R_w[None]]), np.concatenate([t, t_w[None]])
+    return SceneLayout(scene_id, models, len(targets), R, t, steps, physics_s, rng)
 
 
 def _cameras(layout: SceneLayout, config: SynthConfig, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -195,13 +355,15 @@ def _cameras(layout: SceneLayout, config: SynthConfig, n: int) -> tuple[np.ndarr
     radius = float(np.linalg.norm(pts - center, axis=1).max())
     d_fit = radius * max(K[0, 0], K[1, 1]) / (0.4 * min(config.width, config.height))
     lo, hi = np.radians(config.elevation_deg)
+    az_lo, az_hi = np.radians(config.azimuth_deg)
     R_wc, eyes = np.zeros((n, 3, 3)), np.zeros((n, 3))
     for i in range(n):
         elev = np.arcsin(rng.uniform(np.sin(lo), np.sin(hi)))       # uniform in area on the cap
-        azim = rng.uniform(0, 2 * np.pi)
-        dist = d_fit * rng.uniform(*config.distance_factor)
+        azim = rng.uniform(az_lo, az_hi)
+        dist = (rng.uniform(*config.distance_m) if config.distance_m is not None
+                else d_fit * rng.uniform(*config.distance_factor))
         eyes[i] = center + dist * np.array([np.cos(azim) * np.cos(elev), np.sin(azim) * np.cos(elev), np.sin(elev)])
-        target = center + rng.normal(0, 0.15 * radius, 3)
+        target = center + rng.normal(0, config.aim_jitter * radius, 3)
         R_wc[i] = look_at_rotation(target - eyes[i], up=[0, 0, 1])
     return R_wc, eyes
 
@@ -211,6 +373,28 @@ def _background(rng: np.random.Generator, width: int, height: int) -> np.ndarray
     import cv2
     grid = rng.uniform(0, 255, (int(rng.integers(2, 6)), int(rng.integers(2, 6)), 3)).astype(np.float32)
     return cv2.resize(grid, (width, height), interpolation=cv2.INTER_LINEAR)
+
+
+def _specular(depth: np.ndarray, K: np.ndarray, light: np.ndarray, glossy: np.ndarray, config: SynthConfig
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Blinn-Phong highlight (H, W) float32 (0-255) on the ``glossy`` pixels, lit by a light travelling
+    along ``light`` (camera frame), and the glossy pixels that lose depth: those facing the camera
+    within ``config.specular_hole_deg`` (the projector's mirror reflection saturates the sensor) or
+    under a strong highlight."""
+    from .sensor_noise import depth_normals
+    H, W = depth.shape
+    n = depth_normals(depth, K)
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
+    to_cam = -ray / np.linalg.norm(ray, axis=-1, keepdims=True)
+    to_light = -np.asarray(light, np.float64) / np.linalg.norm(light)
+    half = to_cam + to_light
+    half /= np.maximum(np.linalg.norm(half, axis=-1, keepdims=True), 1e-9)
+    spec = np.clip((n * half).sum(-1), 0, 1) ** config.shininess * 255 * config.specular_strength
+    spec = np.where(glossy, spec, 0.0)
+    facing = (n * to_cam).sum(-1) > np.cos(np.radians(config.specular_hole_deg))
+    holes = glossy & (facing | (spec > 0.5 * 255 * config.specular_strength))
+    return spec.astype(np.float32), holes
 
 
 def render_scene(layout: SceneLayout, config: SynthConfig, renderer, on_image=None) -> list[SynthImage]:
@@ -231,13 +415,23 @@ def render_scene(layout: SceneLayout, config: SynthConfig, renderer, on_image=No
         from_dir = np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
         light = R_wc[v].T @ -from_dir                                        # travel direction, camera frame
         scene = renderer.render(layout.models, R_cam[v:v + 1], t_cam[v:v + 1], K, W, H,
-                                ambient=float(rng.uniform(0.25, 0.6)), light_dir=light)
+                                ambient=float(rng.uniform(*config.ambient)), light_dir=light)
         inst = scene.instance[0]
         rgb = scene.rgb[0].astype(np.float32)
         bg = inst < 0
         rgb[bg] = _background(rng, W, H)[bg]
+        holes = None
+        if config.specular_ids:
+            glossy = np.isin(inst, [k for k in range(1, layout.n_targets + 1)
+                                    if layout.models[k].object_id in config.specular_ids])
+            highlight, holes = _specular(scene.depth[0], K, light, glossy, config)
+            rgb += highlight[..., None]
         rgb *= rng.uniform(0.75, 1.15) * rng.uniform(0.95, 1.05, 3)
-        if config.noise:
+        if config.sensor is not None:
+            from .sensor_noise import apply_depth_noise, apply_rgb_noise
+            depth = apply_depth_noise(scene.depth[0], K, rng, config.sensor, rgb=np.clip(rgb, 0, 255), holes=holes)
+            rgb = apply_rgb_noise(np.clip(rgb, 0, 255), rng, config.sensor)
+        elif config.noise:
             rgb += rng.normal(0, 2.0, rgb.shape)
             depth = noisy_depth(scene.depth[0], rng, config.depth_noise_m, config.dropout)
         else:
