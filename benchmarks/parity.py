@@ -1,6 +1,6 @@
 """Parity of this implementation with the golden outputs of the official SAM-6D code.
 
-    python benchmarks/parity.py --vectors ../shared/reference/vectors
+    python benchmarks/parity.py [--vectors tests/data/vectors]
 
 Compares the default PEM's state_dict keys with keys/pem_state_dict.tsv, then every stored stage
 of pem_ops.pt, pem_small.pt and ism_scores.pt, each against the tolerance of vectors/README.md
@@ -212,7 +212,7 @@ def check_ism(rep: Report, g: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--vectors", type=Path, default=ROOT.parent / "shared" / "reference" / "vectors")
+    p.add_argument("--vectors", type=Path, default=ROOT / "tests" / "data" / "vectors")
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)

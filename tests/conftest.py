@@ -1,13 +1,15 @@
 """Shared fixtures: a tiny rendered RGB-D scene with ground truth, built once per test session."""
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(2)
+# SAM6D_TEST_THREADS=1 checks the suite on one thread (float results differ in the last bits)
+torch.set_num_threads(int(os.environ.get("SAM6D_TEST_THREADS", "2")))
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
+DATA = Path(__file__).resolve().parent / "data"     # golden vectors, key lists, poses (data/README.md)
 
 
 @pytest.fixture(scope="session")
@@ -40,9 +42,9 @@ def tiny_templates(builtin_model, tiny_scene):
 
 
 def _vector_file(name: str):
-    path = SHARED / "reference" / "vectors" / name
-    if not path.exists():    # CI has ../shared beside the clone: a missing file is a failure, not a skip
-        pytest.fail(f"golden vectors not found at {path}; check out ../shared beside the repository")
+    path = DATA / "vectors" / name
+    if not path.exists():    # the vectors are part of the repository: a missing file is a failure
+        pytest.fail(f"golden vectors not found at {path}; they are tracked in git under tests/data/vectors")
     return torch.load(path, weights_only=True)
 
 

@@ -18,14 +18,14 @@ pytest.importorskip("timm")
 from sam6d.scoring.dinov2 import (ARCHS, Dinov2Config, Dinov2Descriptor, build_dinov2,  # noqa: E402
                                   convert_official_state_dict, interpolate_pos_embed, official_layout)
 
-KEYS = Path(__file__).resolve().parents[2] / "shared" / "reference" / "keys" / "dinov2_vitl14_keys.tsv"
+KEYS = Path(__file__).resolve().parent / "data" / "keys" / "dinov2_vitl14_keys.tsv"
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
 
 
 def _tsv(path: Path = KEYS) -> dict[str, tuple[int, ...]]:
     if not path.is_file():
-        pytest.skip(f"reference key list {path} not available")
+        pytest.fail(f"official key list not found at {path}; it is tracked in git under tests/data/keys")
     out = {}
     for line in path.read_text().splitlines():
         k, s = line.split("\t")

@@ -21,7 +21,7 @@ from sam6d.segmentation.fastsam import (FastSamConfig, FastSamSegmenter, _import
 from sam6d.types import Observation, Proposals  # noqa: E402
 from sam6d.weights import WeightsMissing  # noqa: E402
 
-KEYS = Path(__file__).resolve().parents[2] / "shared" / "reference" / "keys" / "fastsam_x_keys.tsv"
+KEYS = Path(__file__).resolve().parent / "data" / "keys" / "fastsam_x_keys.tsv"
 HAVE_ULTRALYTICS = importlib.util.find_spec("ultralytics") is not None
 # never import ultralytics directly here: sam6d's import sets YOLO_OFFLINE first (no_network checks it)
 needs_ultralytics = pytest.mark.skipif(not HAVE_ULTRALYTICS, reason="needs sam6d[fastsam] (ultralytics)")

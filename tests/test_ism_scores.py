@@ -14,7 +14,7 @@ from sam6d.scoring.ism import (
     score_proposals, semantic_scores, visible_ratios)
 from sam6d.types import Descriptors, ObjectModel, ObjectTemplates, Observation, Proposals
 
-VEC = Path(__file__).resolve().parents[2] / "shared" / "reference" / "vectors" / "ism_scores.pt"
+VEC = Path(__file__).resolve().parent / "data" / "vectors" / "ism_scores.pt"
 ATOL = 1e-6
 
 
@@ -48,7 +48,10 @@ def test_semantic_top5_and_best_template(g):
     close(s, g["semantic_all"][:, 0])
     close(aggregate_top_k(s, 5), g["semantic_avg5"][:, 0])
     close(aggregate_top_k(s, 5), g["semantic_score"])
-    assert torch.equal(s.argmax(1), g["best_template"])
+    assert torch.equal(g["semantic_all"][:, 0].argmax(1), g["best_template"])
+    top2 = g["semantic_all"][:, 0].topk(2, dim=1).values
+    clear = top2[:, 0] - top2[:, 1] > ATOL          # a recomputed argmax is exact where the stored top-2 gap is clear
+    assert clear.any() and torch.equal(s.argmax(1)[clear], g["best_template"][clear])
 
 
 def test_appearance_and_visible_ratio(g):
@@ -64,6 +67,7 @@ def test_translation_projection_iou_final(g):
     t = depth_translation(g["proposal_masks"], depth_m, K)
     close(t, g["translate"])
     R = g["template_poses"][g["best_template"], :3, :3]
+    t = g["translate"]          # pixel indices are compared exactly only from the stored inputs
     uv = project_points_uv(g["cad_points"], R, t, K, 160, 120)
     assert uv.dtype == torch.int32 and torch.equal(uv, g["image_uv"])
     box = project_boxes(g["cad_points"], R, t, K, 160, 120)

@@ -14,7 +14,7 @@ from sam6d.pose.pem.checkpoint import (check_state_dict, load_mae_weights, load_
 from sam6d.pose.pem.feature_extraction import ViTEncoder
 from sam6d.pose.pem.model import PemConfig, build_pem
 
-KEYS_TSV = Path(__file__).resolve().parents[2] / "shared" / "reference" / "keys" / "pem_state_dict.tsv"
+KEYS_TSV = Path(__file__).resolve().parent / "data" / "keys" / "pem_state_dict.tsv"
 HEAD = ("feature_extraction.rgb_net.vit.head.weight", "feature_extraction.rgb_net.vit.head.bias")
 
 

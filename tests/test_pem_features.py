@@ -11,7 +11,7 @@ from sam6d.pose.pem import feature_extraction as fe_module
 from sam6d.pose.pem.feature_extraction import ViTEncoder, level_indices
 from sam6d.pose.pem.ops import furthest_point_sample
 
-KEYS_TSV = Path(__file__).resolve().parents[2] / "shared" / "reference" / "keys" / "pem_state_dict.tsv"
+KEYS_TSV = Path(__file__).resolve().parent / "data" / "keys" / "pem_state_dict.tsv"
 PREFIX = "feature_extraction."
 
 

@@ -12,7 +12,7 @@ from sam6d.pose.pem.layers import (GeometricStructureEmbedding, GeometricTransfo
                                    MultiHeadAttention, RPEMultiHeadAttention, SinusoidalPositionalEmbedding,
                                    SparseToDenseTransformer)
 
-KEYS_TSV = Path(__file__).resolve().parents[2] / "shared" / "reference" / "keys" / "pem_state_dict.tsv"
+KEYS_TSV = Path(__file__).resolve().parent / "data" / "keys" / "pem_state_dict.tsv"
 
 
 def _official_keys(prefix: str) -> dict[str, tuple[int, ...]]:

@@ -9,7 +9,7 @@ import torch
 from sam6d.errors import InputError
 from sam6d.pose.pem.model import PemConfig, PositionalEncoding, build_pem
 
-KEYS_TSV = Path(__file__).resolve().parents[2] / "shared" / "reference" / "keys" / "pem_state_dict.tsv"
+KEYS_TSV = Path(__file__).resolve().parent / "data" / "keys" / "pem_state_dict.tsv"
 
 
 def _close(a, b, atol, rtol=0.0):

@@ -44,7 +44,8 @@ def test_pairwise_sq_distance_matches_official_expansion(pem_ops):
     c = pem_ops["pairwise_distance"]["pd0_camera_frame_with_bg_point"]
     d = pairwise_sq_distance(c["x"], c["y"])
     assert d.dtype == torch.float32
-    assert torch.equal(d, c["sq_dist"])
+    # same float32 formula: equal up to rounding of the matmul (the last bits depend on the CPU kernels)
+    assert torch.allclose(d, c["sq_dist"], rtol=1e-6, atol=1e-6 * c["sq_dist"].abs().max().item())
     # The expansion is not the exact distance far from the origin: that is the point of the case.
     assert (d.double() - c["sq_dist_float64_exact"]).abs().max() > 1e-4
 

@@ -48,11 +48,14 @@ def test_weighted_procrustes_recovers_a_pose_and_keeps_leading_dims():
 
 # ---- coarse stage (pem_small) -------------------------------------------------------------------
 
+CDF_ATOL = 1e-6      # the CDF from recomputed logits: softmax differs in the last bit between CPU kernels
+
+
 def test_soft_assignment_masks_and_sharpened_scores(pem_small):
     out = coarse_pose(pem_small["coarse_logits"], pem_small["sparse_pm"], pem_small["sparse_po"], _model_pts(pem_small),
                       n_proposal1=30, n_proposal2=3, generator=torch.Generator().manual_seed(0), return_details=True)
     d = out.details
-    assert torch.equal(d["w1"], pem_small["coarse_w1"]) and torch.equal(d["w2"], pem_small["coarse_w2"])
+    assert torch.equal(d["w1"], pem_small["coarse_w1"]) and torch.equal(d["w2"], pem_small["coarse_w2"])  # argmax masks
     assert torch.allclose(d["P"], pem_small["coarse_P"], rtol=1e-6, atol=0)
     S = soft_assignment(pem_small["coarse_logits"])
     assert torch.equal(S[:, 1:, :].argmax(2) > 0, pem_small["coarse_w1"])
@@ -63,19 +66,34 @@ def test_soft_assignment_masks_and_sharpened_scores(pem_small):
 
 def test_sampler_on_stored_P_reproduces_official_cdf_and_indices(pem_small):
     cdf, idx = _inverse_cdf_sample(pem_small["coarse_P"], uniforms=pem_small["coarse_uniforms"])
-    assert torch.equal(cdf, pem_small["coarse_cdf"])
-    assert torch.equal(idx, pem_small["coarse_sample_idx"])             # searchsorted side left (31 exact ties)
+    assert torch.allclose(cdf, pem_small["coarse_cdf"], atol=CDF_ATOL, rtol=0)
+    _check_draws_against_stored(idx, pem_small)                         # searchsorted side left (31 exact ties)
+
+
+def _check_draws_against_stored(idx, pem_small, tol=CDF_ATOL):
+    """Draws whose uniform is more than ``tol`` from the stored CDF's bin edges pick the stored index;
+    the few others (a CDF a few ulp away may move them) pick a bin whose edges are within ``tol``."""
+    cdf, u, ref = pem_small["coarse_cdf"].double(), pem_small["coarse_uniforms"].double(), pem_small["coarse_sample_idx"]
+    lower = torch.cat([torch.zeros_like(cdf[:, :1]), cdf], 1)          # lower[:, i] = cdf[:, i - 1]
+    robust = (u - lower.gather(1, ref) > tol) & (cdf.gather(1, ref.clamp(max=cdf.shape[1] - 1)) - u > tol)
+    assert robust.float().mean() > 0.95            # ~2 % lie within tol of an edge; 3-4 of them move
+    assert torch.equal(idx[robust], ref[robust])
+    mine = idx[~robust][:, None]
+    rows = torch.nonzero(~robust)[:, 0]
+    assert (cdf[rows].gather(1, mine)[:, 0] >= u[~robust] - tol).all()
+    assert (lower[rows].gather(1, mine)[:, 0] <= u[~robust] + tol).all()
 
 
 def test_coarse_pose_sampling_end_to_end(pem_small):
     out = coarse_pose(pem_small["coarse_logits"], pem_small["sparse_pm"], pem_small["sparse_po"], _model_pts(pem_small),
                       uniforms=pem_small["coarse_uniforms"], return_details=True)
-    assert torch.equal(out.details["cdf"], pem_small["coarse_cdf"])
-    assert torch.equal(out.details["sample_idx"], pem_small["coarse_sample_idx"])
+    assert torch.allclose(out.details["cdf"], pem_small["coarse_cdf"], atol=CDF_ATOL, rtol=0)
+    _check_draws_against_stored(out.details["sample_idx"], pem_small)
+    assert torch.allclose(out.R, pem_small["init_R"], atol=1e-5, rtol=0)
     # A generator seeded like the official run draws the same uniforms.
     again = coarse_pose(pem_small["coarse_logits"], pem_small["sparse_pm"], pem_small["sparse_po"], _model_pts(pem_small),
                         generator=torch.Generator().manual_seed(1234), return_details=True)
-    assert torch.equal(again.details["sample_idx"], pem_small["coarse_sample_idx"])
+    assert torch.equal(again.details["sample_idx"], out.details["sample_idx"])
     assert torch.allclose(again.R, pem_small["init_R"], atol=1e-5, rtol=0)
 
 

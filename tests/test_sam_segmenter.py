@@ -27,14 +27,14 @@ from sam6d.segmentation.sam import (SamSegmenter, SamSegmenterConfig, check_sam_
 from sam6d.types import Observation, Proposals  # noqa: E402
 from sam6d.weights import WeightsMissing  # noqa: E402
 
-KEYS = Path(__file__).resolve().parents[2] / "shared" / "reference" / "keys"
+KEYS = Path(__file__).resolve().parent / "data" / "keys"
 H, W = 120, 160
 
 
 def _official_keys(model_type: str) -> list[tuple[str, tuple[int, ...]]]:
     path = KEYS / f"sam_{model_type}_keys.tsv"
     if not path.exists():
-        pytest.fail(f"official key list not found at {path}; check out ../shared beside the repository")
+        pytest.fail(f"official key list not found at {path}; it is tracked in git under tests/data/keys")
     rows = []
     for line in path.read_text().splitlines():
         name, shape = line.split("\t")

@@ -8,11 +8,9 @@ from sam6d.errors import InputError
 from sam6d.onboarding.viewpoints import (N_VIEWS, camera_poses, level_indices_in_level2, object_poses,
                                          view_directions)
 
-POSES = Path(__file__).resolve().parents[2] / "shared" / "reference" / "predefined_poses"
-needs_ref = pytest.mark.skipif(not POSES.is_dir(), reason="reference poses not available")
+POSES = Path(__file__).resolve().parent / "data" / "predefined_poses"
 
 
-@needs_ref
 @pytest.mark.parametrize("level", [0, 1, 2])
 def test_camera_poses_equal_official(level):
     ref = np.load(POSES / f"cam_poses_level{level}.npy")
@@ -23,7 +21,6 @@ def test_camera_poses_equal_official(level):
     assert np.array_equal(ours[:, 3], ref[:, 3])
 
 
-@needs_ref
 @pytest.mark.parametrize("level", [0, 1, 2])
 def test_object_poses_equal_official(level):
     ref = np.load(POSES / f"obj_poses_level{level}.npy")
@@ -36,7 +33,6 @@ def test_object_poses_equal_official(level):
         assert np.abs(sel - ours).max() < 1e-4
 
 
-@needs_ref
 @pytest.mark.parametrize("level", [0, 1, 2])
 def test_level_indices_equal_official(level):
     ref = np.load(POSES / f"idx_all_level{level}_in_level2.npy")
