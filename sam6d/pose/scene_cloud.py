@@ -83,6 +83,8 @@ def scene_cloud(depth: np.ndarray, K: np.ndarray, voxel: float, mask: np.ndarray
     keep = n_ok & ok_s & ~near_jump
     # nor near a crease, where the window blends two faces' normals
     keep &= ~normal_edges(normals, n_ok, crease_deg, 1)
+    keep[:2] = keep[-2:] = False                 # the smoothing reflects at the border: biased slopes
+    keep[:, :2] = keep[:, -2:] = False
     vs, us = np.nonzero(keep)
     z = d[vs, us]
     pts = np.stack([(us - Ks[0, 2]) * z / Ks[0, 0], (vs - Ks[1, 2]) * z / Ks[1, 1], z], 1).astype(np.float32)
