@@ -21,8 +21,9 @@ def _parser() -> argparse.ArgumentParser:
         s.add_argument("--weights-dir", default=None,
                        help="folder with checkpoints for presets that need them (default: $SAM6D_WEIGHTS "
                             "or ~/.cache/sam6d/weights)")
-        s.add_argument("--precision", default="float32", choices=["float32", "bfloat16", "float16"],
-                       help="network precision of weight-based backends (default: float32)")
+        s.add_argument("--precision", default="float32", choices=["float32", "bfloat16", "float16", "auto"],
+                       help="network precision of weight-based backends (default: float32; auto = bfloat16 "
+                            "where the device computes it natively, else float32)")
         s.add_argument("--segmenter", default=None, help="override the preset's segmenter: builtin, sam, "
                        "sam-vit-l, sam-vit-b, fastsam, fastsam-s")
         s.add_argument("--descriptor", default=None, help="override the descriptor: handcrafted, dinov2, "
@@ -68,9 +69,21 @@ def _load_objects(paths: list[Path], units: str):
     return objs
 
 
+def _precision(args) -> str:
+    """--precision with "auto" resolved for --device; bfloat16 on a CPU without native bf16 warns (one line)."""
+    from . import precision as P
+    device = str(args.device).split(":")[0]
+    chosen = P.resolve_precision(args.precision, device)
+    msg = P.slow_bf16_message(device) if chosen == "bfloat16" else None
+    if msg:
+        print(f"sam6d {args.command}: warning: {msg}", file=sys.stderr)
+        P._warned_slow_bf16 = True
+    return chosen
+
+
 def _stage_overrides(args) -> dict:
     """Preset overrides from the command line: device, weights, precision and any stage named."""
-    out = {"device": args.device, "weights_dir": args.weights_dir, "precision": args.precision}
+    out = {"device": args.device, "weights_dir": args.weights_dir, "precision": _precision(args)}
     out.update({k: getattr(args, k) for k in ("segmenter", "descriptor", "pose") if getattr(args, k, None)})
     return out
 
