@@ -38,6 +38,8 @@ _BUILTIN = PipelineConfig(detection_threshold=0.6)
 PRESETS: dict[str, PipelineConfig] = {
     "builtin": _BUILTIN,
     "builtin-refined": replace(_BUILTIN, refiner="icp"),
+    # scene-level: PPF + template-ICP hypotheses, render-based verification, calibrated confidence
+    "builtin-scene": replace(_BUILTIN, pose="scene"),
     # built-in segmentation and matching, then the official SAM-6D pose model (needs its checkpoint)
     "builtin-pem": replace(_BUILTIN, pose="sam6d"),
     # the paper's pipeline: SAM ViT-H or FastSAM-x proposals, DINOv2 ViT-L/14 matching, the PEM

@@ -61,6 +61,17 @@ def write_frame_outputs(out: str | Path, observation: Observation, result: Pipel
                                                      obs.K, threshold=vis_threshold))
 
 
+def poses_as_detections(poses: PoseEstimates) -> Detections:
+    """Detections of posed instances: their visible masks and boxes, score = pose confidence."""
+    from .geometry.boxes import mask_boxes
+    n = len(poses)
+    zeros = np.zeros(n, np.float32)
+    return Detections(object_ids=poses.object_ids.copy(), masks=poses.masks,
+                      boxes=mask_boxes(poses.masks) if n else np.zeros((0, 4)), scores=poses.scores.copy(),
+                      semantic=zeros, appearance=zeros.copy(), geometric=zeros.copy(), visible_ratio=zeros.copy(),
+                      best_template=np.full(n, -1, np.int64), proposal_index=np.full(n, -1, np.int64))
+
+
 def _variant(name: str, family: str, default: str) -> str | None:
     """"family" -> default variant, "family-variant" -> variant, anything else -> None."""
     if name == family:
@@ -103,11 +114,14 @@ def _build_pose(name: str, config: PipelineConfig):
     if name == "builtin":
         from .pose.builtin import BuiltinPoseEstimator
         return BuiltinPoseEstimator(device=config.device)
+    if name == "scene":
+        from .pose.scene import ScenePoseEstimator
+        return ScenePoseEstimator(device=config.device)
     if name == "sam6d":
         from .pose.pem.estimator import PemEstimatorConfig, PemPoseEstimator
         return PemPoseEstimator(PemEstimatorConfig(weights_dir=config.weights_dir, precision=config.precision),
                                 device=config.device)
-    raise InputError(f"unknown pose estimator '{name}'; available: builtin, sam6d")
+    raise InputError(f"unknown pose estimator '{name}'; available: builtin, scene, sam6d")
 
 
 def _build_refiner(name: str | None, config: PipelineConfig):
@@ -190,6 +204,9 @@ class SAM6D:
             detections = Detections.empty(H, W)
         timings["matching"] = time.perf_counter() - t0
 
+        if getattr(self.pose_estimator, "interprets_scene", False):
+            return self._run_scene_level(observation, proposals, detections, by_id, timings)
+
         t0 = time.perf_counter()
         groups = self._select_for_pose(detections)
         flat = np.array([i for g in groups for i in g], dtype=np.int64)
@@ -205,6 +222,19 @@ class SAM6D:
         poses = self._filter_poses(poses, by_id)
         instances = np.array([g[0] for g in groups], dtype=np.int64)
         return PipelineResult(proposals, detections, poses, instances, timings)
+
+    def _run_scene_level(self, obs: Observation, proposals: Proposals, detections: Detections,
+                         by_id: dict[int, ObjectTemplates], timings: dict[str, float]) -> PipelineResult:
+        """A pose stage that interprets the whole scene takes every scored proposal as evidence and
+        returns the accepted instances; they become the detections of the result."""
+        t0 = time.perf_counter()
+        self.pose_estimator.renderer = self.renderer       # one GL context for onboarding and verification
+        poses = self.pose_estimator(obs, detections, by_id)
+        poses = poses.select(np.nonzero(poses.scores >= self.config.pose_threshold)[0])
+        timings["pose"] = time.perf_counter() - t0
+        instances = poses_as_detections(poses)
+        poses.detection_index = np.arange(len(poses), dtype=np.int64)
+        return PipelineResult(proposals, instances, poses, np.arange(len(poses), dtype=np.int64), timings)
 
     def _select_for_pose(self, det: Detections) -> list[list[int]]:
         """Groups of detection indices for the pose stage: a primary first, then its alternatives.

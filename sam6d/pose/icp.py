@@ -138,7 +138,7 @@ def pose_fitness(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, obs_rgb: t
     margin = max(weights.free_space_margin * diameter, weights.min_margin_m)
     viol = (valid & (pm[..., 2] < d_obs - margin)).float().sum(-1) / valid.float().sum(-1).clamp_min(1.0)
 
-    color = _color_agreement(_per_hypothesis(obs_rgb, H), grid.colors.to(obs)[idx], inl)
+    color = color_agreement(_per_hypothesis(obs_rgb, H), grid.colors.to(obs)[idx], inl)
     fitness = inlier - weights.violation * viol + weights.color * color * inlier
     return {"fitness": fitness, "inlier": inlier, "violation": viol, "color": color}
 
@@ -148,7 +148,7 @@ def fitness_to_score(fit: dict[str, torch.Tensor]) -> torch.Tensor:
     return (fit["inlier"] * (1 - fit["violation"]) * (0.5 + 0.5 * fit["color"])).clamp(0, 1)
 
 
-def _color_agreement(obs_rgb: torch.Tensor, model_rgb: torch.Tensor, inl: torch.Tensor) -> torch.Tensor:
+def color_agreement(obs_rgb: torch.Tensor, model_rgb: torch.Tensor, inl: torch.Tensor) -> torch.Tensor:
     """Chromaticity + gain-normalised intensity agreement on inliers: obs and model (H, N, 3)."""
     eps = 1e-3
     o = obs_rgb

@@ -1,0 +1,154 @@
+"""Fit and check the scene-level pose confidence on BOP-format synthetic data with ground truth.
+
+    python benchmarks/calibrate_confidence.py --datasets out/accuracy/data/* --write
+
+For every image it runs the pipeline (default preset ``builtin-scene``), labels every verified
+hypothesis of the pose stage correct when its MSSD to a ground-truth instance of the same object is
+below 0.1 x the diameter (symmetries from models_info.json), fits the logistic confidence on the
+even scenes of each dataset and prints the reliability table of the *accepted* poses of the odd
+(held-out) scenes, then of all. It also onboards an object that is in none of the scenes (a 50 mm
+cube) and counts the images where it gets a pose above the threshold. ``--write`` stores the fitted
+model in ``sam6d/pose/confidence_default.json`` (the package default).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cpu_line() -> str:
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+        name = next(line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name"))
+        flags = next(line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags"))
+        simd = " ".join(f for f in flags if f.startswith(("avx512_bf16", "amx", "avx2")))
+        return f"{name} ({simd})"
+    except (OSError, StopIteration):
+        return platform.processor()
+
+
+def absent_cube(object_id: int = 999):
+    import trimesh
+
+    from sam6d.types import ObjectModel
+    box = trimesh.creation.box((0.05, 0.05, 0.05))
+    return ObjectModel(np.asarray(box.vertices, np.float32), np.asarray(box.faces), object_id=object_id,
+                       label="absent-cube", vertex_colors=np.full((len(box.vertices), 3), 160, np.uint8))
+
+
+def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent: bool) -> dict:
+    """Features, labels and acceptance of every verified hypothesis of every target image."""
+    from sam6d import SAM6D
+    from sam6d.eval.pose_errors import SymmetricPoints, mssd_matrix
+    from sam6d.eval.symmetry import symmetry_transforms
+    from sam6d.io.bop_dataset import BopDataset
+    from sam6d.pose.confidence import FEATURES
+    ds = BopDataset(dataset_dir)
+    model = SAM6D.from_preset(preset)
+    images = ds.target_images()[:max_images]
+    obj_ids = sorted({t.obj_id for t in ds.targets()})
+    cache = ROOT / "out" / "cache"
+    tpls = {o: model.onboard(ds.object_model(o), cache_dir=cache) for o in obj_ids}
+    absent = model.onboard(absent_cube(), cache_dir=cache) if with_absent else None
+    sps = {}
+    for o in obj_ids:
+        m = ds.object_model(o, eval=True)
+        pts = m.vertices[np.random.default_rng(0).choice(len(m.vertices), min(len(m.vertices), 1000), replace=False)]
+        sps[o] = SymmetricPoints(pts, symmetry_transforms(ds.models_info[o]))
+    rows: dict[str, list] = {k: [] for k in (*FEATURES, "correct", "accepted", "confidence", "scene", "object",
+                                             "absent_hit")}
+    times = []
+    for sid, iid in images:
+        img = ds.image(sid, iid)
+        obs = img.observation()
+        use = [tpls[o] for o in obj_ids] + ([absent] if absent is not None else [])
+        t0 = time.perf_counter()
+        res = model.run(obs, use)
+        times.append(time.perf_counter() - t0)
+        stage = model.pose_estimator
+        poses = res.poses
+        rows["absent_hit"].append(bool(np.any((poses.object_ids == 999) &
+                                              (poses.scores >= model.config.pose_threshold))))
+        for c in stage.last_candidates:
+            if c.object_id not in sps:
+                continue
+            gts = [g for g in img.gt if g.obj_id == c.object_id]
+            if gts:
+                err = mssd_matrix(c.R, c.t, np.stack([g.R for g in gts]), np.stack([g.t for g in gts]), sps[c.object_id])
+                ok = err.min(1) < 0.1 * ds.models_info[c.object_id].diameter
+            else:
+                ok = np.zeros(len(c.R), bool)
+            acc = np.zeros(len(c.R), bool)
+            conf = c.confidence.copy()
+            for i in range(len(poses)):
+                if poses.object_ids[i] != c.object_id:
+                    continue
+                hit = np.nonzero(np.all(np.isclose(c.t, poses.t[i], atol=1e-6), 1))[0]
+                if len(hit):
+                    acc[hit[0]] = True
+                    conf[hit[0]] = poses.scores[i]
+            for k in FEATURES:
+                rows[k] += list(c.features[k])
+            rows["correct"] += list(ok)
+            rows["accepted"] += list(acc)
+            rows["confidence"] += list(conf)
+            rows["scene"] += [sid] * len(c.R)
+            rows["object"] += [c.object_id] * len(c.R)
+    out = {k: np.asarray(v) for k, v in rows.items()}
+    out["seconds_per_image"] = float(np.mean(times)) if times else 0.0
+    return out
+
+
+def main() -> None:
+    from sam6d.pose.confidence import FEATURES, feature_matrix, fit_confidence, reliability_table
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--datasets", nargs="+", type=Path, required=True)
+    ap.add_argument("--preset", default="builtin-scene")
+    ap.add_argument("--max-images", type=int, default=None, help="per dataset")
+    ap.add_argument("--out", type=Path, default=ROOT / "out" / "calibration")
+    ap.add_argument("--write", action="store_true", help="store the fit as the package default")
+    ap.add_argument("--no-absent", action="store_true")
+    args = ap.parse_args()
+    print(f"cpu: {cpu_line()}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    data = []
+    for d in args.datasets:
+        t0 = time.perf_counter()
+        r = collect(d, args.preset, args.max_images, not args.no_absent)
+        print(f"{d.name}: {len(r['correct'])} hypotheses, {int(r['correct'].sum())} correct, "
+              f"{r['seconds_per_image']:.2f} s/image, absent object posed in {int(r['absent_hit'].sum())}"
+              f"/{len(r['absent_hit'])} images ({time.perf_counter() - t0:.0f} s)")
+        data.append(r)
+    cat = {k: np.concatenate([r[k] for r in data]) for k in (*FEATURES, "correct", "accepted", "confidence", "scene")}
+    X = feature_matrix(cat, FEATURES)
+    y = cat["correct"].astype(float)
+    train = cat["scene"] % 2 == 0
+    model = fit_confidence(X[train], y[train], FEATURES, source=f"fit on {int(train.sum())} hypotheses of "
+                           f"{', '.join(d.name for d in args.datasets)} (even scenes)")
+    p = model(cat)
+    test = ~train
+    for name, sel in (("held-out accepted", test & cat["accepted"]), ("held-out all", test),
+                      ("all accepted (current default)", cat["accepted"])):
+        conf = p[sel] if "current" not in name else cat["confidence"][sel]
+        print(f"\nreliability, {name} ({int(sel.sum())} poses): bin  n  confidence  accuracy  gap")
+        for row in reliability_table(conf, cat["correct"][sel]):
+            flag = "" if row["n"] < 20 or row["gap"] <= 0.1 else "  <-- gap > 0.1"
+            print(f"  {row['bin']}  {row['n']:5d}  {row['confidence']:.3f}  {row['accuracy']:.3f}  "
+                  f"{row['gap']:.3f}{flag}")
+    np.savez(args.out / "hypotheses.npz", **cat)
+    (args.out / "confidence.json").write_text(json.dumps(model.to_dict(), indent=1))
+    print("\nfitted:", json.dumps(model.to_dict()))
+    if args.write:
+        (ROOT / "sam6d" / "pose" / "confidence_default.json").write_text(json.dumps(model.to_dict(), indent=1) + "\n")
+        print("written to sam6d/pose/confidence_default.json")
+
+
+if __name__ == "__main__":
+    main()

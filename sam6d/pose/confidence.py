@@ -1,0 +1,94 @@
+"""Calibrated pose confidence: P(pose correct | verification features), a logistic model.
+
+"Correct" means the BOP MSSD error is below 0.1 x the object diameter (symmetry-aware). The
+coefficients below were fitted by ``benchmarks/calibrate_confidence.py`` on the verified pose
+hypotheses of the hard synthetic presets (``sam6d synth --preset ...``; held-out scenes give the
+reliability table printed by that script and by ``benchmarks/accuracy.py``). Refit them whenever
+the verification features or the hypothesis sources change.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+FEATURES = ("agree", "inlier", "support", "violation", "occluded", "missing", "visible", "edge_depth",
+            "edge_colour", "colour", "residual", "log_inlier_px")
+
+
+@dataclass(frozen=True)
+class ConfidenceModel:
+    """logit = bias + sum_k weight_k x (feature_k - mean_k) / scale_k."""
+
+    weights: tuple[float, ...]
+    bias: float
+    mean: tuple[float, ...]
+    scale: tuple[float, ...]
+    features: tuple[str, ...] = FEATURES
+    source: str = "hand-set"
+
+    def __call__(self, feats: dict[str, np.ndarray]) -> np.ndarray:
+        """Probabilities (H,) from a dict of (H,) feature arrays."""
+        X = feature_matrix(feats, self.features)
+        z = (X - np.asarray(self.mean)) / np.asarray(self.scale)
+        return 1.0 / (1.0 + np.exp(-(z @ np.asarray(self.weights) + self.bias)))
+
+    def to_dict(self) -> dict:
+        return {"weights": list(self.weights), "bias": self.bias, "mean": list(self.mean),
+                "scale": list(self.scale), "features": list(self.features), "source": self.source}
+
+
+def feature_matrix(feats: dict[str, np.ndarray], names: tuple[str, ...] = FEATURES) -> np.ndarray:
+    """(H, F) float64 matrix of the named features."""
+    return np.stack([np.asarray(feats[n], np.float64) for n in names], 1)
+
+
+def fit_confidence(X: np.ndarray, y: np.ndarray, names: tuple[str, ...] = FEATURES, l2: float = 1e-2,
+                   iterations: int = 50, source: str = "") -> ConfidenceModel:
+    """Logistic regression by Newton's method (IRLS) with an L2 penalty on standardised features."""
+    X = np.asarray(X, np.float64)
+    y = np.asarray(y, np.float64)
+    mean, scale = X.mean(0), X.std(0) + 1e-6
+    Z = np.concatenate([(X - mean) / scale, np.ones((len(X), 1))], 1)
+    w = np.zeros(Z.shape[1])
+    reg = np.full(Z.shape[1], l2 * len(X))
+    reg[-1] = 0.0
+    for _ in range(iterations):
+        p = 1 / (1 + np.exp(-(Z @ w)))
+        g = Z.T @ (p - y) + reg * w
+        Hm = (Z * (p * (1 - p))[:, None]).T @ Z + np.diag(reg) + 1e-9 * np.eye(len(w))
+        step = np.linalg.solve(Hm, g)
+        w -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    return ConfidenceModel(tuple(float(v) for v in w[:-1]), float(w[-1]), tuple(float(v) for v in mean),
+                           tuple(float(v) for v in scale), tuple(names), source)
+
+
+def reliability_table(conf: np.ndarray, correct: np.ndarray, bins: int = 10) -> list[dict]:
+    """Per confidence bin: count, mean confidence, observed accuracy, |gap|."""
+    conf, correct = np.asarray(conf, np.float64), np.asarray(correct, bool)
+    edges = np.linspace(0, 1, bins + 1)
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (conf >= lo) & ((conf < hi) | (hi == 1.0) & (conf <= hi))
+        n = int(sel.sum())
+        if n == 0:
+            continue
+        mc, acc = float(conf[sel].mean()), float(correct[sel].mean())
+        rows.append({"bin": f"{lo:.1f}-{hi:.1f}", "n": n, "confidence": mc, "accuracy": acc, "gap": abs(mc - acc)})
+    return rows
+
+
+def load_confidence(path: str | Path) -> ConfidenceModel:
+    """A model written by ``ConfidenceModel.to_dict`` (JSON)."""
+    d = json.loads(Path(path).read_text())
+    return ConfidenceModel(tuple(d["weights"]), float(d["bias"]), tuple(d["mean"]), tuple(d["scale"]),
+                           tuple(d["features"]), str(d.get("source", "")))
+
+
+_DEFAULT_PATH = Path(__file__).with_name("confidence_default.json")
+# the package default: fitted by benchmarks/calibrate_confidence.py --write (see the module docstring)
+DEFAULT_CONFIDENCE = load_confidence(_DEFAULT_PATH)

@@ -1,0 +1,207 @@
+"""Scene-level pose stage: hypotheses of every object from several sources, render-based
+verification, ICP, a calibrated confidence, and one interpretation of the whole image.
+
+    hypotheses (PPF over the scene cloud; template ICP on segmenter proposals)
+      -> render + verify -> keep the best distinct ones per object -> ICP on the depth they cover
+      -> render + verify again -> confidence -> scene interpretation (greedy, pixel-exclusive,
+         occlusion-aware) -> PoseEstimates
+
+Segmenter proposals and their ISM scores are one source of hypotheses, not a gate: PPF votes over
+the whole scene, so an object the segmenter merged with its neighbour is still found.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from ..types import Detections, ObjectTemplates, Observation, PoseEstimates
+from .builtin import BuiltinPoseConfig, BuiltinPoseEstimator, diverse_top, frame_tensors, prepare_pose_grid
+from .confidence import DEFAULT_CONFIDENCE, ConfidenceModel
+from .icp import IcpSchedule, icp_point_to_plane
+from .verify import FrameEvidence, HypothesisRenders, VerifyConfig, hypothesis_features, inlier_masks, \
+    render_hypotheses
+
+
+@dataclass(frozen=True)
+class ScenePoseConfig:
+    """Settings of the scene-level pose stage (fractions of the object diameter unless stated)."""
+
+    sources: tuple[str, ...] = ("ppf", "segments")   # hypothesis sources, see ScenePoseEstimator
+    segments_per_object: int = 4          # best ISM detections of each object posed by template ICP
+    min_segment_score: float = 0.3        # ... that reach this ISM score
+    segments: BuiltinPoseConfig = BuiltinPoseConfig()
+    ppf_hypotheses: int = 24              # PPF pose clusters verified per object
+    keep_per_object: int = 8              # distinct hypotheses per object refined after the first check
+    distinct_deg: float = 15.0            # ... that differ by this rotation ...
+    distinct_trans: float = 0.1           # ... or this translation
+    icp_points: int = 400                 # observed points per hypothesis for ICP
+    icp: IcpSchedule = IcpSchedule(iterations=8, start=0.06, end=0.015)
+    icp_band: float = 0.15                # observed points within this depth of the render are used
+    verify: VerifyConfig = VerifyConfig()
+    keep_threshold: float = 0.05          # poses below this confidence are not returned at all
+    max_overlap: float = 0.35             # a pose whose inliers are this much explained already is rejected
+    max_instances_per_object: int = 8
+    seed: int = 0
+
+
+@dataclass
+class Candidates:
+    """Verified hypotheses of one object: R (H,3,3), t (H,3), features (dict of (H,)), confidence
+    (H,), renders (the crops they were judged on), source (H,) str, detection (H,) int (-1: none)."""
+
+    object_id: int
+    R: np.ndarray
+    t: np.ndarray
+    features: dict[str, np.ndarray]
+    confidence: np.ndarray
+    renders: HypothesisRenders
+    source: np.ndarray
+    detection: np.ndarray
+
+
+class ScenePoseEstimator:
+    """Pose stage that interprets the whole scene. Call with (observation, detections, {id: templates});
+    ``detections`` are every ISM-scored proposal (any score), used as evidence."""
+
+    name = "scene"
+    interprets_scene = True
+
+    def __init__(self, config: ScenePoseConfig = ScenePoseConfig(), device: str | torch.device = "cpu",
+                 confidence: ConfidenceModel = DEFAULT_CONFIDENCE, renderer=None):
+        self.config = config
+        self.device = torch.device(device)
+        self.confidence = confidence
+        self._segments = BuiltinPoseEstimator(config.segments, device=device)
+        self._renderer = renderer
+        self.last_candidates: list[Candidates] = []      # of the last call, for calibration and debugging
+
+    @property
+    def cache_key(self) -> str:
+        return f"scene:{self.config!r}"
+
+    @property
+    def renderer(self):
+        if self._renderer is None:
+            from ..onboarding.renderer import make_renderer
+            self._renderer = make_renderer("auto")
+        return self._renderer
+
+    @renderer.setter
+    def renderer(self, renderer) -> None:
+        self._renderer = renderer
+
+    def prepare(self, templates: ObjectTemplates) -> None:
+        """Per-object work done once at onboarding (stored in ``templates.extras``, cached)."""
+        prepare_pose_grid(templates, self.config.segments)
+        if "ppf" in self.config.sources:
+            from .ppf_source import prepare_ppf
+            prepare_ppf(templates)
+
+    # -- hypotheses ----------------------------------------------------------------------------
+    def _segment_hypotheses(self, obs: Observation, det: Detections, tpl: ObjectTemplates,
+                            depth: torch.Tensor, K: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        cfg = self.config
+        idx = np.nonzero((det.object_ids == tpl.object_id) & (det.scores >= cfg.min_segment_score))[0]
+        idx = idx[np.argsort(-det.scores[idx], kind="stable")][:cfg.segments_per_object]
+        res = self._segments.estimate_batch(obs, list(det.masks[idx]), tpl, depth, K) if len(idx) else []
+        rows = [(i, r) for i, r in zip(idx, res) if r is not None]
+        if not rows:
+            return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
+        return (np.stack([r[0] for _, r in rows]), np.stack([r[1] for _, r in rows]),
+                np.array([i for i, _ in rows], np.int64))
+
+    def hypotheses(self, obs: Observation, det: Detections, tpl: ObjectTemplates, scene_cache: dict,
+                   depth: torch.Tensor, K: torch.Tensor):
+        """(R (H,3,3), t (H,3), source (H,), detection (H,)) from every configured source."""
+        Rs, ts, src, dets = [], [], [], []
+        if "ppf" in self.config.sources:
+            from .ppf_source import ppf_pose_hypotheses
+            R, t = ppf_pose_hypotheses(obs, tpl, scene_cache, self.config.ppf_hypotheses, det)
+            Rs.append(R)
+            ts.append(t)
+            src += ["ppf"] * len(R)
+            dets.append(np.full(len(R), -1))
+        if "segments" in self.config.sources:
+            R, t, d = self._segment_hypotheses(obs, det, tpl, depth, K)
+            Rs.append(R)
+            ts.append(t)
+            src += ["segments"] * len(R)
+            dets.append(d)
+        if not Rs:
+            return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, str), np.zeros(0, np.int64)
+        return (np.concatenate(Rs).reshape(-1, 3, 3), np.concatenate(ts).reshape(-1, 3), np.array(src, dtype=str),
+                np.concatenate(dets).astype(np.int64))
+
+    # -- verification and refinement -------------------------------------------------------------
+    def verify(self, tpl: ObjectTemplates, R: np.ndarray, t: np.ndarray, frame: FrameEvidence
+               ) -> tuple[HypothesisRenders, dict[str, np.ndarray], np.ndarray]:
+        r = render_hypotheses(self.renderer, tpl.object, R, t, frame, self.config.verify)
+        f = hypothesis_features(r, tpl.object.diameter, self.config.verify)
+        return r, f, self.confidence(f)
+
+    def refine(self, tpl: ObjectTemplates, R: np.ndarray, t: np.ndarray, r: HypothesisRenders,
+               frame: FrameEvidence) -> tuple[np.ndarray, np.ndarray]:
+        """Point-to-plane ICP of each hypothesis on the observed points its render covers."""
+        cfg = self.config
+        d = tpl.object.diameter
+        grid = prepare_pose_grid(tpl, cfg.segments).to(self.device)
+        K = frame.K
+        k = np.ones((5, 5), np.uint8)
+        gen = np.random.default_rng(cfg.seed)
+        R_out, t_out = R.copy(), t.copy()
+        pts, rows = [], []
+        for h in range(len(R)):
+            cover = cv2.dilate(r.mask[h].astype(np.uint8), k) > 0
+            zo, zr = r.obs_depth[h], r.depth[h]
+            near = cover & (zo > 0) & ((zr == 0) | (np.abs(zo - zr) < cfg.icp_band * d))
+            iy, ix = np.nonzero(near)
+            if len(iy) < 30:
+                continue
+            sel = gen.choice(len(iy), cfg.icp_points, replace=len(iy) < cfg.icp_points)
+            u = r.pixel_u[h][ix[sel]].astype(np.float64)
+            v = r.pixel_v[h][iy[sel]].astype(np.float64)
+            z = zo[iy[sel], ix[sel]].astype(np.float64)
+            pts.append(np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], 1))
+            rows.append(h)
+        if not rows:
+            return R_out, t_out
+        o = torch.from_numpy(np.stack(pts).astype(np.float32)).to(self.device)
+        R0 = torch.from_numpy(R[rows].astype(np.float32)).to(self.device)
+        t0 = torch.from_numpy(t[rows].astype(np.float32)).to(self.device)
+        R1, t1 = icp_point_to_plane(R0, t0, o, grid, d, cfg.icp)
+        R_out[rows], t_out[rows] = R1.cpu().numpy(), t1.cpu().numpy()
+        return R_out, t_out
+
+    def object_candidates(self, obs: Observation, det: Detections, tpl: ObjectTemplates, frame: FrameEvidence,
+                          scene_cache: dict, depth: torch.Tensor, K: torch.Tensor) -> Candidates | None:
+        """Hypotheses of one object, checked, the best distinct ones refined and checked again."""
+        cfg = self.config
+        R, t, src, dets = self.hypotheses(obs, det, tpl, scene_cache, depth, K)
+        if len(R) == 0:
+            return None
+        r, f, conf = self.verify(tpl, R, t, frame)
+        keep = diverse_top(torch.from_numpy(R).float(), torch.from_numpy(t).float(), torch.from_numpy(conf).float(),
+                           cfg.keep_per_object, cfg.distinct_deg, cfg.distinct_trans * tpl.object.diameter).numpy()
+        R, t, src, dets = R[keep], t[keep], src[keep], dets[keep]
+        R1, t1 = self.refine(tpl, R, t, r.select(keep), frame)
+        r1, f1, conf1 = self.verify(tpl, R1, t1, frame)
+        return Candidates(tpl.object_id, R1, t1, f1, conf1, r1, src, dets)
+
+    # -- the stage -------------------------------------------------------------------------------
+    def __call__(self, obs: Observation, detections: Detections, templates: dict[int, ObjectTemplates]
+                 ) -> PoseEstimates:
+        frame = FrameEvidence.from_observation(obs, self.config.verify)
+        depth, K = frame_tensors(obs, self.device)
+        scene_cache: dict = {}
+        cands = []
+        for oid in sorted(templates):
+            c = self.object_candidates(obs, detections, templates[oid], frame, scene_cache, depth, K)
+            if c is not None:
+                cands.append(c)
+        self.last_candidates = cands
+        from .interpret import interpret_scene
+        return interpret_scene(cands, templates, frame, self.config, self.confidence)

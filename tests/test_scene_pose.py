@@ -1,0 +1,103 @@
+"""Scene-level pose stage: render-based verification, calibrated confidence, scene interpretation."""
+import numpy as np
+import pytest
+
+from sam6d.geometry.transforms import rotation_about_axis
+from sam6d.pose.confidence import DEFAULT_CONFIDENCE, FEATURES, fit_confidence, reliability_table
+from sam6d.pose.verify import FrameEvidence, VerifyConfig, hypothesis_features, render_hypotheses
+from sam6d.types import Observation
+
+
+@pytest.fixture(scope="module")
+def frame(tiny_scene):
+    _, image = tiny_scene
+    return FrameEvidence.from_observation(Observation(image.rgb, image.depth, image.K))
+
+
+def _gt(tiny_scene, object_id):
+    objects, image = tiny_scene
+    obj = next(o for o in objects if o.object_id == object_id)
+    return obj, next(g for g in image.gt if g.object_id == object_id)
+
+
+def test_gt_pose_agrees_and_wrong_poses_do_not(renderer, tiny_scene, frame):
+    obj, g = _gt(tiny_scene, 1)
+    R = np.stack([g.R, g.R, rotation_about_axis(np.array([1.0, 0.3, 0.0]), np.radians(90)) @ g.R, g.R])
+    t = np.stack([g.t, g.t + [0, 0, -0.05], g.t, g.t + [0.0, 0.0, 0.3]])   # 5 cm closer; turned; far behind
+    f = hypothesis_features(render_hypotheses(renderer, obj, R, t, frame), obj.diameter)
+    assert f["agree"][0] > 0.95 and f["violation"][0] < 0.03 and f["support"][0] > 0.85
+    assert f["edge_depth"][0] > 0.6
+    assert f["violation"][1] > 0.8                     # floating in front of the observed surface
+    assert f["agree"][2] < 0.5
+    assert f["occluded"][3] > 0.9 and f["agree"][3] < 0.05   # everything observed is in front of it
+    conf = DEFAULT_CONFIDENCE(f)
+    assert conf[0] > 0.8 and conf[1:].max() < 0.3
+
+
+def test_crop_maps_back_to_the_full_image(renderer, tiny_scene, frame):
+    from sam6d.onboarding.renderer import render_views
+    obj, g = _gt(tiny_scene, 3)
+    r = render_hypotheses(renderer, obj, g.R[None], g.t[None], frame, VerifyConfig(crop_px=128))
+    full = render_views(renderer, obj, g.R[None], g.t[None], frame.K, frame.shape[1], frame.shape[0]).mask[0]
+    back = r.full_image_pixels(0, r.mask[0], frame.shape)
+    iou = (back & full).sum() / (back | full).sum()
+    assert iou > 0.85, iou
+    # crop pixel centres sample the observation where the object is
+    assert np.median(np.abs(r.obs_depth[0][r.mask[0]] - r.depth[0][r.mask[0]])) < 0.003
+
+
+def test_occluders_are_not_evidence(renderer, tiny_scene, frame):
+    obj, g = _gt(tiny_scene, 1)
+    r = render_hypotheses(renderer, obj, g.R[None], g.t[None] + [0, 0, 0.1], frame)   # hidden behind the scene
+    plain = hypothesis_features(r, obj.diameter)
+    occl = r.mask & (r.obs_depth > 0) & (r.obs_depth < r.depth - 0.01)
+    excused = hypothesis_features(r, obj.diameter, occluders=occl)
+    assert plain["occluded"][0] > 0.9
+    assert excused["occluded"][0] == 0.0 and excused["visible"][0] < 0.1
+
+
+def test_fit_confidence_recovers_a_logistic_law():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(4000, 3))
+    p_true = 1 / (1 + np.exp(-(2.0 * X[:, 0] - 1.0 * X[:, 1] + 0.5)))
+    y = rng.random(4000) < p_true
+    m = fit_confidence(X, y, ("a", "b", "c"), l2=1e-4)
+    p = m({"a": X[:, 0], "b": X[:, 1], "c": X[:, 2]})
+    assert np.abs(p - p_true).mean() < 0.03
+    for row in reliability_table(p, y):
+        if row["n"] >= 100:
+            assert row["gap"] < 0.08, row
+
+
+def test_default_confidence_uses_every_feature_and_is_monotone_in_agreement():
+    assert DEFAULT_CONFIDENCE.features == FEATURES
+    base = {k: np.full(5, v) for k, v in zip(FEATURES, DEFAULT_CONFIDENCE.mean)}
+    base["agree"] = np.linspace(0.1, 1.0, 5)
+    base["support"] = np.linspace(0.1, 0.9, 5)
+    assert np.all(np.diff(DEFAULT_CONFIDENCE(base)) > 0)
+
+
+def test_scene_preset_finds_present_objects_and_not_an_absent_one(tiny_scene, tiny_templates):
+    import trimesh
+
+    from sam6d import SAM6D
+    from sam6d.eval.metrics import mssd
+    from sam6d.types import ObjectModel
+    objects, image = tiny_scene
+    model = SAM6D.from_preset("builtin-scene")
+    cube = trimesh.creation.box((0.05, 0.05, 0.05))
+    absent = model.onboard(ObjectModel(np.asarray(cube.vertices, np.float32), np.asarray(cube.faces),
+                                       object_id=9, label="cube"))
+    templates = [model.onboard(o) for o in objects] + [absent]
+    res = model.run(Observation(image.rgb, image.depth, image.K), templates)
+    assert 9 not in set(res.poses.object_ids.tolist())
+    by_id = {o.object_id: o for o in objects}
+    for g in image.gt:
+        cand = np.nonzero(res.poses.object_ids == g.object_id)[0]
+        assert len(cand), f"object {g.object_id} not found"
+        err = min(mssd(res.poses.R[j], res.poses.t[j], g.R, g.t, by_id[g.object_id].points) for j in cand)
+        assert err < 0.1 * by_id[g.object_id].diameter
+    # the accepted instances are the result's detections, with their visible masks
+    assert len(res.instance_detections) == len(res.poses)
+    assert np.all(res.poses.scores >= model.config.pose_threshold)
+    assert all(m.sum() > 50 for m in res.poses.masks)
