@@ -113,19 +113,31 @@ def _contact_sheet(rgb, cols: int = 7, size: int = 128):
     return np.concatenate([np.concatenate(tiles[r:r + cols], 1) for r in range(0, len(tiles), cols)], 0)
 
 
+RUN_FILES = ("detection_ism.json", "detection_pem.json", "vis_ism.png", "vis_pem.png", "detections_coco.json",
+             "sam6d_custom-test.csv")
+
+
 def cmd_run(args) -> int:
+    from .errors import InputError
     from .io.bop import pose_rows, write_bop_results_csv, write_coco_detections, detection_records
+    from .io.result_set import staged_output
     from .pipeline import SAM6D, write_frame_outputs
-    obs = _observation(args)
-    model = SAM6D.from_preset(args.preset, **_stage_overrides(args))
-    objs = _load_objects(args.mesh, args.units)
-    templates = [model.onboard(o, cache_dir=args.cache or args.out / "cache") for o in objs]
-    res = model.run(obs, templates)
     out = args.out
-    sid, iid, tt = obs.scene_id, obs.image_id, res.total_time
-    write_frame_outputs(out, obs, res, templates, vis_threshold=args.vis_threshold)
-    write_coco_detections(out / "detections_coco.json", detection_records(res.instance_detections, sid, iid, tt))
-    write_bop_results_csv(out / "sam6d_custom-test.csv", pose_rows(res.poses, sid, iid, tt))
+    with staged_output(out, RUN_FILES) as stage:     # checks that --out is writable before any work
+        obs = _observation(args)
+        model = SAM6D.from_preset(args.preset, **_stage_overrides(args))
+        objs = _load_objects(args.mesh, args.units)
+        templates = [model.onboard(o, cache_dir=args.cache or out / "cache") for o in objs]
+        res = model.run(obs, templates)
+        sid, iid, tt = obs.scene_id, obs.image_id, res.total_time
+        try:
+            write_frame_outputs(stage, obs, res, templates, vis_threshold=args.vis_threshold)
+            write_coco_detections(stage / "detections_coco.json",
+                                  detection_records(res.instance_detections, sid, iid, tt))
+            write_bop_results_csv(stage / "sam6d_custom-test.csv", pose_rows(res.poses, sid, iid, tt))
+        except OSError as exc:
+            raise InputError(f"could not write the results ({exc.strerror or exc}); {out} keeps its previous "
+                             "results: free some disk space or choose another --out") from None
     labels = {t.object_id: t.object.label for t in templates}
     stages = ", ".join(f"{k} {v:.2f}s" for k, v in res.timings.items())
     print(f"{len(res.proposals)} proposals, {len(res.instances)} instances, {len(res.poses)} poses ({stages})")
@@ -305,6 +317,21 @@ def main(argv: list[str] | None = None) -> int:
     except Sam6dError as exc:
         print(f"sam6d {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"sam6d {args.command}: {_interrupted_note(args)}", file=sys.stderr)
+        return 130
+
+
+def _interrupted_note(args) -> str:
+    """The one line printed on Ctrl-C: what the interrupted command left behind."""
+    out = getattr(args, "out", None)
+    if args.command == "run":
+        return f"interrupted; nothing written to {out} (its previous results, if any, are intact)"
+    if args.command == "eval":
+        return f"interrupted; the images finished so far are kept in {out}: rerun with the same --out to resume"
+    if args.command == "onboard":
+        return f"interrupted; the objects onboarded so far are cached complete in {out}"
+    return "interrupted" + (f"; {out} may be incomplete" if out else "")
 
 
 if __name__ == "__main__":

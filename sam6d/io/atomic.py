@@ -16,7 +16,9 @@ from typing import Any
 import numpy as np
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_save_png",
-           "atomic_save_npz", "encode_image", "to_jsonable"]
+           "atomic_save_npz", "encode_image", "to_jsonable", "clean_stale_tmp"]
+
+STALE_TMP_S = 600.0     # a temporary file untouched this long belongs to a killed writer
 
 
 def _default_mode() -> int:
@@ -48,6 +50,23 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
             pass
         raise
     return path
+
+
+def clean_stale_tmp(folder: str | Path, max_age_s: float = STALE_TMP_S) -> list[Path]:
+    """Remove the ``.NAME.*.tmp`` files that killed atomic writes left in ``folder`` (older than
+    ``max_age_s``, so a write in progress in another process is left alone); returns those removed."""
+    import time
+    folder, now, removed = Path(folder), time.time(), []
+    if not folder.is_dir():
+        return removed
+    for p in folder.glob(".*.tmp"):
+        try:
+            if p.is_file() and now - p.stat().st_mtime > max_age_s:
+                p.unlink()
+                removed.append(p)
+        except FileNotFoundError:        # another process cleaned it first
+            pass
+    return removed
 
 
 def atomic_write_text(path: str | Path, text: str, encoding: str = "utf-8") -> Path:

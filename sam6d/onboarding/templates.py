@@ -78,6 +78,8 @@ def onboard(model: ObjectModel, renderer, descriptor, config: OnboardingConfig =
     from ..scoring.describe import describe_templates
     path = None
     if cache_dir is not None:
+        from ..io.atomic import clean_stale_tmp
+        clean_stale_tmp(cache_dir)
         path = Path(cache_dir) / f"{model.label}-{cache_key(model, config, descriptor, extra_key)}.npz"
         if path.exists():
             try:
