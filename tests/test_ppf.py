@@ -8,8 +8,8 @@ import pytest
 
 from sam6d.geometry.mesh_ops import sample_surface
 from sam6d.geometry.transforms import look_at_rotation, rotation_about_axis, rotation_angle_deg
-from sam6d.pose.ppf import (PpfConfig, PpfModel, _quantise, _rot_x, pair_alpha, pair_features, point_frames,
-                            ppf_hypotheses)
+from sam6d.pose.ppf import (PpfConfig, PpfModel, _cluster, _quantise, _rot_x, pair_alpha, pair_features,
+                            point_frames, ppf_hypotheses)
 from sam6d.pose.scene_cloud import SceneClouds, scene_cloud, voxel_downsample
 
 W, H = 320, 240
@@ -76,6 +76,20 @@ def test_alpha_difference_recovers_rotation_about_the_normal_and_the_pose():
     R_est = Gs[0].T.astype(np.float64) @ _rot_x(alpha)[0] @ G[0]
     assert rotation_angle_deg(R_est, R) < 0.05             # float32 frames
     assert np.allclose(s1[0] - R_est @ p1[0], t, atol=1e-5)
+
+
+def test_clustering_merges_nearby_poses_and_sums_votes():
+    base = rotation_about_axis([1, 1, 0], 0.8)
+    R = np.stack([base, rotation_about_axis([0, 0, 1], math.radians(6)) @ base,
+                  rotation_about_axis([0, 0, 1], math.radians(90)) @ base, base])
+    t = np.array([[0, 0, 0.5], [0.002, 0, 0.5], [0, 0, 0.5], [0.05, 0, 0.5]])
+    votes = np.array([30.0, 10.0, 25.0, 5.0])
+    Rc, tc, score = _cluster(R, t, votes, PpfConfig(cluster_rot_deg=15, cluster_trans=0.1), diameter=0.1)
+    assert np.array_equal(score, [40.0, 25.0, 5.0])             # by score; the 5 cm-away pose stays apart
+    # vote-weighted mean rotation: 6 deg * 10 / 40 from the first pose; mean translation
+    assert rotation_angle_deg(Rc[0], base) == pytest.approx(1.5, abs=0.05)
+    assert np.allclose(tc[0], [0.001, 0, 0.5])
+    assert rotation_angle_deg(Rc[1], R[2]) < 1e-6
 
 
 def test_voxel_downsample_keeps_one_point_per_face():
@@ -209,6 +223,8 @@ def test_degenerate_inputs_give_empty_arrays(toolbox_case):
         ppf_hypotheses(model, np.array([[0, 0, 0.5]]), np.array([[0, 0, -1.0]]), cfg),
         ppf_hypotheses(model, np.array([[0, 0, 0.5], [0, 0.01, 0.5]]), np.array([[0, 0, -1.0]] * 2), cfg,
                        ref_mask=np.zeros(2, bool)),
+        ppf_hypotheses(model, np.array([[0, 0, 0.5], [0, 0.01, 0.5]]), np.array([[0, 0, -1.0]] * 2), cfg,
+                       ref_mask=np.ones(2, bool), pair_mask=np.zeros(2, bool)),
         ppf_hypotheses(PpfModel.build(np.zeros((1, 3)), np.array([[0, 0, 1.0]]), 0.1), np.zeros((5, 3)),
                        np.tile([0, 0, -1.0], (5, 1)), cfg),
     ]

@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from .scene_cloud import voxel_downsample
 
@@ -276,7 +277,7 @@ def _cluster(R: np.ndarray, t: np.ndarray, votes: np.ndarray, config: PpfConfig,
     pose = vote-weighted mean quaternion and mean translation. Returns (R (C,3,3), t (C,3), score (C,))."""
     order = np.argsort(-votes, kind="stable")
     R, t, votes = R[order], t[order], votes[order]
-    q = _quaternions(R)
+    q = Rotation.from_matrix(R).as_quat()                                   # (P, 4), x y z w
     cos_half = math.cos(math.radians(config.cluster_rot_deg) / 2)
     thr2 = (config.cluster_trans * diameter) ** 2
     free = np.ones(len(R), bool)
@@ -290,37 +291,11 @@ def _cluster(R: np.ndarray, t: np.ndarray, votes: np.ndarray, config: PpfConfig,
         w = votes[mem]
         qm = q[mem] * np.sign(q[mem] @ q[s])[:, None]
         qa = (w[:, None] * qm).sum(0)
-        out_R.append(_quat_to_rot(qa / np.linalg.norm(qa)))
+        out_R.append(Rotation.from_quat(qa / np.linalg.norm(qa)).as_matrix())
         out_t.append((t[mem]).mean(0))
         out_s.append(w.sum())
     order = np.argsort(-np.asarray(out_s), kind="stable")[: config.max_hypotheses]
     return np.stack(out_R)[order], np.stack(out_t)[order], np.asarray(out_s)[order]
-
-
-def _quaternions(R: np.ndarray) -> np.ndarray:
-    """Rotations (N, 3, 3) -> unit quaternions (N, 4) (w, x, y, z), sign arbitrary."""
-    m = R
-    tr = np.stack([1 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2], 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
-                   1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], 1)
-    k = np.argmax(tr, 1)
-    q = np.empty((len(R), 4))
-    s = np.sqrt(np.maximum(tr[np.arange(len(R)), k], 1e-12)) * 2
-    a, b = m, k
-    cand = [np.stack([s / 4, (a[:, 2, 1] - a[:, 1, 2]) / s, (a[:, 0, 2] - a[:, 2, 0]) / s, (a[:, 1, 0] - a[:, 0, 1]) / s], 1),
-            np.stack([(a[:, 2, 1] - a[:, 1, 2]) / s, s / 4, (a[:, 0, 1] + a[:, 1, 0]) / s, (a[:, 0, 2] + a[:, 2, 0]) / s], 1),
-            np.stack([(a[:, 0, 2] - a[:, 2, 0]) / s, (a[:, 0, 1] + a[:, 1, 0]) / s, s / 4, (a[:, 1, 2] + a[:, 2, 1]) / s], 1),
-            np.stack([(a[:, 1, 0] - a[:, 0, 1]) / s, (a[:, 0, 2] + a[:, 2, 0]) / s, (a[:, 1, 2] + a[:, 2, 1]) / s, s / 4], 1)]
-    for c in range(4):
-        q[b == c] = cand[c][b == c]
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
-def _quat_to_rot(q: np.ndarray) -> np.ndarray:
-    """Unit quaternion (4,) (w, x, y, z) -> rotation (3, 3)."""
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
 def ppf_hypotheses(model: PpfModel, scene_pts: np.ndarray, scene_nrm: np.ndarray,
