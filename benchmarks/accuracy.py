@@ -63,7 +63,12 @@ def ensure_dataset(preset: str, root: Path, n_scenes: int, images: int, workers:
     from multiprocessing import get_context
 
     from sam6d.data.bop_writer import write_targets
-    stamp = {"preset": preset, "scenes": n_scenes, "images": images, "seed": SEED.get(preset, 0), "version": 1}
+    import hashlib
+
+    from sam6d.data.synth_presets import synth_preset
+    cfg = repr(synth_preset(preset, n_scenes=n_scenes, images_per_scene=images, seed=SEED.get(preset, 0)))
+    stamp = {"preset": preset, "scenes": n_scenes, "images": images, "seed": SEED.get(preset, 0), "version": 1,
+             "config_sha1": hashlib.sha1(cfg.encode()).hexdigest()}
     marker = root / "complete.json"
     if marker.is_file() and json.loads(marker.read_text()) == stamp:
         return root, False
@@ -138,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--presets", nargs="+", default=list(DEFAULT_PRESETS), help="synth presets (dataset rows)")
     ap.add_argument("--pipelines", nargs="+", default=["builtin"], help="pipeline presets (sam6d.config.PRESETS)")
     ap.add_argument("--scenes", type=int, default=4, help="scenes per dataset preset (default 4)")
-    ap.add_argument("--images", type=int, default=2, help="images per scene (default 2)")
+    ap.add_argument("--images", type=int, default=3, help="images per scene (default 3)")
     ap.add_argument("--workers", type=int, default=1, help="processes for generation and evaluation")
     ap.add_argument("--device", default=None, help="torch device for the pipelines (default: the preset's)")
     ap.add_argument("--out", type=Path, default=Path("out/accuracy"))

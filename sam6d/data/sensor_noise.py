@@ -7,7 +7,8 @@ Depth (metres, 0 = missing), in the order a real sensor produces its artefacts:
    projector column x + f b / z lies left of one already reached by a pixel on its left, which makes
    a band of f b (1/z_front - 1/z_back) px on one side of every occluding edge;
 2. flying pixels: at depth jumps the correlation window (or a ToF pixel) mixes the two surfaces;
-   pixels within ``flying_px`` of a jump take a blend of the front and back depth, or are dropped;
+   pixels within ``flying_px`` of a jump take a random blend of the nearest and farthest depth
+   around them, or are dropped;
 3. holes on dark surfaces (luminance of the rendered RGB below a threshold: too little returned
    light) and on steep surfaces (incidence angle of the viewing ray above ``max_incidence_deg``,
    normals from the depth itself); both are drawn from a spatially smooth random field so holes
@@ -33,7 +34,9 @@ __all__ = ["SensorNoiseConfig", "KINECT_V1", "PRIMESENSE", "REALSENSE_D4", "dept
 
 @dataclass(frozen=True)
 class SensorNoiseConfig:
-    """RGB-D sensor artefacts; every effect is off at its neutral value (0, False or None)."""
+    """RGB-D sensor artefacts. The defaults keep only the geometric ones (projector shadow, flying
+    pixels at edges); every other effect is off at its neutral value (0 or None). ``KINECT_V1``,
+    ``PRIMESENSE`` and ``REALSENSE_D4`` below set them all."""
 
     baseline_m: float = 0.075               # projector-camera baseline (Kinect v1: 7.5 cm); sets disparity
     shadow: bool = True                     # projector shadow band beside occluding edges

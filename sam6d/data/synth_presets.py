@@ -19,8 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Callable
 
-import numpy as np
-
 from ..errors import InputError
 from ..types import ObjectModel
 from . import assets, procedural
@@ -85,7 +83,8 @@ def lmo_objects() -> list[ObjectModel]:
 def tless_objects() -> list[ObjectModel]:
     """5 uniformly coloured targets (grey/white plastic): toolbox and bracket shapes, a plate, a
     cylinder part, the mug."""
-    return [assets.low_texture(procedural.toolbox(1), 175), assets.low_texture(procedural.bracket(2), 210, (1, 1, 0.97)),
+    return [assets.low_texture(procedural.toolbox(1), 175),
+            assets.low_texture(procedural.bracket(2), 210, (1, 1, 0.97)),
             _part_plate(3, (160, 160, 163)), _part_cylinder(4, (195, 191, 185)),
             _target("mug", 5, seed=5, colour=(181, 185, 185), label="pb_mug", variation=0.0)]
 
@@ -101,18 +100,19 @@ def ycbv_objects() -> list[ObjectModel]:
 
 _LMO = SynthConfig(
     n_scenes=4, images_per_scene=2, n_distractors=2, mesh_distractors=5, instances_per_object=1,
-    elevation_deg=(25.0, 60.0), azimuth_deg=(215.0, 325.0), distance_m=(0.65, 1.15), aim_jitter=0.25,
-    drop_radius_m=0.1, corral_radius_m=0.12, distractor_spread_m=0.22, table=("wood", "fabric", "paper"), wall_distance_m=0.5,
-    ambient=(0.25, 0.55), sensor=KINECT_V1)
+    elevation_deg=(15.0, 50.0), azimuth_deg=(215.0, 325.0), distance_m=(0.65, 1.15), aim_jitter=0.25,
+    drop_radius_m=0.1, corral_radius_m=0.1, distractor_spread_m=0.22, table=("wood", "fabric", "paper"),
+    wall_distance_m=0.5, ambient=(0.25, 0.55), sensor=KINECT_V1)
 
 SYNTH_PRESETS: dict[str, SynthPreset] = {
     "lmo-like": SynthPreset("lmo-like", "cluttered table, heavy occlusion, real-mesh clutter, Kinect v1 "
                             "depth at 0.65-1.15 m", _LMO, lmo_objects),
     "tless-like": SynthPreset(
         "tless-like", "textureless grey parts, 2 instances each in a dense pile, untextured clutter",
-        replace(_LMO, instances_per_object=2, n_distractors=0, mesh_distractors=3, untextured_distractors=True,
-                distractor_assets=("lego", "cube", "jenga", "domino", "blob"), elevation_deg=(30.0, 80.0),
-                distance_m=(0.55, 0.9), drop_radius_m=0.07, corral_radius_m=0.1, distractor_spread_m=0.15, table=("paper", "fabric"),
+        replace(_LMO, instances_per_object=2, n_distractors=0, mesh_distractors=4, untextured_distractors=True,
+                distractor_assets=("lego", "cube", "jenga", "domino", "blob"), elevation_deg=(15.0, 55.0),
+                distance_m=(0.55, 0.9), drop_radius_m=0.07, corral_radius_m=0.08, distractor_spread_m=0.15,
+                table=("paper", "fabric"),
                 sensor=PRIMESENSE), tless_objects),
     "ycbv-like": SynthPreset(
         "ycbv-like", "dark and glossy objects with missing depth, small (0.75-1.35 m), cut by the border",
