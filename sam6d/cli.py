@@ -31,8 +31,9 @@ def _parser() -> argparse.ArgumentParser:
         s.add_argument("--pose", default=None, help="override the pose estimator: builtin, sam6d")
 
     s = sub.add_parser("onboard", help="render and describe object templates, cache them")
-    s.add_argument("mesh", nargs="+", type=Path)
+    s.add_argument("mesh", nargs="+", metavar="PATH[:ID]", help="object meshes, optionally PATH:ID (see run --mesh)")
     s.add_argument("--out", type=Path, required=True, help="template cache directory")
+    s.add_argument("--object-id", type=int, action="append", default=None, help="object id of each mesh, in order")
     common(s)
 
     s = sub.add_parser("run", help="find and pose objects in one RGB-D image")
@@ -41,7 +42,11 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--camera", type=Path, required=True, help='camera.json {"cam_K": [...], "depth_scale": s} or BOP scene_camera.json')
     s.add_argument("--image-id", type=int, default=None, help="entry of a BOP scene_camera.json")
     s.add_argument("--depth-scale", type=float, default=None, help="override the camera file's depth_scale")
-    s.add_argument("--mesh", type=Path, action="append", required=True, help="object mesh; repeat for more objects")
+    s.add_argument("--mesh", action="append", required=True, metavar="PATH[:ID]",
+                   help="object mesh, optionally with its object id (obj_000005.ply:5); repeat for more objects. "
+                        "Default id: the number of a BOP file name (obj_000005.ply -> 5), else the next free one")
+    s.add_argument("--object-id", type=int, action="append", default=None,
+                   help="object id of each --mesh, in order (instead of PATH:ID)")
     s.add_argument("--out", type=Path, required=True)
     s.add_argument("--cache", type=Path, default=None, help="template cache (default: OUT/cache)")
     s.add_argument("--vis-threshold", type=float, default=0.0, help="draw poses scoring at least this")
@@ -59,14 +64,83 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _load_objects(paths: list[Path], units: str):
+def _load_objects(paths: list, units: str, object_ids: list[int] | None = None):
+    """ObjectModels of the meshes, ids from `mesh_object_ids` (synth passes plain paths: ids 1..N)."""
     from tqdm import tqdm
 
     from .types import ObjectModel
+    if object_ids is None:
+        object_ids = list(range(1, len(paths) + 1))
     objs = []
-    for k, path in enumerate(tqdm(paths, desc="loading meshes", disable=len(paths) < 3)):
-        objs.append(ObjectModel.from_mesh(path, units=units, object_id=k + 1))
+    for path, oid in zip(tqdm(paths, desc="loading meshes", disable=len(paths) < 3), object_ids):
+        objs.append(ObjectModel.from_mesh(path, units=units, object_id=oid))
     return objs
+
+
+def mesh_object_ids(specs: list[str], object_ids: list[int] | None = None) -> tuple[list[Path], list[int]]:
+    """``--mesh PATH[:ID]`` values (+ ``--object-id``) -> (paths, ids). An id is taken from PATH:ID, then
+    --object-id, then a BOP file name (obj_000005.ply -> 5), else the smallest unused id. InputError for a
+    mesh given twice, two meshes with one id, or an --object-id count that differs from the meshes'."""
+    import re
+
+    from .errors import InputError
+    if object_ids is not None and len(object_ids) != len(specs):
+        raise InputError(f"{len(object_ids)} --object-id for {len(specs)} meshes; give one id per mesh, in order")
+    paths, ids = [], []
+    for k, spec in enumerate(map(str, specs)):
+        m = re.fullmatch(r"(.+):(\d+)", spec)
+        path, oid = (Path(m[1]), int(m[2])) if m and not Path(spec).exists() else (Path(spec), None)
+        if object_ids is not None:
+            oid = object_ids[k] if oid is None else oid
+        if oid is None:
+            bop = re.fullmatch(r"obj_0*(\d+)", path.stem)
+            oid = int(bop[1]) if bop else None
+        if oid is not None and oid < 1:
+            raise InputError(f"object id {oid} of mesh '{path}' must be >= 1")
+        paths.append(path)
+        ids.append(oid)
+    seen: dict[Path, Path] = {}
+    for path in paths:
+        key = path.resolve()
+        if key in seen:
+            raise InputError(f"mesh '{path}' is given twice (as '{seen[key]}' too); give each object once "
+                             "(one object finds all of its instances)")
+        seen[key] = path
+    for oid in set(i for i in ids if i is not None):
+        same = [str(p) for p, i in zip(paths, ids) if i == oid]
+        if len(same) > 1:
+            raise InputError(f"meshes {', '.join(same)} all have object id {oid}; give each its own id "
+                             "(PATH:ID or --object-id)")
+    free = (i for i in range(1, 10 ** 6) if i not in set(ids))
+    return paths, [i if i is not None else next(free) for i in ids]
+
+
+def _meshes(args) -> list:
+    paths, ids = mesh_object_ids(args.mesh, getattr(args, "object_id", None))
+    return _load_objects(paths, args.units, ids)
+
+
+def check_device(device: str) -> str:
+    """``--device`` as given, or InputError naming the problem: not a torch device, or no such GPU."""
+    import torch
+
+    from .errors import InputError
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise InputError(f"unknown --device '{device}'; use cpu, cuda or cuda:N") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError(f"--device {device} but no CUDA GPU is visible here (torch.cuda.is_available() is "
+                             "False); use --device cpu")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise InputError(f"--device {device} but only {torch.cuda.device_count()} CUDA GPU(s) are visible; "
+                             f"use cuda:0..cuda:{torch.cuda.device_count() - 1}")
+    elif dev.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise InputError(f"--device {device} but Apple MPS is not available here; use --device cpu")
+    elif dev.type not in ("cpu", "cuda", "mps"):
+        raise InputError(f"--device {device} is not supported; use cpu or cuda")
+    return device
 
 
 def _precision(args) -> str:
@@ -83,7 +157,7 @@ def _precision(args) -> str:
 
 def _stage_overrides(args) -> dict:
     """Preset overrides from the command line: device, weights, precision and any stage named."""
-    out = {"device": args.device, "weights_dir": args.weights_dir, "precision": _precision(args)}
+    out = {"device": check_device(args.device), "weights_dir": args.weights_dir, "precision": _precision(args)}
     out.update({k: getattr(args, k) for k in ("segmenter", "descriptor", "pose") if getattr(args, k, None)})
     return out
 
@@ -94,7 +168,7 @@ def cmd_onboard(args) -> int:
     from .io.images import write_rgb
     from .pipeline import SAM6D
     model = SAM6D.from_preset(args.preset, **_stage_overrides(args))
-    for obj in tqdm(_load_objects(args.mesh, args.units), desc="onboarding"):
+    for obj in tqdm(_meshes(args), desc="onboarding"):
         t0 = time.perf_counter()
         tpl = model.onboard(obj, cache_dir=args.out)
         sheet = _contact_sheet(tpl.rgb)
@@ -120,13 +194,22 @@ RUN_FILES = ("detection_ism.json", "detection_pem.json", "vis_ism.png", "vis_pem
 def cmd_run(args) -> int:
     from .errors import InputError
     from .io.bop import pose_rows, write_bop_results_csv, write_coco_detections, detection_records
+    import numpy as np
+
     from .io.result_set import staged_output
+    from .io.validate import check_depth_scale, check_mesh_units
     from .pipeline import SAM6D, write_frame_outputs
     out = args.out
     with staged_output(out, RUN_FILES) as stage:     # checks that --out is writable before any work
+        overrides = _stage_overrides(args)
+        paths, ids = mesh_object_ids(args.mesh, args.object_id)
         obs = _observation(args)
-        model = SAM6D.from_preset(args.preset, **_stage_overrides(args))
-        objs = _load_objects(args.mesh, args.units)
+        objs = _load_objects(paths, args.units, ids)
+        median = float(np.median(obs.depth[obs.depth > 0]))
+        for o in objs:                               # before any rendering
+            check_mesh_units(o, median)
+        check_depth_scale(obs, objs)
+        model = SAM6D.from_preset(args.preset, **overrides)
         templates = [model.onboard(o, cache_dir=args.cache or out / "cache") for o in objs]
         res = model.run(obs, templates)
         sid, iid, tt = obs.scene_id, obs.image_id, res.total_time
@@ -159,6 +242,9 @@ def _observation(args):
 
 def cmd_demo(args) -> int:
     from .demo import run_demo
+    from .errors import InputError
+    if args.images < 1:
+        raise InputError(f"--images {args.images}: the demo needs at least 1 image; use --images 1 or more")
     run_demo(args.out, preset=args.preset, n_images=args.images, scene=args.scene)
     return 0
 
@@ -254,7 +340,7 @@ def cmd_eval(args) -> int:
     ds = BopDataset(args.dataset, args.split, args.split_type)
     paths = run_dataset(ds, args.out, preset=args.preset, objects=args.objects, method=args.method,
                         scenes=args.scenes, workers=args.workers, score=not args.no_score,
-                        metrics=tuple(args.metrics), overrides={"device": args.device} if args.device else None)
+                        metrics=tuple(args.metrics), overrides={"device": check_device(args.device)} if args.device else None)
     print(f"{paths['n_images']} images ({paths['n_run']} run now, {paths['seconds']:.1f}s) -> {paths['csv']}, "
           f"{paths['detections']}")
     if not args.no_score:
@@ -311,7 +397,17 @@ def cmd_weights(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     from .errors import Sam6dError
+    import warnings
     args = _parser().parse_args(argv)
+    shown: set[str] = set()
+
+    def one_line(message, category, filename, lineno, file=None, line=None):   # noqa: ARG001
+        text = f"sam6d {args.command}: warning: {message}"
+        if text not in shown:                      # the same warning from two stages prints once
+            shown.add(text)
+            print(text, file=sys.stderr if file is None else file)
+    previous = warnings.showwarning
+    warnings.showwarning = one_line
     try:
         return {"onboard": cmd_onboard, "run": cmd_run, "demo": cmd_demo, "synth": cmd_synth, "eval": cmd_eval, "score": cmd_score, "weights": cmd_weights}[args.command](args)
     except Sam6dError as exc:
@@ -320,6 +416,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"sam6d {args.command}: {_interrupted_note(args)}", file=sys.stderr)
         return 130
+    finally:
+        warnings.showwarning = previous
 
 
 def _interrupted_note(args) -> str:

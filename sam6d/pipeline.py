@@ -175,9 +175,10 @@ class SAM6D:
 
     def run(self, observation: Observation, templates: list[ObjectTemplates]) -> PipelineResult:
         """All stages on one frame, for any number of objects and instances."""
-        from .io.validate import check_mesh_units
+        from .io.validate import check_mesh_units, check_run_inputs
         from .scoring.describe import describe_crops
         from .scoring.ism import score_proposals, size_ok
+        check_run_inputs(observation, templates)
         if not templates:
             raise InputError("no object templates given; onboard at least one object with model.onboard(mesh)")
         by_id = {t.object_id: t for t in templates}

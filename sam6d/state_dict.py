@@ -101,5 +101,23 @@ def read_checkpoint(path, what: str):
                 raise
             return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - truncated download, wrong file, pickled objects
-        raise InputError(f"cannot read {what} checkpoint '{path}': {type(e).__name__}: {e}. Re-download it "
-                         "(`sam6d weights verify` checks the official files)") from e
+        raise InputError(f"cannot read {what} checkpoint '{path}': the file is damaged or incomplete "
+                         f"({_first_line(e)}); {_redownload_hint(path)}") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    """The first line of an exception's text (torch's advice on weights_only and filing issues dropped)."""
+    text = str(exc).strip().splitlines()
+    first = text[0].split(". ")[0].rstrip(".") if text else ""
+    return f"{type(exc).__name__}: {first}".rstrip(": ")
+
+
+def _redownload_hint(path) -> str:
+    """How to get a checkpoint again: `sam6d weights download NAME` when the file name is a known one."""
+    from pathlib import Path
+
+    from .weights import REGISTRY
+    names = [n for n, f in REGISTRY.items() if f.filename == Path(path).name]
+    if names:
+        return f"get it again with `sam6d weights download {names[0]}` (`sam6d weights verify` checks it)"
+    return "download it again (`sam6d weights list` shows the official files and their sources)"

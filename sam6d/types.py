@@ -88,7 +88,10 @@ class ObjectModel:
                   label: str | None = None, **kwargs) -> "ObjectModel":
         """Load .ply/.obj/.stl/.glb (via trimesh). ``units`` is the file's unit: "mm" or "m"."""
         from .io.mesh import load_mesh
-        return load_mesh(path, units=units, object_id=object_id, label=label, **kwargs)
+        from .io.validate import check_mesh_units
+        model = load_mesh(path, units=units, object_id=object_id, label=label, **kwargs)
+        check_mesh_units(model, warn=True)          # a 0.2 mm object is a mesh in metres read as mm
+        return model
 
     @property
     def radius(self) -> float:

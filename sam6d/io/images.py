@@ -37,12 +37,32 @@ def _read_file(path: str | Path, what: str) -> bytes:
         raise InputError(f"cannot read {what} file '{p}' ({e}); check its permissions") from e
 
 
+_PNG_SIGNATURE, _PNG_END = b"\x89PNG\r\n\x1a\n", b"IEND\xaeB`\x82"
+
+
+def _check_complete(data: bytes, path: str | Path, what: str) -> None:
+    """InputError naming the file when a PNG or JPEG ends early (checked before decoding, so the
+    decoder prints nothing of its own)."""
+    end = None
+    if data.startswith(_PNG_SIGNATURE) and not data.rstrip(b"\0")[-8:] == _PNG_END:
+        end = "PNG: no IEND chunk"
+    elif data.startswith(b"\xff\xd8") and b"\xff\xd9" not in data[-4096:]:
+        end = "JPEG: no end-of-image marker"
+    if end:
+        raise InputError(f"{what} file '{path}' is truncated or corrupt ({end}, {len(data)} bytes); copy or "
+                         "export it again")
+
+
 def decode_image(path: str | Path, what: str) -> np.ndarray:
     """Decode an image file with OpenCV, unchanged (bit depth and channels kept), BGR order."""
     import cv2
 
     data = _read_file(path, what)
+    _check_complete(data, path, what)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if img is None and (data.startswith(_PNG_SIGNATURE) or data.startswith(b"\xff\xd8")):
+        raise InputError(f"{what} file '{path}' is corrupt (the decoder rejected its data); copy or export "
+                         "it again")
     if img is None:
         raise InputError(f"cannot decode {what} file '{path}'; it is not a readable image "
                          "(use .png or .jpg)")
@@ -75,6 +95,10 @@ def as_rgb_uint8(img: np.ndarray, name: str = "image") -> np.ndarray:
 def read_rgb(path: str | Path) -> np.ndarray:
     """Read a colour image (png/jpg/...) as (H, W, 3) uint8 RGB; grey -> 3 channels, alpha dropped."""
     img = decode_image(path, "RGB image")
+    if img.dtype == np.uint16 and (img.ndim == 2 or img.shape[2] == 1):
+        import warnings
+        warnings.warn(f"RGB image '{path}' is a one-channel 16-bit image, which looks like a depth map; "
+                      "pass the colour image as the RGB input (and this file as depth)", UserWarning, stacklevel=2)
     if img.ndim == 3 and img.shape[2] == 3:
         img = img[:, :, ::-1]
     elif img.ndim == 3 and img.shape[2] == 4:

@@ -7,6 +7,8 @@ row = (1 - v) * (h - 1). A material whose image failed to load falls back to its
 """
 from __future__ import annotations
 
+import logging
+
 import re
 from pathlib import Path
 
@@ -119,11 +121,16 @@ def _load_trimesh(path: Path):
     """Read with trimesh, fix unresolved .obj textures, merge a scene into one Trimesh."""
     import trimesh
 
+    quiet = logging.getLogger("trimesh")
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL)            # our one-line error replaces trimesh's own log noise
     try:
         loaded = trimesh.load(str(path), process=False)
     except Exception as e:  # trimesh raises many exception types for bad files
-        raise MeshError(f"cannot read mesh '{path}' ({type(e).__name__}: {e}); check that it is a valid "
-                        f"{path.suffix or 'mesh'} file, or {_CONVERT_HINT}") from e
+        raise MeshError(f"cannot read mesh '{path}': the file is truncated or corrupt ({type(e).__name__}: {e}); "
+                        f"export it again as a valid {path.suffix or 'mesh'} file, or {_CONVERT_HINT}") from e
+    finally:
+        quiet.setLevel(level)
     geoms = list(loaded.geometry.values()) if isinstance(loaded, trimesh.Scene) else [loaded]
     if path.suffix.lower() == ".obj":
         maps = _mtl_maps(path)

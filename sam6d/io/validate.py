@@ -11,10 +11,12 @@ import numpy as np
 from ..errors import InputError
 
 __all__ = ["validate_observation", "validate_rgb", "validate_depth", "validate_K", "check_mesh_units",
-           "MAX_MEDIAN_DEPTH_M", "MIN_MEDIAN_DEPTH_M"]
+           "check_depth_scale", "check_run_inputs", "MAX_MEDIAN_DEPTH_M", "MIN_MEDIAN_DEPTH_M",
+           "SENSOR_RANGE_M"]
 
 MAX_MEDIAN_DEPTH_M = 20.0
 MIN_MEDIAN_DEPTH_M = 0.01
+SENSOR_RANGE_M = (0.15, 6.0)        # median scene depth of typical RGB-D sensors (structured light, ToF, stereo)
 
 
 def validate_rgb(rgb) -> np.ndarray:
@@ -102,12 +104,23 @@ def validate_observation(rgb, depth, K) -> tuple[np.ndarray, np.ndarray, np.ndar
     return rgb, depth, K
 
 
-def check_mesh_units(model, depth_median_m: float | None = None) -> None:
-    """Raise InputError when ``model.diameter`` (m) is implausible, i.e. the mesh units are wrong.
+def check_mesh_units(model, depth_median_m: float | None = None, warn: bool = False) -> None:
+    """Raise InputError (with ``warn``: warn instead) when ``model.diameter`` (m) is implausible,
+    i.e. the mesh units are wrong.
 
     Absolute bounds: > 5 m -> mesh in mm loaded with units="m"; < 1 mm -> mesh in m loaded with
     units="mm". With the scene's median depth: > 20 x depth or < depth / 500 (object ~1 px).
     """
+    try:
+        _check_mesh_units(model, depth_median_m)
+    except InputError as exc:
+        if not warn:
+            raise
+        import warnings
+        warnings.warn(str(exc), UserWarning, stacklevel=3)
+
+
+def _check_mesh_units(model, depth_median_m: float | None) -> None:
     d = float(model.diameter)
     label = getattr(model, "label", "object")
     too_big = d > 5.0 or (depth_median_m is not None and d > 20.0 * depth_median_m)
@@ -119,3 +132,58 @@ def check_mesh_units(model, depth_median_m: float | None = None) -> None:
     if too_small:
         raise InputError(f"mesh '{label}' has diameter {d * 1000:.3g} mm, implausible{scene}: it looks like the "
                          "file is in metres but was loaded with units='mm'; load it with units=\"m\"")
+
+
+def check_depth_scale(observation, objects) -> None:
+    """Warn when the depth scale looks wrong by a power of ten: the scene's median depth is outside
+    `SENSOR_RANGE_M` and an object would span an implausible number of pixels there (more than 1.5x
+    the image, or under 2 % of it). Says by what to multiply depth_scale."""
+    import warnings
+    depth, K = observation.depth, observation.K
+    valid = depth[depth > 0]
+    if valid.size == 0:
+        return
+    z = float(np.median(valid))
+    lo, hi = SENSOR_RANGE_M
+    if lo <= z <= hi:
+        return
+    size = max(depth.shape)
+    for obj in objects:
+        span = float(K[0, 0]) * float(obj.diameter) / z           # pixels the object covers at depth z
+        if span > 1.5 * size or span < 0.02 * size:
+            factor = 10.0 ** round(np.log10(span / (0.2 * size)))
+            how = "too large" if factor < 1 else "too small"
+            warnings.warn(
+                f"depth looks {max(factor, 1 / factor):g}x {how}: the median depth is {z:.3g} m (typical sensors "
+                f"{lo:g}-{hi:g} m) and '{getattr(obj, 'label', 'object')}' ({obj.diameter * 1000:.0f} mm) would "
+                f"span {span:.0f} px of the {size} px image; check the depth scale (multiply depth_scale by "
+                f"{factor:g})", UserWarning, stacklevel=3)
+            return
+
+
+def check_run_inputs(observation, templates) -> None:
+    """Entry checks of ``SAM6D.run``: an Observation and a non-empty list of onboarded ObjectTemplates
+    (InputError saying what to pass otherwise), then the depth-scale sanity warning."""
+    from ..types import ObjectModel, ObjectTemplates, Observation
+    if observation is None:
+        raise InputError("observation is None; pass an Observation, e.g. Observation.from_files(rgb, depth, "
+                         "camera) or Observation(rgb, depth, K)")
+    if not isinstance(observation, Observation):
+        raise InputError(f"observation is a {type(observation).__name__}, not an Observation; build one with "
+                         "Observation(rgb, depth, K) or Observation.from_files(rgb, depth, camera)")
+    if isinstance(templates, ObjectTemplates):
+        raise InputError("templates is one ObjectTemplates, not a list; pass [templates]")
+    if isinstance(templates, ObjectModel):
+        raise InputError("templates is an ObjectModel; onboard it first: model.run(obs, [model.onboard(obj)])")
+    if templates is None or not isinstance(templates, (list, tuple)):
+        raise InputError(f"templates is a {type(templates).__name__}; pass a list of ObjectTemplates, one "
+                         "per object, from model.onboard(obj)")
+    if not templates:
+        raise InputError("no object templates given; onboard at least one object with model.onboard(mesh)")
+    for i, t in enumerate(templates):
+        if isinstance(t, ObjectModel):
+            raise InputError(f"templates[{i}] is an ObjectModel, not onboarded templates; pass "
+                             "[model.onboard(obj) for obj in objects]")
+        if not isinstance(t, ObjectTemplates):
+            raise InputError(f"templates[{i}] is a {type(t).__name__}; pass ObjectTemplates from model.onboard(obj)")
+    check_depth_scale(observation, [t.object for t in templates])

@@ -75,7 +75,9 @@ def onboard(model: ObjectModel, renderer, descriptor, config: OnboardingConfig =
     estimator's per-object precomputation, which stores arrays in ``templates.extras``);
     ``extra_key`` must change whenever what they compute changes (e.g. their config's repr).
     """
+    from ..io.validate import check_mesh_units
     from ..scoring.describe import describe_templates
+    check_mesh_units(model, warn=True)              # before any rendering
     path = None
     if cache_dir is not None:
         from ..io.atomic import clean_stale_tmp
