@@ -315,8 +315,11 @@ def score_and_report(dataset: BopDataset | str | Path, csv: str | Path, detectio
     ds = dataset if isinstance(dataset, BopDataset) else BopDataset(dataset)
     csv = Path(csv)
     out = Path(out_dir) if out_dir is not None else csv.parent
+    from .result_check import check_result_rows
+    rows = read_bop_results_csv(csv)
+    check_result_rows(rows, ds.models, ds.target_images(), where=f"'{csv}'")
     t0 = time.perf_counter()
-    bop = score_bop19(ds, read_bop_results_csv(csv), metrics=tuple(metrics), progress=progress)
+    bop = score_bop19(ds, rows, metrics=tuple(metrics), progress=progress)
     scores = {"bop19": bop, "coco": _coco(ds, Path(detections) if detections else None),
               "scoring_seconds": time.perf_counter() - t0}
     paths = {"scores": atomic_write_json(out / "scores.json", scores, indent=1),

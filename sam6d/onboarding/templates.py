@@ -48,11 +48,43 @@ def render_templates(model: ObjectModel, renderer, config: OnboardingConfig = On
     from .renderer import render_views
     R, t, K = template_camera(model, config)
     out = render_views(renderer, model, R, t, K, config.image_size, config.image_size)
-    if not out.mask.any(axis=(1, 2)).all():
-        raise RuntimeError(f"object '{model.label}' is not visible in some template views; "
-                           "this is a bug in the template camera, please report it")
+    empty = np.nonzero(~out.mask.any(axis=(1, 2)))[0]
+    if len(empty):
+        _tilt_edge_on_views(model, renderer, config, R, t, K, out, empty)
     return ObjectTemplates(object=model, rotations=R, translations=t, K=K, rgb=out.rgb, mask=out.mask,
                            xyz=out.xyz, depth=out.depth, boxes=mask_boxes(out.mask))
+
+
+TILT_DEG = (4.0, 10.0, 25.0)     # tilts tried for a view that sees a planar object edge-on
+
+
+def _tilt_edge_on_views(model: ObjectModel, renderer, config: OnboardingConfig, R: np.ndarray, t: np.ndarray,
+                        K: np.ndarray, out, views: np.ndarray) -> None:
+    """Re-render, in place, the views that see nothing: a planar object (a card, a label, one
+    triangle) seen exactly edge-on. Each is tilted by the smallest of `TILT_DEG` about the camera's
+    x, then y axis that shows the object; R / t of the view become the tilted pose."""
+    from ..errors import MeshError
+    from ..geometry.transforms import rotation_about_axis
+    from .renderer import render_views
+    centre = model.center.astype(np.float64)
+    dist = config.distance_factor * float(np.linalg.norm(model.vertices - centre, axis=1).max())
+    for v in views:
+        for deg in TILT_DEG:
+            tilts = [rotation_about_axis(axis, np.radians(deg)) for axis in ([1.0, 0, 0], [0, 1.0, 0])]
+            Rs = np.stack([T @ R[v].astype(np.float64) for T in tilts])
+            ts = np.array([0.0, 0.0, dist])[None] - Rs @ centre
+            tried = render_views(renderer, model, Rs.astype(np.float32), ts.astype(np.float32), K,
+                                 config.image_size, config.image_size)
+            seen = np.nonzero(tried.mask.any(axis=(1, 2)))[0]
+            if len(seen):
+                k = seen[0]
+                R[v], t[v] = Rs[k], ts[k]
+                for name in ("rgb", "depth", "xyz", "mask", "instance"):
+                    getattr(out, name)[v] = getattr(tried, name)[k]
+                break
+        else:
+            raise MeshError(f"mesh '{model.label}' shows no surface in template view {v}, even tilted by "
+                            f"{TILT_DEG[-1]:g} degrees; check that its faces have a non-zero area")
 
 
 def component_key(component) -> str:
