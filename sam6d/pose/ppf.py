@@ -8,6 +8,11 @@ about the x axis, measured from +y. A scene pair (s1, s2) matching a model pair 
 the pose ``R = G_s1^T Rx(alpha_s - alpha_m) G_m1``, ``t = s1 - R m1`` (object -> camera, metres).
 Each scene reference point votes in an accumulator over (model reference point, alpha bin);
 its peaks become poses, which are clustered.
+
+Speed: the cost is (scene pairs) x (model pairs per key). With a detection mask as both
+``ref_mask`` and ``pair_mask`` a 0.1-0.2 m object takes ~0.05-0.4 s on 2 CPU cores; the whole
+unmasked scene of a table top takes seconds (the table's coplanar pairs hit the largest keys;
+``skip_flat`` drops those keys and makes it ~4x cheaper).
 """
 from __future__ import annotations
 
@@ -39,6 +44,7 @@ class PpfConfig:
     cluster_trans: float = 0.1      # ... and this in translation (fraction of diameter) share a cluster
     max_hypotheses: int = 64        # clusters returned, best first
     max_model_points: int = 2000    # model points kept after subsampling (random subset beyond)
+    skip_flat: bool = False         # drop the coplanar-pair keys (the table's; fast whole-scene voting)
     max_key_fraction: float = 0.2   # drop feature keys voting for more than this fraction of the
                                     # accumulator (the flat-on-flat pairs of planar faces: costly, uninformative)
     max_cells: int = 2_000_000      # accumulator cells processed at once (memory bound)
@@ -129,25 +135,29 @@ class PpfModel:
         if len(pts) > config.max_model_points:
             keep = np.random.default_rng(config.seed).choice(len(pts), config.max_model_points, replace=False)
             pts, nrm = pts[np.sort(keep)], nrm[np.sort(keep)]
-        empty = cls(pts, nrm, float(diameter), float(step), math.radians(config.angle_step_deg),
+        # a model without pairs: it carries the quantisation settings
+        shell = cls(pts, nrm, float(diameter), float(step), math.radians(config.angle_step_deg),
                     config.alpha_bins, np.zeros(0, np.int32), np.zeros(1, np.int64), np.zeros(0, np.int32))
         M = len(pts)
         if M < 2:
-            return empty
+            return shell
         i, j = np.nonzero(~np.eye(M, dtype=bool))
         feats = pair_features(pts[i], nrm[i], pts[j], nrm[j])
         near = feats[:, 0] <= diameter
         i, j, feats = i[near], j[near], feats[near]
-        pair, key = _spread_keys(feats, empty, config.neighbour_band)
+        pair, key = _spread_keys(feats, shell, config.neighbour_band)
         i, j = i[pair], j[pair]
-        a = pair_alpha(empty.frames[i], pts[i], pts[j])
+        a = pair_alpha(shell.frames[i], pts[i], pts[j])
         a_bin = np.round(a / (2 * math.pi / config.alpha_bins)).astype(np.int64) % config.alpha_bins
         entry = i.astype(np.int64) * config.alpha_bins + a_bin
         combined = _unique(key.astype(np.int64) * (M * config.alpha_bins) + entry)
         key_s, entry_s = combined // (M * config.alpha_bins), combined % (M * config.alpha_bins)
         first = np.flatnonzero(np.concatenate([[True], key_s[1:] != key_s[:-1]]))
         count = np.diff(np.append(first, len(key_s)))
-        common = np.repeat(count > config.max_key_fraction * M * config.alpha_bins, count)
+        common = count > config.max_key_fraction * M * config.alpha_bins
+        if config.skip_flat:
+            common |= _is_flat(key_s[first], shell)
+        common = np.repeat(common, count)
         key_s, entry_s = key_s[~common], entry_s[~common]
         first = np.flatnonzero(np.concatenate([[True], key_s[1:] != key_s[:-1]]))
         keys = key_s[first]
@@ -182,6 +192,16 @@ def _quantise(feats: np.ndarray, model: PpfModel) -> tuple[np.ndarray, np.ndarra
     b[:, 1:] = np.minimum(b[:, 1:], model.n_angle - 1)
     na = model.n_angle
     return ((b[:, 0] * na + b[:, 1]) * na + b[:, 2]) * na + b[:, 3], frac
+
+
+def _is_flat(keys: np.ndarray, model: PpfModel) -> np.ndarray:
+    """(K,) bool: keys of coplanar pairs (parallel normals, both at 90 deg to the pair's direction),
+    the feature every pair on one plane has, whatever the plane (a table top, a box face)."""
+    na = model.n_angle
+    a1, a2, a3 = keys // na ** 2 % na, keys // na % na, keys % na
+    right = int(math.floor(math.pi / 2 / model.angle_step))
+    near_right = lambda a: np.abs(a - right) <= (1 if (math.pi / 2) % model.angle_step < 1e-9 else 0)  # noqa: E731
+    return (a3 == 0) & near_right(a1) & near_right(a2)
 
 
 def _spread_keys(feats: np.ndarray, model: PpfModel, band: float) -> tuple[np.ndarray, np.ndarray]:
@@ -240,9 +260,7 @@ def _vote_chunk(model: PpfModel, refs: np.ndarray, pts: np.ndarray, nrm: np.ndar
     cell = model.shifted[pos]
     cell += np.repeat((r_u * (M * 2 * nA) + a_u).astype(np.int32), cnt)
     acc2 = np.bincount(cell, minlength=len(refs) * M * 2 * nA).reshape(len(refs), M, 2 * nA)
-    acc2[:, :, :nA] += acc2[:, :, nA:]
-    acc = acc2[:, :, :nA]                                                   # (R, M, nA) view
-    return _peaks(acc, refs, config)
+    return _peaks(np.add(acc2[:, :, :nA], acc2[:, :, nA:]), refs, config)   # (R, M, nA)
 
 
 def _peaks(acc: np.ndarray, refs: np.ndarray, config: PpfConfig
@@ -251,7 +269,7 @@ def _peaks(acc: np.ndarray, refs: np.ndarray, config: PpfConfig
     ``min_votes``; alpha refined by a parabola through the neighbouring bins. Returns
     (scene ref (K,), model ref (K,), alpha rad (K,), votes (K,))."""
     R, M, nA = acc.shape
-    flat = np.ascontiguousarray(acc).reshape(R, M * nA)
+    flat = acc.reshape(R, M * nA)             # a view of a contiguous accumulator: modified in place
     rows = np.arange(R)
     out = []
     for k in range(config.peaks_per_ref):
