@@ -1,7 +1,7 @@
 """Speed and accuracy of the point-pair-feature hypotheses on demo table-top scenes (CPU).
 
     python benchmarks/ppf_speed.py                     # 3 images of 640 x 480, best of 5 runs
-    python benchmarks/ppf_speed.py --images 5 --repeats 3 --full
+    python benchmarks/ppf_speed.py --images 5 --repeats 3 --full --skip-flat
 
 Times the model build (once per object), ``scene_cloud`` (once per image and voxel size) and
 ``ppf_hypotheses`` per instance, each as the best of ``--repeats`` runs (the machine may be shared
@@ -63,6 +63,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--full", action="store_true", help="also time the unmasked whole-scene voting (slow)")
+    ap.add_argument("--skip-flat", action="store_true", help="PpfConfig(skip_flat=True): drop coplanar keys")
+    ap.add_argument("--sampling", type=float, default=None, help="PpfConfig.sampling (default 0.05)")
     args = ap.parse_args()
 
     from sam6d.data import procedural
@@ -72,7 +74,7 @@ def main() -> None:
     from sam6d.pose.ppf import PpfConfig, PpfModel, ppf_hypotheses
     from sam6d.pose.scene_cloud import scene_cloud
 
-    cfg = PpfConfig()
+    cfg = PpfConfig(skip_flat=args.skip_flat, **({} if args.sampling is None else {"sampling": args.sampling}))
     scene_cfg = DemoSceneConfig(n_images=args.images, instances=(1, 3), n_distractors=3, seed=args.seed)
     objects, images = make_demo_images(scene_cfg, renderer=make_renderer("auto"),
                                        objects=[procedural.toolbox(1), procedural.bracket(3)])
