@@ -6,7 +6,8 @@
 Times the model build (once per object), ``scene_cloud`` (once per image and voxel size) and
 ``ppf_hypotheses`` per instance, each as the best of ``--repeats`` runs (the machine may be shared
 and noisy). The detection mask is stood in for by the ground-truth visible mask dilated by 4 px:
-``mask`` uses it for references and partners, ``ref-mask`` for the references only, ``full``
+``mask`` uses it for references and partners, ``ref-mask`` for the references only, ``no-plane`` (no
+detection) drops the table's RANSAC plane (time printed apart) and votes on the rest, ``full``
 (with ``--full``, slow) uses no mask at all. Errors: the best-voted hypothesis, and the best of the
 top 10 (smallest rotation error among those within 0.1 diameter, else the nearest).
 """
@@ -89,7 +90,8 @@ def main() -> None:
         size = sum(a.nbytes for a in m.to_arrays().values()) / 2 ** 20
         print(f"build {o.label:8s} diameter {o.diameter:.3f} m: {tb:.3f} s, {len(m.points)} points, "
               f"{len(m.entries)} entries, {size:.1f} MiB arrays")
-    modes = ["mask", "ref-mask"] + (["full"] if args.full else [])
+    from sam6d.segmentation.depth_ops import ransac_plane
+    modes = ["mask", "ref-mask", "no-plane"] + (["full"] if args.full else [])
     rows = []
     for n_im, im in enumerate(images):
         for g in im.gt:
@@ -102,15 +104,22 @@ def main() -> None:
             uv = np.round(uv[:, :2] / uv[:, 2:]).astype(int)
             h, w = region.shape
             sel = region[np.clip(uv[:, 1], 0, h - 1), np.clip(uv[:, 0], 0, w - 1)]
+            # no detection: drop the table (RANSAC plane inliers facing along its normal), vote on the rest
+            plane, tp = _best_time(lambda: ransac_plane(pts, np.random.default_rng(0), 200, 2000, 0.004, 0.7),
+                                   args.repeats)
+            off = (np.abs(pts @ plane.normal + plane.offset) > 0.006) | (np.abs(nrm @ plane.normal) < 0.94)
             for mode in modes:
-                kw = {"mask": dict(ref_mask=sel, pair_mask=sel), "ref-mask": dict(ref_mask=sel), "full": {}}[mode]
+                kw = {"mask": dict(ref_mask=sel, pair_mask=sel), "ref-mask": dict(ref_mask=sel),
+                      "no-plane": dict(ref_mask=off, pair_mask=off), "full": {}}[mode]
                 reps = 1 if mode == "full" else args.repeats
                 (R, t, v), th = _best_time(lambda: ppf_hypotheses(model, pts, nrm, cfg, **kw), reps)
                 (r1, t1), (rb, tb_) = _errors(R, t, g.R, g.t, o.diameter)
                 ok = "ok" if rb < 10 and tb_ < 0.1 else "MISS"
                 rows.append((mode, th, r1 < 10 and t1 < 0.1, rb < 10 and tb_ < 0.1))
-                print(f"image {n_im} {o.label:8s} visib {g.visib_fract:.2f} {mode:8s}: cloud {ts:.3f} s "
-                      f"({len(pts)} pts, {int(sel.sum())} in mask), hypotheses {th:.3f} s ({len(v)}, "
+                n_sel = int(off.sum()) if mode == "no-plane" else int(sel.sum())
+                extra = f", plane {tp:.3f} s" if mode == "no-plane" else ""
+                print(f"image {n_im} {o.label:8s} visib {g.visib_fract:.2f} {mode:8s}: cloud {ts:.3f} s{extra} "
+                      f"({len(pts)} pts, {n_sel} selected), hypotheses {th:.3f} s ({len(v)}, "
                       f"top votes {v[0] if len(v) else 0:.0f}); top-1 {r1:6.1f} deg {t1:.3f} d; "
                       f"best of 10 {rb:6.1f} deg {tb_:.3f} d {ok}")
     for mode in modes:
