@@ -311,6 +311,9 @@ def _add_eval_parsers(sub) -> None:
     s.add_argument("--workers", type=int, default=1, help="processes, split over scenes (default 1)")
     s.add_argument("--method", default="sam6d", help="METHOD part of the result file name")
     s.add_argument("--metrics", nargs="+", default=["vsd", "mssd", "mspd"], choices=["vsd", "mssd", "mspd"])
+    s.add_argument("--vsd-convention", default=None, choices=["bop-toolkit", "opencv"],
+                   help="pixel convention of VSD's renders (default bop-toolkit: AR_VSD as the BOP toolkit and "
+                        "leaderboard compute it; opencv: pixel centres at integers)")
     s.add_argument("--no-score", action="store_true", help="only write the result files")
     s = sub.add_parser("score", help="score a BOP19 results CSV (and COCO detections) against a BOP dataset")
     s.add_argument("--dataset", type=Path, required=True)
@@ -320,6 +323,9 @@ def _add_eval_parsers(sub) -> None:
     s.add_argument("--detections", type=Path, default=None, help="BOP22 COCO detections JSON")
     s.add_argument("--out", type=Path, default=None, help="folder for scores.json/report.md (default: CSV's)")
     s.add_argument("--metrics", nargs="+", default=["vsd", "mssd", "mspd"], choices=["vsd", "mssd", "mspd"])
+    s.add_argument("--vsd-convention", default=None, choices=["bop-toolkit", "opencv"],
+                   help="pixel convention of VSD's renders (default bop-toolkit: AR_VSD as the BOP toolkit and "
+                        "leaderboard compute it; opencv: pixel centres at integers)")
 
 
 def _print_scores(paths: dict) -> None:
@@ -340,7 +346,8 @@ def cmd_eval(args) -> int:
     ds = BopDataset(args.dataset, args.split, args.split_type)
     paths = run_dataset(ds, args.out, preset=args.preset, objects=args.objects, method=args.method,
                         scenes=args.scenes, workers=args.workers, score=not args.no_score,
-                        metrics=tuple(args.metrics), overrides={"device": check_device(args.device)} if args.device else None)
+                        metrics=tuple(args.metrics), overrides={"device": check_device(args.device)} if args.device else None,
+                        vsd_convention=args.vsd_convention)
     print(f"{paths['n_images']} images ({paths['n_run']} run now, {paths['seconds']:.1f}s) -> {paths['csv']}, "
           f"{paths['detections']}")
     if not args.no_score:
@@ -354,7 +361,8 @@ def cmd_score(args) -> int:
     from .io.bop_dataset import BopDataset
     check_result_filename(args.results)
     ds = BopDataset(args.dataset, args.split, args.split_type)
-    paths = score_and_report(ds, args.results, args.detections, args.out, metrics=tuple(args.metrics))
+    paths = score_and_report(ds, args.results, args.detections, args.out, metrics=tuple(args.metrics),
+                             vsd_convention=args.vsd_convention)
     _print_scores(paths)
     return 0
 

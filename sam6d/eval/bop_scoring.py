@@ -19,7 +19,7 @@ from ..errors import InputError
 from ..io.bop_dataset import VISIB_MIN
 from .pose_errors import SymmetricPoints, mspd_matrix, mssd_matrix
 from .symmetry import symmetry_transforms
-from .vsd import VSD_DELTA, VSD_TAUS, image_distance, render_distance, vsd_from_renders
+from .vsd import VSD_DELTA, VSD_TAUS, image_distance, pixel_offset, render_distance, vsd_from_renders
 
 __all__ = ["score_bop19", "score_image", "greedy_match", "MSSD_THRESHOLDS", "MSPD_THRESHOLDS",
            "VSD_THETAS", "ALL_METRICS"]
@@ -71,7 +71,7 @@ class _ObjectCache:
 
 def score_image(dataset, scene_id: int, im_id: int, targets: dict[int, int], ests: dict[int, list[dict]],
                 metrics: Iterable[str], renderer=None, cache: _ObjectCache | None = None,
-                vsd_delta: float = VSD_DELTA) -> dict[int, dict]:
+                vsd_delta: float = VSD_DELTA, vsd_offset: float = 0.0) -> dict[int, dict]:
     """Counts of one image: {obj_id: {"n_gt": int, "mssd": (10,), "mspd": (10,), "vsd": (10 tau, 10 theta)}}.
 
     VSD renders every estimate and GT pose once (in its own region) and the test distance once."""
@@ -107,7 +107,7 @@ def score_image(dataset, scene_id: int, im_id: int, targets: dict[int, int], est
                     from ..onboarding.renderer import make_renderer
                     renderer = make_renderer("auto")
             err = _vsd_matrix(dist_test, img.K, cache.render_model(obj_id), R_e, t_e, R_g, t_g, diameter,
-                              vsd_delta, renderer)
+                              vsd_delta, renderer, vsd_offset)
             rec["vsd"] = np.array([[greedy_match(err[:, :, k], th, counted) for th in VSD_THETAS]
                                    for k in range(len(VSD_TAUS))])
         out[obj_id] = rec
@@ -115,14 +115,14 @@ def score_image(dataset, scene_id: int, im_id: int, targets: dict[int, int], est
 
 
 def _vsd_matrix(dist_test: np.ndarray, K, model, R_e, t_e, R_g, t_g, diameter: float, delta: float,
-                renderer) -> np.ndarray:
+                renderer, offset: float = 0.0) -> np.ndarray:
     """(E, G, tau) VSD errors; each pose rendered once, dist_test (H, W) m of the whole image."""
     if not diameter > 0:
         raise InputError(f"diameter must be > 0 metres, got {diameter}")
     K = np.asarray(K, np.float64)
     H, W = dist_test.shape
-    est = [render_distance(model, R, t, K, W, H, renderer) for R, t in zip(R_e, t_e)]
-    gt = [render_distance(model, R, t, K, W, H, renderer) for R, t in zip(R_g, t_g)]
+    est = [render_distance(model, R, t, K, W, H, renderer, offset) for R, t in zip(R_e, t_e)]
+    gt = [render_distance(model, R, t, K, W, H, renderer, offset) for R, t in zip(R_g, t_g)]
     return np.stack([np.stack([vsd_from_renders(dist_test, e, g, diameter, VSD_TAUS, delta) for g in gt])
                      for e in est])
 
@@ -154,13 +154,22 @@ def _image_times(results: list[dict], images: set[tuple[int, int]]) -> float:
 
 
 def score_bop19(dataset, results: list[dict], *, metrics=ALL_METRICS, renderer=None, progress: bool = True,
-                vsd_delta: float = VSD_DELTA, max_sym_disc_step: float = 0.01) -> dict:
+                vsd_delta: float = VSD_DELTA, max_sym_disc_step: float = 0.01,
+                vsd_convention: str | None = None) -> dict:
     """BOP19 scores of ``results`` (rows as ``read_bop_results_csv`` returns: R (3,3), t (3,) m) on ``dataset``.
+
+    ``vsd_convention`` is where VSD's model renders fall (`vsd.PIXEL_CONVENTIONS`); the default is
+    "bop-toolkit" for a BopDataset, so AR_VSD matches the published numbers, else "opencv". The
+    one used is recorded as ``vsd_pixel_convention``.
 
     Returns bop19_average_recall (mean of the scored metrics, listed under "metrics"),
     bop19_average_recall_<m>, bop19_average_time_per_image, per_object recalls and recall curves.
     """
     metrics = _check_metrics(metrics)
+    if vsd_convention is None:
+        from ..io.bop_dataset import BopDataset
+        vsd_convention = "bop-toolkit" if isinstance(dataset, BopDataset) else "opencv"
+    vsd_offset = pixel_offset(vsd_convention)
     if "vsd" in metrics and renderer is None:
         from ..onboarding.renderer import make_renderer
         renderer = make_renderer("auto")
@@ -178,13 +187,16 @@ def score_bop19(dataset, results: list[dict], *, metrics=ALL_METRICS, renderer=N
     from tqdm import tqdm
     for key in tqdm(sorted(by_image), desc="BOP19 scoring", unit="img", disable=not progress):
         counts = score_image(dataset, key[0], key[1], by_image[key], ests.get(key, {}), metrics, renderer,
-                             cache, vsd_delta)
+                             cache, vsd_delta, vsd_offset)
         for obj_id, rec in counts.items():
             if obj_id not in totals:
                 totals[obj_id] = {k: np.zeros_like(v) if k != "n_gt" else 0 for k, v in rec.items()}
             for k, v in rec.items():
                 totals[obj_id][k] = totals[obj_id][k] + v
-    return _summarise(totals, metrics, _image_times(results, set(by_image)), len(by_image))
+    out = _summarise(totals, metrics, _image_times(results, set(by_image)), len(by_image))
+    if "vsd" in metrics:
+        out["vsd_pixel_convention"] = vsd_convention
+    return out
 
 
 def _summarise(totals: dict[int, dict], metrics: tuple[str, ...], avg_time: float, n_images: int) -> dict:

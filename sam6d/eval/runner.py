@@ -150,8 +150,11 @@ def _worker(root: str, split: str, split_type: str | None, out_dir: str, preset:
     return _run_scenes(ds, Path(out_dir), preset, work, progress=False, n_threads=n_threads, overrides=overrides)
 
 
-def _merge(dataset: BopDataset, out_dir: Path, work: dict, method: str) -> tuple[Path, Path, int]:
+def _merge(dataset: BopDataset, out_dir: Path, work: dict, method: str,
+           write_dir: Path | None = None) -> tuple[Path, Path, int]:
+    """The journals of ``out_dir`` -> the BOP19 CSV and COCO JSON in ``write_dir`` (default ``out_dir``)."""
     from ..io.bop import write_bop_results_csv, write_coco_detections
+    write_dir = out_dir if write_dir is None else write_dir
     rows, dets, n = [], [], 0
     for s in sorted(work):
         done = read_journal(_journal_path(out_dir, s))
@@ -165,15 +168,16 @@ def _merge(dataset: BopDataset, out_dir: Path, work: dict, method: str) -> tuple
                       "time": e["time"]} for r in e["poses"]]
             dets += e["detections"]
     stem = result_name(method, dataset)
-    csv = write_bop_results_csv(out_dir / f"{stem}.csv", rows)
-    det = write_coco_detections(out_dir / f"{stem}_detections.json", dets)
+    csv = write_bop_results_csv(write_dir / f"{stem}.csv", rows)
+    det = write_coco_detections(write_dir / f"{stem}_detections.json", dets)
     return csv, det, n
 
 
 def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: str = "builtin",
                 objects: list[int] | None = None, method: str = "sam6d", scenes: list[int] | None = None,
                 workers: int = 1, progress: bool = True, score: bool = True,
-                metrics: tuple[str, ...] = ("vsd", "mssd", "mspd"), overrides: dict | None = None) -> dict:
+                metrics: tuple[str, ...] = ("vsd", "mssd", "mspd"), overrides: dict | None = None,
+                vsd_convention: str | None = None) -> dict:
     """Onboard the target objects once (cache OUT/cache), run every unfinished target image, merge the
     journals into the BOP19 CSV and COCO JSON, then score them. ``overrides`` are PipelineConfig
     fields (e.g. ``{"device": "cuda"}``); a rerun in the same ``out_dir`` must use the same settings.
@@ -187,7 +191,9 @@ def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: s
 
     from ..pipeline import SAM6D
     ds = dataset if isinstance(dataset, BopDataset) else BopDataset(dataset)
+    from ..io.result_set import check_output_dir
     out = Path(out_dir)
+    check_output_dir(out)                 # before any work: an unwritable --out fails at once
     objects, scenes = (list(objects) if objects else None), (list(scenes) if scenes else None)   # empty = all
     if objects:
         missing = sorted(set(objects) - set(ds.models))
@@ -221,10 +227,22 @@ def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: s
                 for f in tqdm(futs, desc="scenes", disable=not progress):
                     n_run += f.result()
     run_s = time.perf_counter() - t0
-    csv, det, n = _merge(ds, out, work, method)
-    paths = {"csv": csv, "detections": det, "n_images": n, "n_run": n_run, "seconds": run_s}
+    # the result files (CSV, COCO JSON, scores, report, plots) are swapped in as one set
+    from ..io.result_set import staged_output
+    stem = result_name(method, ds)
+    names = [f"{stem}.csv", f"{stem}_detections.json", "scores.json", "report.md",
+             *(f"recall_{m}.png" for m in ("vsd", "mssd", "mspd"))]
+    scored: dict = {}
+    with staged_output(out, names) as stage:
+        csv, det, n = _merge(ds, out, work, method, stage)
+        if score:
+            scored = score_and_report(view, csv, det, stage, metrics=metrics, progress=progress,
+                                      vsd_convention=vsd_convention)
+    final = lambda p: out / Path(p).name   # noqa: E731
+    paths = {"csv": final(csv), "detections": final(det), "n_images": n, "n_run": n_run, "seconds": run_s}
     if score:
-        paths.update(score_and_report(view, csv, det, out, metrics=metrics, progress=progress))
+        paths.update(scores=final(scored["scores"]), report=final(scored["report"]),
+                     plots=[final(p) for p in scored["plots"]], summary=scored["summary"])
     return paths
 
 
@@ -307,8 +325,9 @@ _XLABEL = {"vsd": "theta (VSD correctness)", "mssd": "threshold (x diameter)", "
 
 def score_and_report(dataset: BopDataset | str | Path, csv: str | Path, detections: str | Path | None = None,
                      out_dir: str | Path | None = None, metrics: tuple[str, ...] = ("vsd", "mssd", "mspd"),
-                     progress: bool = True) -> dict:
-    """Score a BOP19 CSV (and COCO detections) -> OUT/scores.json, OUT/report.md, OUT/recall_<metric>.png."""
+                     progress: bool = True, vsd_convention: str | None = None) -> dict:
+    """Score a BOP19 CSV (and COCO detections) -> OUT/scores.json, OUT/report.md, OUT/recall_<metric>.png.
+    ``vsd_convention``: see `score_bop19` (default: the BOP toolkit's, recorded in scores.json)."""
     from ..io.atomic import atomic_write_json, atomic_write_text
     from ..io.bop import read_bop_results_csv
     from .bop_scoring import score_bop19
@@ -319,7 +338,7 @@ def score_and_report(dataset: BopDataset | str | Path, csv: str | Path, detectio
     rows = read_bop_results_csv(csv)
     check_result_rows(rows, ds.models, ds.target_images(), where=f"'{csv}'")
     t0 = time.perf_counter()
-    bop = score_bop19(ds, rows, metrics=tuple(metrics), progress=progress)
+    bop = score_bop19(ds, rows, metrics=tuple(metrics), progress=progress, vsd_convention=vsd_convention)
     scores = {"bop19": bop, "coco": _coco(ds, Path(detections) if detections else None),
               "scoring_seconds": time.perf_counter() - t0}
     paths = {"scores": atomic_write_json(out / "scores.json", scores, indent=1),

@@ -21,12 +21,24 @@ from ..errors import InputError
 from ..types import ObjectModel
 
 __all__ = ["vsd_error", "vsd_from_depths", "vsd_from_renders", "render_distance", "image_distance",
-           "depth_to_distance", "visib_mask_gt", "visib_mask_est", "VSD_TAUS", "VSD_DELTA"]
+           "depth_to_distance", "visib_mask_gt", "visib_mask_est", "VSD_TAUS", "VSD_DELTA",
+           "PIXEL_CONVENTIONS", "pixel_offset"]
 
 Region = tuple[int, int, int, int]   # pixel box [x0, x1) x [y0, y1)
 
 VSD_TAUS = np.round(np.arange(0.05, 0.501, 0.05), 2)   # fractions of the diameter
 VSD_DELTA = 0.015                                        # metres (BOP: 15 mm; ITODD 5 mm)
+# Where the model renders fall: "opencv" = pixel centres at integer coordinates (sam6d's renderer);
+# "bop-toolkit" = the BOP toolkit's OpenGL renderer, whose pixel centres sit at +0.5, so its
+# silhouettes lie 0.5 px up-left: rendering with cx, cy - 0.5 reproduces its VSD exactly.
+PIXEL_CONVENTIONS = {"opencv": 0.0, "bop-toolkit": 0.5}
+
+
+def pixel_offset(convention: str) -> float:
+    """The principal-point shift (px) of a VSD pixel convention; InputError for an unknown name."""
+    if convention not in PIXEL_CONVENTIONS:
+        raise InputError(f"unknown VSD pixel convention '{convention}'; use one of {', '.join(PIXEL_CONVENTIONS)}")
+    return PIXEL_CONVENTIONS[convention]
 
 
 def depth_to_distance(depth: np.ndarray, K: np.ndarray, x0: int = 0, y0: int = 0) -> np.ndarray:
@@ -83,25 +95,27 @@ def _region(model: ObjectModel, Rs: np.ndarray, ts: np.ndarray, K: np.ndarray, W
 
 
 def render_distance_pair(model: ObjectModel, Rs: np.ndarray, ts: np.ndarray, K: np.ndarray, W: int, H: int,
-                         renderer) -> tuple[tuple[int, int, int, int], np.ndarray | None]:
-    """Render the model at V poses in their common region -> (region, (V, h, w) distance images)."""
+                         renderer, offset: float = 0.0) -> tuple[tuple[int, int, int, int], np.ndarray | None]:
+    """Render the model at V poses in their common region -> (region, (V, h, w) distance images).
+    ``offset`` (px) shifts the rendering's principal point up-left (`PIXEL_CONVENTIONS`); the
+    depth -> distance conversion keeps the true K, as the BOP toolkit does."""
     from ..onboarding.renderer import render_views
     x0, x1, y0, y1 = _region(model, Rs, ts, K, W, H)
     if x1 <= x0 or y1 <= y0:
         return (x0, x1, y0, y1), None
     Kc = K.copy()
-    Kc[0, 2] -= x0
-    Kc[1, 2] -= y0
+    Kc[0, 2] -= x0 + offset
+    Kc[1, 2] -= y0 + offset
     out = render_views(renderer, model, Rs, ts, Kc, x1 - x0, y1 - y0)
     dist = np.stack([depth_to_distance(d, K, x0, y0) for d in out.depth])
     return (x0, x1, y0, y1), dist
 
 
 def render_distance(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, W: int, H: int,
-                    renderer) -> tuple[Region, np.ndarray | None]:
+                    renderer, offset: float = 0.0) -> tuple[Region, np.ndarray | None]:
     """Render the model at one pose in its own region -> (region, (h, w) distance image m, None if empty)."""
     region, dist = render_distance_pair(model, np.asarray(R, np.float64).reshape(1, 3, 3),
-                                        np.asarray(t, np.float64).reshape(1, 3), K, W, H, renderer)
+                                        np.asarray(t, np.float64).reshape(1, 3), K, W, H, renderer, offset)
     return region, None if dist is None else dist[0]
 
 
