@@ -174,3 +174,15 @@ def test_onboarding_cleans_the_cache_folder(tmp_path, builtin_model, tiny_scene)
     os.utime(stale, (time.time() - 3600, time.time() - 3600))
     builtin_model.onboard(objects[0], cache_dir=cache)
     assert not stale.exists() and len(list(cache.glob("*.npz"))) == 1
+
+
+def test_a_symlinked_out_keeps_its_link(tmp_path):
+    real, link = tmp_path / "real", tmp_path / "link"
+    real.mkdir()
+    (real / "a.txt").write_text("old")
+    (real / "keep.txt").write_text("mine")
+    link.symlink_to(real)
+    with staged_output(link, ["a.txt"]) as stage:
+        (stage / "a.txt").write_text("new")
+    assert link.is_symlink() and (link / "a.txt").read_text() == "new" and (real / "keep.txt").read_text() == "mine"
+    assert _leftovers(tmp_path) == []

@@ -33,6 +33,8 @@ _TAG = ".sam6d-"
 def check_output_dir(out: str | Path) -> Path:
     """``out`` as an absolute path after checking that it can be a results folder; InputError if not."""
     out = Path(out).absolute()
+    if out.is_symlink():                  # swap the folder the link points to, keep the link
+        out = out.resolve()
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} is an existing file, not a folder; pass a folder path")
     parent = out.parent
