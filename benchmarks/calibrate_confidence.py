@@ -59,13 +59,14 @@ def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent:
     absent = model.onboard(absent_cube(), cache_dir=cache) if with_absent else None
     sps = {}
     for o in obj_ids:
-        m = ds.object_model(o, eval=True)
+        m = ds.object_model(o)
         pts = m.vertices[np.random.default_rng(0).choice(len(m.vertices), min(len(m.vertices), 1000), replace=False)]
-        sps[o] = SymmetricPoints(pts, symmetry_transforms(ds.models_info[o]))
+        sps[o] = SymmetricPoints(pts, symmetry_transforms(ds.models[o]))
     rows: dict[str, list] = {k: [] for k in (*FEATURES, "correct", "accepted", "confidence", "scene", "object",
-                                             "absent_hit")}
+                                             "source", "absent_hit")}
     times = []
-    for sid, iid in images:
+    from tqdm import tqdm
+    for sid, iid in tqdm(images, desc=dataset_dir.name, unit="img"):
         img = ds.image(sid, iid)
         obs = img.observation()
         use = [tpls[o] for o in obj_ids] + ([absent] if absent is not None else [])
@@ -82,7 +83,7 @@ def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent:
             gts = [g for g in img.gt if g.obj_id == c.object_id]
             if gts:
                 err = mssd_matrix(c.R, c.t, np.stack([g.R for g in gts]), np.stack([g.t for g in gts]), sps[c.object_id])
-                ok = err.min(1) < 0.1 * ds.models_info[c.object_id].diameter
+                ok = err.min(1) < 0.1 * ds.models[c.object_id].diameter
             else:
                 ok = np.zeros(len(c.R), bool)
             acc = np.zeros(len(c.R), bool)
@@ -101,6 +102,7 @@ def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent:
             rows["confidence"] += list(conf)
             rows["scene"] += [sid] * len(c.R)
             rows["object"] += [c.object_id] * len(c.R)
+            rows["source"] += list(c.source)
     out = {k: np.asarray(v) for k, v in rows.items()}
     out["seconds_per_image"] = float(np.mean(times)) if times else 0.0
     return out
@@ -126,7 +128,12 @@ def main() -> None:
               f"{r['seconds_per_image']:.2f} s/image, absent object posed in {int(r['absent_hit'].sum())}"
               f"/{len(r['absent_hit'])} images ({time.perf_counter() - t0:.0f} s)")
         data.append(r)
-    cat = {k: np.concatenate([r[k] for r in data]) for k in (*FEATURES, "correct", "accepted", "confidence", "scene")}
+    cat = {k: np.concatenate([r[k] for r in data])
+           for k in (*FEATURES, "correct", "accepted", "confidence", "scene", "source")}
+    for src in np.unique(cat["source"]):
+        s = cat["source"] == src
+        print(f"source {src}: {int(s.sum())} hypotheses, {int(cat['correct'][s].sum())} correct, "
+              f"{int((cat['accepted'] & s).sum())} accepted of which {int((cat['accepted'] & s & cat['correct']).sum())} correct")
     X = feature_matrix(cat, FEATURES)
     y = cat["correct"].astype(float)
     train = cat["scene"] % 2 == 0

@@ -22,6 +22,8 @@ from ..types import Detections, ObjectTemplates, Observation, PoseEstimates
 from .builtin import BuiltinPoseConfig, BuiltinPoseEstimator, diverse_top, frame_tensors, prepare_pose_grid
 from .confidence import DEFAULT_CONFIDENCE, ConfidenceModel
 from .icp import IcpSchedule, icp_point_to_plane
+from .ppf import PpfConfig
+from .ppf_source import PPF_CONFIG
 from .verify import FrameEvidence, HypothesisRenders, VerifyConfig, hypothesis_features, inlier_masks, \
     render_hypotheses
 
@@ -31,9 +33,11 @@ class ScenePoseConfig:
     """Settings of the scene-level pose stage (fractions of the object diameter unless stated)."""
 
     sources: tuple[str, ...] = ("ppf", "segments")   # hypothesis sources, see ScenePoseEstimator
-    segments_per_object: int = 4          # best ISM detections of each object posed by template ICP
+    segments_per_object: int = 3          # best ISM detections of each object posed by template ICP
     min_segment_score: float = 0.3        # ... that reach this ISM score
+    other_segments_per_object: int = 3    # ... plus the best detections of other labels that fit its size
     segments: BuiltinPoseConfig = BuiltinPoseConfig()
+    ppf: PpfConfig = PPF_CONFIG           # the PPF model (built at onboarding) and voting
     ppf_hypotheses: int = 24              # PPF pose clusters verified per object
     keep_per_object: int = 8              # distinct hypotheses per object refined after the first check
     distinct_deg: float = 15.0            # ... that differ by this rotation ...
@@ -61,6 +65,19 @@ class Candidates:
     renders: HypothesisRenders
     source: np.ndarray
     detection: np.ndarray
+
+
+def segment_extents(obs: Observation, det: Detections) -> np.ndarray:
+    """(N,) robust 3D extent (m) of each detection: the 5-95 % spread of its back-projected depth,
+    the largest of the three axes (0 when it has no depth)."""
+    from ..geometry.transforms import backproject
+    out = np.zeros(len(det))
+    for i, m in enumerate(det.masks):
+        pts = backproject(obs.depth, obs.K, mask=m & (obs.depth > 0))
+        if len(pts) >= 10:
+            lo, hi = np.percentile(pts[:: max(1, len(pts) // 2000)], [5, 95], axis=0)
+            out[i] = float(np.linalg.norm(hi - lo))
+    return out
 
 
 class ScenePoseEstimator:
@@ -99,14 +116,25 @@ class ScenePoseEstimator:
         prepare_pose_grid(templates, self.config.segments)
         if "ppf" in self.config.sources:
             from .ppf_source import prepare_ppf
-            prepare_ppf(templates)
+            prepare_ppf(templates, self.config.ppf)
 
     # -- hypotheses ----------------------------------------------------------------------------
-    def _segment_hypotheses(self, obs: Observation, det: Detections, tpl: ObjectTemplates,
-                            depth: torch.Tensor, K: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def segments_for(self, obs: Observation, det: Detections, tpl: ObjectTemplates, cache: dict) -> np.ndarray:
+        """Detection indices this object is tried on: its best ISM detections, then the best-scoring
+        detections of any label whose 3D extent fits the object (ISM labels are evidence, not a gate)."""
         cfg = self.config
-        idx = np.nonzero((det.object_ids == tpl.object_id) & (det.scores >= cfg.min_segment_score))[0]
-        idx = idx[np.argsort(-det.scores[idx], kind="stable")][:cfg.segments_per_object]
+        if "extent" not in cache:
+            cache["extent"] = segment_extents(obs, det)
+        ext = cache["extent"]
+        d = tpl.object.diameter
+        order = np.argsort(-det.scores, kind="stable")
+        own = [i for i in order if det.object_ids[i] == tpl.object_id and det.scores[i] >= cfg.min_segment_score]
+        own = own[:cfg.segments_per_object]
+        fits = [i for i in order if i not in own and 0.2 * d <= ext[i] <= 1.15 * d]
+        return np.array(own + fits[:cfg.other_segments_per_object], np.int64)
+
+    def _segment_hypotheses(self, obs: Observation, det: Detections, tpl: ObjectTemplates, idx: np.ndarray,
+                            depth: torch.Tensor, K: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         res = self._segments.estimate_batch(obs, list(det.masks[idx]), tpl, depth, K) if len(idx) else []
         rows = [(i, r) for i, r in zip(idx, res) if r is not None]
         if not rows:
@@ -118,15 +146,17 @@ class ScenePoseEstimator:
                    depth: torch.Tensor, K: torch.Tensor):
         """(R (H,3,3), t (H,3), source (H,), detection (H,)) from every configured source."""
         Rs, ts, src, dets = [], [], [], []
+        segs = self.segments_for(obs, det, tpl, scene_cache)
         if "ppf" in self.config.sources:
             from .ppf_source import ppf_pose_hypotheses
-            R, t = ppf_pose_hypotheses(obs, tpl, scene_cache, self.config.ppf_hypotheses, det)
+            R, t = ppf_pose_hypotheses(obs, tpl, scene_cache, self.config.ppf_hypotheses, det.select(segs),
+                                       self.config.ppf)
             Rs.append(R)
             ts.append(t)
             src += ["ppf"] * len(R)
             dets.append(np.full(len(R), -1))
         if "segments" in self.config.sources:
-            R, t, d = self._segment_hypotheses(obs, det, tpl, depth, K)
+            R, t, d = self._segment_hypotheses(obs, det, tpl, segs, depth, K)
             Rs.append(R)
             ts.append(t)
             src += ["segments"] * len(R)
