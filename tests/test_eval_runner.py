@@ -125,10 +125,15 @@ def test_process_pool_matches_single_process(first_run, two_scenes, tmp_path):
     assert pooled["n_run"] == 2
     assert (tmp_path / "pool" / "journal" / "scene_000000.jsonl").is_file()
     assert (tmp_path / "pool" / "journal" / "scene_000001.jsonl").is_file()
-    assert _rows_wo_time(pooled["csv"]) == _rows_wo_time(paths["csv"])
+    # the same poses; floats to within rounding (a worker's thread count / CPU kernels move last bits)
+    mine, theirs = _rows_wo_time(pooled["csv"]), _rows_wo_time(paths["csv"])
+    assert [r[:3] for r in mine] == [r[:3] for r in theirs]
+    assert np.allclose([(r[3], *r[4], *r[5]) for r in mine],
+                       [(r[3], *r[4], *r[5]) for r in theirs], rtol=1e-5, atol=1e-6)
     a, b = read_coco_detections(paths["detections"]), read_coco_detections(pooled["detections"])
-    strip = lambda ds: [{k: v for k, v in d.items() if k != "time"} for d in ds]  # noqa: E731
+    strip = lambda ds: [{k: v for k, v in d.items() if k not in ("time", "score")} for d in ds]  # noqa: E731
     assert strip(a) == strip(b)
+    assert np.allclose([d["score"] for d in a], [d["score"] for d in b], rtol=1e-5, atol=1e-6)
 
 
 def test_unknown_object_is_refused(two_scenes, tmp_path):
