@@ -27,10 +27,13 @@ def prepare_ppf(templates: ObjectTemplates, config: PpfConfig = PPF_CONFIG) -> P
 
 
 def _cached_model(templates: ObjectTemplates, cache: dict, config: PpfConfig) -> PpfModel:
-    key = ("ppf", templates.object_id)
-    if key not in cache:
-        cache[key] = prepare_ppf(templates, config)
-    return cache[key]
+    models = cache.setdefault("ppf_models", {})
+    key = (templates.object.content_hash(), config)
+    if key not in models:
+        if len(models) >= 32:
+            models.pop(next(iter(models)))
+        models[key] = prepare_ppf(templates, config)
+    return models[key]
 
 
 def _foreground(det: Detections) -> np.ndarray | None:

@@ -19,13 +19,23 @@ import numpy as np
 import torch
 
 from ..types import Detections, ObjectTemplates, Observation, PoseEstimates
-from .builtin import BuiltinPoseConfig, BuiltinPoseEstimator, diverse_top, frame_tensors, prepare_pose_grid
+from .builtin import BuiltinPoseConfig, BuiltinPoseEstimator, PyramidStage, diverse_top, frame_tensors, \
+    prepare_pose_grid
 from .confidence import DEFAULT_CONFIDENCE, ConfidenceModel
 from .icp import IcpSchedule, icp_point_to_plane
 from .ppf import PpfConfig
 from .ppf_source import PPF_CONFIG
 from .verify import FrameEvidence, HypothesisRenders, VerifyConfig, hypothesis_features, inlier_masks, \
     render_hypotheses
+
+
+# the template-ICP source only has to land near a pose (the stage refines and verifies it), so a
+# lighter pyramid than the builtin estimator's: 6 in-plane turns, 252 -> 16 -> 4 -> 1 hypotheses
+SEGMENT_POSE = BuiltinPoseConfig(in_plane_steps=6, stages=(
+    PyramidStage(16, 64, IcpSchedule(iterations=3, start=0.2, end=0.08)),
+    PyramidStage(4, 300, IcpSchedule(iterations=5, start=0.08, end=0.03)),
+    PyramidStage(1, 600, IcpSchedule(iterations=6, start=0.04, end=0.015)),
+))
 
 
 @dataclass(frozen=True)
@@ -36,7 +46,7 @@ class ScenePoseConfig:
     segments_per_object: int = 3          # best ISM detections of each object posed by template ICP
     min_segment_score: float = 0.3        # ... that reach this ISM score
     other_segments_per_object: int = 3    # ... plus the best detections of other labels that fit its size
-    segments: BuiltinPoseConfig = BuiltinPoseConfig()
+    segments: BuiltinPoseConfig = field(default_factory=lambda: SEGMENT_POSE)
     ppf: PpfConfig = PPF_CONFIG           # the PPF model (built at onboarding) and voting
     ppf_hypotheses: int = 24              # PPF pose clusters verified per object
     keep_per_object: int = 8              # distinct hypotheses per object refined after the first check
@@ -95,6 +105,7 @@ class ScenePoseEstimator:
         self._segments = BuiltinPoseEstimator(config.segments, device=device)
         self._renderer = renderer
         self.last_candidates: list[Candidates] = []      # of the last call, for calibration and debugging
+        self._ppf_models: dict = {}                      # object content hash -> PpfModel (lookup tables)
 
     @property
     def cache_key(self) -> str:
@@ -226,7 +237,7 @@ class ScenePoseEstimator:
                  ) -> PoseEstimates:
         frame = FrameEvidence.from_observation(obs, self.config.verify)
         depth, K = frame_tensors(obs, self.device)
-        scene_cache: dict = {}
+        scene_cache: dict = {"ppf_models": self._ppf_models}
         cands = []
         for oid in sorted(templates):
             c = self.object_candidates(obs, detections, templates[oid], frame, scene_cache, depth, K)
