@@ -117,6 +117,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "calibration")
     ap.add_argument("--write", action="store_true", help="store the fit as the package default")
     ap.add_argument("--no-absent", action="store_true")
+    ap.add_argument("--platt", action="store_true",
+                    help="keep the current default's ranking and only rescale its logit (a, b) on the accepted "
+                         "poses: run this after a first fit, so the accepted poses are the ones it selects")
     args = ap.parse_args()
     print(f"cpu: {cpu_line()}")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -137,9 +140,23 @@ def main() -> None:
     X = feature_matrix(cat, FEATURES)
     y = cat["correct"].astype(float)
     train = cat["scene"] % 2 == 0
-    model = fit_confidence(X[train], y[train], FEATURES, source=f"fit on {int(train.sum())} hypotheses of "
-                           f"{', '.join(d.name for d in args.datasets)} (even scenes)")
-    p = model(cat)
+    if args.platt:
+        from sam6d.pose.confidence import DEFAULT_CONFIDENCE, ConfidenceModel
+        c = np.clip(cat["confidence"].astype(np.float64), 1e-6, 1 - 1e-6)
+        logit = np.log(c / (1 - c))[:, None]
+        sel = train & cat["accepted"]
+        ab = fit_confidence(logit[sel], y[sel], ("logit",), l2=1e-4)
+        a = ab.weights[0] / ab.scale[0]
+        b = ab.bias - a * ab.mean[0]
+        d = DEFAULT_CONFIDENCE
+        model = ConfidenceModel(tuple(a * w for w in d.weights), a * d.bias + b, d.mean, d.scale, d.features,
+                                d.source + f"; logit rescaled x{a:.3f} {b:+.3f} on {int(sel.sum())} accepted poses "
+                                f"of {', '.join(x.name for x in args.datasets)} (even scenes)")
+        p = 1 / (1 + np.exp(-(a * logit[:, 0] + b)))
+    else:
+        model = fit_confidence(X[train], y[train], FEATURES, source=f"fit on {int(train.sum())} hypotheses of "
+                               f"{', '.join(d.name for d in args.datasets)} (even scenes)")
+        p = model(cat)
     test = ~train
     for name, sel in (("held-out accepted", test & cat["accepted"]), ("held-out all", test),
                       ("all accepted (current default)", cat["accepted"])):

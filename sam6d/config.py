@@ -35,11 +35,17 @@ class PipelineConfig:
 # not), so the official 0.2 detection threshold would send every proposal to the pose stage.
 _BUILTIN = PipelineConfig(detection_threshold=0.6)
 
+# The default: scene-level pose stage (PPF + template-ICP hypotheses on the segments each object is
+# tried on, render-based verification, calibrated confidence, scene interpretation). Its
+# pose_threshold is a probability (sam6d/pose/confidence.py): 0.5 = more likely right than wrong.
+_SCENE = replace(_BUILTIN, pose="scene", pose_threshold=0.5)
+
 PRESETS: dict[str, PipelineConfig] = {
-    "builtin": _BUILTIN,
+    "builtin": _SCENE,
+    "builtin-scene": _SCENE,
+    # the previous default: one template-ICP pose per ISM-selected segment, fitness score
+    "builtin-segments": _BUILTIN,
     "builtin-refined": replace(_BUILTIN, refiner="icp"),
-    # scene-level: PPF + template-ICP hypotheses, render-based verification, calibrated confidence
-    "builtin-scene": replace(_BUILTIN, pose="scene"),
     # built-in segmentation and matching, then the official SAM-6D pose model (needs its checkpoint)
     "builtin-pem": replace(_BUILTIN, pose="sam6d"),
     # the paper's pipeline: SAM ViT-H or FastSAM-x proposals, DINOv2 ViT-L/14 matching, the PEM

@@ -14,6 +14,9 @@ from sam6d.io.bop_dataset import BopDataset
 from sam6d.onboarding.templates import OnboardingConfig
 
 FAST = {"onboarding": OnboardingConfig(image_size=128)}   # small templates: seconds, not minutes
+# the runner's mechanics on 160x120 images: the segment-based preset poses the small mug in both
+# scenes (the default scene-level preset finds it in one: its accuracy is benchmarked elsewhere)
+PRESET = "builtin-segments"
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +34,8 @@ def two_scenes(tmp_path_factory):
 @pytest.fixture(scope="module")
 def first_run(two_scenes, tmp_path_factory):
     out = tmp_path_factory.mktemp("run1")
-    paths = run_dataset(two_scenes, out, objects=[2], progress=False, score=False, overrides=FAST)
+    paths = run_dataset(two_scenes, out, objects=[2], progress=False, score=False, overrides=FAST,
+                    preset=PRESET)
     return out, paths
 
 
@@ -66,12 +70,14 @@ def test_resume_skips_finished_images(first_run, two_scenes, tmp_path):
     run = tmp_path / "resume"
     shutil.copytree(out, run)
     csv_before = paths["csv"].read_text()
-    again = run_dataset(two_scenes, run, objects=[2], progress=False, score=False, overrides=FAST)
+    again = run_dataset(two_scenes, run, objects=[2], progress=False, score=False, overrides=FAST,
+                    preset=PRESET)
     assert again["n_run"] == 0 and again["csv"].read_text() == csv_before   # times kept from the journal
     # an interrupted run: scene 1 lost its line, and a torn half line was left behind
     j1 = run / "journal" / "scene_000001.jsonl"
     j1.write_text('{"scene_id": 1, "im_')
-    third = run_dataset(two_scenes, run, objects=[2], progress=False, score=False, overrides=FAST)
+    third = run_dataset(two_scenes, run, objects=[2], progress=False, score=False, overrides=FAST,
+                    preset=PRESET)
     assert third["n_run"] == 1
     assert list(read_journal(j1)) == [(1, 0)]
     assert _rows_wo_time(third["csv"]) == _rows_wo_time(paths["csv"])
@@ -89,10 +95,12 @@ def test_finished_run_builds_no_pipeline(first_run, two_scenes, tmp_path, monkey
     def refuse(*a, **k):
         raise AssertionError("nothing is left to run: the pipeline must not be built")
     monkeypatch.setattr(SAM6D, "from_preset", staticmethod(refuse))
-    again = run_dataset(two_scenes, run, objects=[2], scenes=[], progress=False, score=False, overrides=FAST)
+    again = run_dataset(two_scenes, run, objects=[2], scenes=[], progress=False, score=False, overrides=FAST,
+                    preset=PRESET)
     assert again["n_run"] == 0 and again["n_images"] == 2                 # empty scenes = all scenes
     assert again["csv"].read_text() == paths["csv"].read_text()
-    one = run_dataset(two_scenes, run, objects=[2], scenes=[1], progress=False, score=False, overrides=FAST)
+    one = run_dataset(two_scenes, run, objects=[2], scenes=[1], progress=False, score=False, overrides=FAST,
+                    preset=PRESET)
     assert one["n_images"] == 1 and {r["scene_id"] for r in read_bop_results_csv(one["csv"])} == {1}
 
 
@@ -113,7 +121,8 @@ def test_merge_killed_part_way_leaves_the_previous_set(first_run, two_scenes, tm
         return real(path, data)
     monkeypatch.setattr(atomic, "atomic_write_bytes", writer)
     with pytest.raises(KeyboardInterrupt):
-        run_dataset(two_scenes, run, objects=[2], progress=False, score=False, overrides=FAST)
+        run_dataset(two_scenes, run, objects=[2], progress=False, score=False, overrides=FAST,
+                    preset=PRESET)
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
     assert (run / "journal").is_dir() and not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
@@ -121,6 +130,7 @@ def test_merge_killed_part_way_leaves_the_previous_set(first_run, two_scenes, tm
 def test_process_pool_matches_single_process(first_run, two_scenes, tmp_path):
     _, paths = first_run
     pooled = run_dataset(two_scenes, tmp_path / "pool", objects=[2], workers=2, progress=False, score=False,
+                         preset=PRESET,
                          overrides=FAST)
     assert pooled["n_run"] == 2
     assert (tmp_path / "pool" / "journal" / "scene_000000.jsonl").is_file()
@@ -138,7 +148,7 @@ def test_process_pool_matches_single_process(first_run, two_scenes, tmp_path):
 
 def test_unknown_object_is_refused(two_scenes, tmp_path):
     with pytest.raises(InputError, match=r"objects \[9\]"):
-        run_dataset(two_scenes, tmp_path, objects=[9], progress=False, score=False)
+        run_dataset(two_scenes, tmp_path, objects=[9], progress=False, score=False, preset=PRESET)
 
 
 def test_report_table_and_plot(two_scenes, tmp_path):
@@ -165,7 +175,8 @@ def test_scored_run_writes_scores_report_plots(first_run, two_scenes, tmp_path):
     pytest.importorskip("sam6d.eval.bop_scoring")
     out = tmp_path / "scored"
     shutil.copytree(first_run[0], out)
-    p = run_dataset(two_scenes, out, objects=[2], progress=False, metrics=("mssd", "mspd"), overrides=FAST)
+    p = run_dataset(two_scenes, out, objects=[2], progress=False, metrics=("mssd", "mspd"), overrides=FAST,
+                   preset=PRESET)
     assert p["n_run"] == 0
     s = json.loads((out / "scores.json").read_text())
     bop = s["bop19"]

@@ -30,8 +30,8 @@ def test_gt_pose_agrees_and_wrong_poses_do_not(renderer, tiny_scene, frame):
     assert f["violation"][1] > 0.8                     # floating in front of the observed surface
     assert f["agree"][2] < 0.5
     assert f["occluded"][3] > 0.9 and f["agree"][3] < 0.05   # everything observed is in front of it
-    conf = DEFAULT_CONFIDENCE(f)
-    assert conf[0] > 0.8 and conf[1:].max() < 0.3
+    conf = DEFAULT_CONFIDENCE(f)        # calibrated: ~0.7 is as sure as it gets on the hard synthetic sets
+    assert conf[0] > 0.6 and conf[1:].max() < 0.1
 
 
 def test_crop_maps_back_to_the_full_image(renderer, tiny_scene, frame):
