@@ -64,8 +64,9 @@ class PemPoseEstimator:
             from ...state_dict import state_hash
             self._model_key = "module:" + state_hash(model)
         self.model = model.to(self.device).eval()
-        if config.precision != "float32":
-            cast_matmul_weights(self.model, torch_dtype(config.precision))
+        dtype = torch_dtype(config.precision, self.device.type)      # "auto" resolved for this device
+        if dtype != torch.float32:
+            cast_matmul_weights(self.model, dtype)
         self._prepared: OrderedDict[str, tuple] = OrderedDict()
 
     @property
