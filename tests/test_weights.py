@@ -40,10 +40,10 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             m = re.fullmatch(r"bytes=(\d+)-", rng)
             start = int(m.group(1))
             if start >= len(PAYLOAD):
+                self.log.append((self.path, rng, 0))   # before replying: the client may check at once
                 self.send_response(416)
                 self.send_header("Content-Range", f"bytes */{len(PAYLOAD)}")
                 self.end_headers()
-                self.log.append((self.path, rng, 0))
                 return
             body, status = PAYLOAD[start:], 206
         self.send_response(status)
@@ -55,8 +55,8 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             body = body[: len(body) // 2]          # announce everything, send half, hang up
         elif self.mode == "corrupt":
             body = body[:1000] + bytes([body[1000] ^ 0xFF]) + body[1001:]
+        self.log.append((self.path, rng, len(body)))   # before the body ends: the client may check at once
         self.wfile.write(body)
-        self.log.append((self.path, rng, len(body)))
 
 
 @pytest.fixture
