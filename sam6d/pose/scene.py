@@ -11,7 +11,6 @@ the whole scene, so an object the segmenter merged with its neighbour is still f
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -25,8 +24,7 @@ from .confidence import DEFAULT_CONFIDENCE, ConfidenceModel
 from .icp import IcpSchedule, icp_point_to_plane
 from .ppf import PpfConfig
 from .ppf_source import PPF_CONFIG
-from .verify import FrameEvidence, HypothesisRenders, VerifyConfig, hypothesis_features, inlier_masks, \
-    render_hypotheses
+from .verify import FrameEvidence, HypothesisRenders, VerifyConfig, hypothesis_features, render_hypotheses
 
 
 # the template-ICP source only has to land near a pose (the stage refines and verifies it), so a
