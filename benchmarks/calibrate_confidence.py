@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -24,14 +23,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def cpu_line() -> str:
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-        name = next(line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name"))
-        flags = next(line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags"))
-        simd = " ".join(f for f in flags if f.startswith(("avx512_bf16", "amx", "avx2")))
-        return f"{name} ({simd})"
-    except (OSError, StopIteration):
-        return platform.processor()
+    """CPU model and its SIMD flags, as benchmarks/accuracy.py reports them."""
+    from accuracy import cpu_info
+    info = cpu_info()
+    return f"{info['model']} ({' '.join(info['simd_flags'])}), {info['cpu_count']} cores"
 
 
 def absent_cube(object_id: int = 999):

@@ -61,17 +61,6 @@ def write_frame_outputs(out: str | Path, observation: Observation, result: Pipel
                                                      obs.K, threshold=vis_threshold))
 
 
-def poses_as_detections(poses: PoseEstimates) -> Detections:
-    """Detections of posed instances: their visible masks and boxes, score = pose confidence."""
-    from .geometry.boxes import mask_boxes
-    n = len(poses)
-    zeros = np.zeros(n, np.float32)
-    return Detections(object_ids=poses.object_ids.copy(), masks=poses.masks,
-                      boxes=mask_boxes(poses.masks) if n else np.zeros((0, 4)), scores=poses.scores.copy(),
-                      semantic=zeros, appearance=zeros.copy(), geometric=zeros.copy(), visible_ratio=zeros.copy(),
-                      best_template=np.full(n, -1, np.int64), proposal_index=np.full(n, -1, np.int64))
-
-
 def _variant(name: str, family: str, default: str) -> str | None:
     """"family" -> default variant, "family-variant" -> variant, anything else -> None."""
     if name == family:
@@ -233,7 +222,7 @@ class SAM6D:
         poses = self.pose_estimator(obs, detections, by_id)
         poses = poses.select(np.nonzero(poses.scores >= self.config.pose_threshold)[0])
         timings["pose"] = time.perf_counter() - t0
-        instances = poses_as_detections(poses)
+        instances = Detections.from_poses(poses)
         poses.detection_index = np.arange(len(poses), dtype=np.int64)
         return PipelineResult(proposals, instances, poses, np.arange(len(poses), dtype=np.int64), timings)
 

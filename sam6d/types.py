@@ -248,6 +248,17 @@ class Detections:
         zi = np.zeros(0, np.int64)
         return cls(zi, np.zeros((0, height, width), bool), np.zeros((0, 4), np.float32), z, z, z, z, z, zi, zi)
 
+    @classmethod
+    def from_poses(cls, poses: "PoseEstimates") -> "Detections":
+        """Detections of posed instances: their masks and boxes, score = pose score, no ISM parts."""
+        from .geometry.boxes import mask_boxes
+        n = len(poses)
+        zeros = np.zeros(n, np.float32)
+        return cls(object_ids=poses.object_ids.copy(), masks=poses.masks,
+                   boxes=mask_boxes(poses.masks) if n else np.zeros((0, 4)), scores=poses.scores.copy(),
+                   semantic=zeros, appearance=zeros.copy(), geometric=zeros.copy(), visible_ratio=zeros.copy(),
+                   best_template=np.full(n, -1, np.int64), proposal_index=np.full(n, -1, np.int64))
+
     def select(self, idx) -> "Detections":
         idx = np.asarray(idx, dtype=np.int64)
         return Detections(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))

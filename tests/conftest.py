@@ -67,3 +67,22 @@ def pem_small_net(pem_small):
     net = build_pem(PemConfig.from_official(pem_small["config"]))
     net.load_state_dict(pem_small["state_dict"], strict=True)
     return net.eval()
+
+
+@pytest.fixture
+def fail_write_at(monkeypatch):
+    """``fail_write_at(k, exc, also=())``: the k-th (0-based) atomic file write raises ``exc``;
+    ``also`` lists modules that imported ``atomic_write_bytes`` by name (their writes count too)."""
+    from sam6d.io import atomic
+
+    def arm(k: int, exc: BaseException, also=()):
+        calls, real = {"n": 0}, atomic.atomic_write_bytes
+
+        def writer(path, data):
+            if calls["n"] == k:
+                raise exc
+            calls["n"] += 1
+            return real(path, data)
+        for module in (atomic, *also):
+            monkeypatch.setattr(module, "atomic_write_bytes", writer)
+    return arm

@@ -105,21 +105,13 @@ def test_finished_run_builds_no_pipeline(first_run, two_scenes, tmp_path, monkey
 
 
 @pytest.mark.parametrize("k", [0, 1])
-def test_merge_killed_part_way_leaves_the_previous_set(first_run, two_scenes, tmp_path, monkeypatch, k):
+def test_merge_killed_part_way_leaves_the_previous_set(first_run, two_scenes, tmp_path, fail_write_at, k):
     """Ctrl-C while the CSV (k=0) or the COCO JSON (k=1) is written: the old CSV + JSON pair stays."""
-    from sam6d.io import atomic
     out, paths = first_run
     run = tmp_path / "killed"
     shutil.copytree(out, run)
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
-    calls, real = {"n": 0}, atomic.atomic_write_bytes
-
-    def writer(path, data):
-        if calls["n"] == k:
-            raise KeyboardInterrupt
-        calls["n"] += 1
-        return real(path, data)
-    monkeypatch.setattr(atomic, "atomic_write_bytes", writer)
+    fail_write_at(k, KeyboardInterrupt())
     with pytest.raises(KeyboardInterrupt):
         run_dataset(two_scenes, run, objects=[2], progress=False, score=False, overrides=FAST,
                     preset=PRESET)

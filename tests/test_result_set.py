@@ -70,20 +70,6 @@ def _replay(monkeypatch, res, tag: float = 0.0):
     monkeypatch.setattr(SAM6D, "run", lambda self, obs, templates: new)
 
 
-def _fail_at(monkeypatch, k: int, exc: BaseException):
-    """Make the k-th result-file write (0-based) raise ``exc``."""
-    calls = {"n": 0}
-    real = atomic.atomic_write_bytes
-
-    def writer(path, data):
-        if calls["n"] == k:
-            raise exc
-        calls["n"] += 1
-        return real(path, data)
-    monkeypatch.setattr(atomic, "atomic_write_bytes", writer)
-    monkeypatch.setattr(images, "atomic_write_bytes", writer)
-
-
 def test_first_run_writes_the_set_and_keeps_the_cache(first_run):
     out, _ = first_run
     assert sorted(p.name for p in out.iterdir() if p.is_file()) == sorted(RUN_FILES)
@@ -91,22 +77,24 @@ def test_first_run_writes_the_set_and_keeps_the_cache(first_run):
 
 
 @pytest.mark.parametrize("k", range(len(RUN_FILES)))
-def test_a_write_failing_part_way_leaves_the_previous_complete_set(first_run, run_inputs, monkeypatch, capsys, k):
+def test_a_write_failing_part_way_leaves_the_previous_complete_set(first_run, run_inputs, monkeypatch, capsys,
+                                                                   fail_write_at, k):
     out, res = first_run
     before = _snapshot(out)
     _replay(monkeypatch, res, tag=1.0 + k)
-    _fail_at(monkeypatch, k, KeyboardInterrupt())            # Ctrl-C (or a kill) during the k-th file
+    fail_write_at(k, KeyboardInterrupt(), also=[images])            # Ctrl-C (or a kill) during the k-th file
     assert cli_main(_argv(run_inputs, out)) == 130
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"sam6d run: interrupted; nothing written to {out} (its previous results, if any, are intact)"]
     assert _snapshot(out) == before and _leftovers(out.parent) == []
 
 
-def test_a_full_disk_leaves_the_previous_set_and_says_so_in_one_line(first_run, run_inputs, monkeypatch, capsys):
+def test_a_full_disk_leaves_the_previous_set_and_says_so_in_one_line(first_run, run_inputs, monkeypatch, capsys,
+                                                                     fail_write_at):
     out, res = first_run
     before = _snapshot(out)
     _replay(monkeypatch, res, tag=9.0)
-    _fail_at(monkeypatch, 3, OSError(errno.ENOSPC, "No space left on device"))
+    fail_write_at(3, OSError(errno.ENOSPC, "No space left on device"), also=[images])
     assert cli_main(_argv(run_inputs, out)) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "No space left on device" in err[0] and "keeps its previous results" in err[0]

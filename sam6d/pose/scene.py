@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..geometry.transforms import backproject_pixels
 from ..types import Detections, ObjectTemplates, Observation, PoseEstimates
 from .builtin import BuiltinPoseConfig, BuiltinPoseEstimator, PyramidStage, diverse_top, frame_tensors, \
     prepare_pose_grid
@@ -188,7 +189,6 @@ class ScenePoseEstimator:
         cfg = self.config
         d = tpl.object.diameter
         grid = prepare_pose_grid(tpl, cfg.segments).to(self.device)
-        K = frame.K
         k = np.ones((5, 5), np.uint8)
         gen = np.random.default_rng(cfg.seed)
         R_out, t_out = R.copy(), t.copy()
@@ -201,14 +201,13 @@ class ScenePoseEstimator:
             if len(iy) < 30:
                 continue
             sel = gen.choice(len(iy), cfg.icp_points, replace=len(iy) < cfg.icp_points)
-            u = r.pixel_u[h][ix[sel]].astype(np.float64)
-            v = r.pixel_v[h][iy[sel]].astype(np.float64)
-            z = zo[iy[sel], ix[sel]].astype(np.float64)
-            pts.append(np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], 1))
+            pts.append(backproject_pixels(r.pixel_u[h][ix[sel]].astype(np.float64),
+                                          r.pixel_v[h][iy[sel]].astype(np.float64),
+                                          zo[iy[sel], ix[sel]].astype(np.float64), frame.K))
             rows.append(h)
         if not rows:
             return R_out, t_out
-        o = torch.from_numpy(np.stack(pts).astype(np.float32)).to(self.device)
+        o = torch.from_numpy(np.stack(pts)).to(self.device)
         R0 = torch.from_numpy(R[rows].astype(np.float32)).to(self.device)
         t0 = torch.from_numpy(t[rows].astype(np.float32)).to(self.device)
         R1, t1 = icp_point_to_plane(R0, t0, o, grid, d, cfg.icp)
