@@ -68,7 +68,7 @@ def _objects():
 def build(n_images: int, n_est: int, seed: int = 0):
     from sam6d.geometry.transforms import rotation_about_axis
     from sam6d.io.bop_dataset import BopGt, BopModelInfo
-    from sam6d.onboarding.renderer import make_renderer
+    from sam6d.render import make_renderer
     rng = np.random.default_rng(seed)
     objs = _objects()
     flip = np.eye(4)

@@ -68,7 +68,7 @@ def _emit(row: dict, device: torch.device) -> dict:
 
 # ------------------------------------------------------------------------------------------ dinov2
 def _random_official_dinov2(arch: str, seed: int = 0) -> dict[str, torch.Tensor]:
-    from sam6d.scoring.dinov2 import official_layout
+    from sam6d.description.dinov2 import official_layout
     g = torch.Generator().manual_seed(seed)
     return {k: torch.randn(s, generator=g) * 0.02 for k, s in official_layout(arch).items()}
 
@@ -81,7 +81,7 @@ def _dinov2_inputs(n: int, seed: int = 0):
 
 
 def bench_dinov2(args) -> list[dict]:
-    from sam6d.scoring.dinov2 import Dinov2Config, Dinov2Descriptor
+    from sam6d.description.dinov2 import Dinov2Config, Dinov2Descriptor
     device = torch.device(args.device)
     crops, masks = _dinov2_inputs(args.crops)
     rows = []

@@ -71,7 +71,7 @@ def main() -> None:
     from sam6d.data import procedural
     from sam6d.data.demo_scene import DemoSceneConfig, make_demo_images
     from sam6d.geometry.mesh_ops import sample_surface
-    from sam6d.onboarding.renderer import make_renderer
+    from sam6d.render import make_renderer
     from sam6d.pose.ppf import PpfConfig, PpfModel, ppf_hypotheses
     from sam6d.pose.scene_cloud import scene_cloud
 

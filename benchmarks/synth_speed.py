@@ -39,7 +39,7 @@ def main() -> int:
     from sam6d.data import procedural
     from sam6d.data.bop_writer import write_models, write_scene, write_targets
     from sam6d.data.synth import SynthConfig, build_scene, render_scene
-    from sam6d.onboarding.renderer import make_renderer
+    from sam6d.render import make_renderer
 
     makers = [procedural.toolbox, procedural.mug, procedural.bracket]
     objects = [makers[k % 3](k + 1) for k in range(args.objects)]

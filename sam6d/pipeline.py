@@ -88,11 +88,11 @@ def _build_segmenter(name: str, config: PipelineConfig):
 
 def _build_descriptor(name: str, config: PipelineConfig):
     if name == "handcrafted":
-        from .scoring.builtin_descriptor import HandcraftedDescriptor
+        from .description.handcrafted import HandcraftedDescriptor
         return HandcraftedDescriptor()
     arch = _variant(name, "dinov2", "vitl14")
     if arch is not None:
-        from .scoring.dinov2 import Dinov2Config, Dinov2Descriptor
+        from .description.dinov2 import Dinov2Config, Dinov2Descriptor
         return Dinov2Descriptor(Dinov2Config(arch=arch, weights_dir=config.weights_dir, precision=config.precision,
                                              device=config.device))
     raise InputError(f"unknown descriptor '{name}'; available: handcrafted, dinov2 (= dinov2-vitl14), "
@@ -126,7 +126,7 @@ class SAM6D:
     """Segmenter -> ISM scorer -> pose estimator (-> refiner), built from a :class:`PipelineConfig`."""
 
     def __init__(self, config: PipelineConfig = PipelineConfig()):
-        from .scoring.ism import IsmScoreConfig
+        from .matching.ism import IsmScoreConfig
         self.config = config
         self.segmenter = _build_segmenter(config.segmenter, config)
         self.descriptor = _build_descriptor(config.descriptor, config)
@@ -144,7 +144,7 @@ class SAM6D:
     @property
     def renderer(self):
         if self._renderer is None:
-            from .onboarding.renderer import make_renderer
+            from .render import make_renderer
             self._renderer = make_renderer(self.config.renderer)
         return self._renderer
 
@@ -165,8 +165,8 @@ class SAM6D:
     def run(self, observation: Observation, templates: list[ObjectTemplates]) -> PipelineResult:
         """All stages on one frame, for any number of objects and instances."""
         from .io.validate import check_mesh_units, check_run_inputs
-        from .scoring.describe import describe_crops
-        from .scoring.ism import score_proposals, size_ok
+        from .description.describe import describe_crops
+        from .matching.ism import score_proposals, size_ok
         check_run_inputs(observation, templates)
         if not templates:
             raise InputError("no object templates given; onboard at least one object with model.onboard(mesh)")

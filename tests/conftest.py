@@ -14,7 +14,7 @@ DATA = Path(__file__).resolve().parent / "data"     # golden vectors, key lists,
 
 @pytest.fixture(scope="session")
 def renderer():
-    from sam6d.onboarding.renderer import make_renderer
+    from sam6d.render import make_renderer
     return make_renderer("auto")
 
 

@@ -121,12 +121,12 @@ def test_matrix_versions_match_pairwise():
 
 @pytest.fixture(scope="module")
 def renderer():
-    from sam6d.onboarding.renderer import make_renderer
+    from sam6d.render import make_renderer
     return make_renderer("auto")
 
 
 def test_vsd_perfect_and_shifted(renderer):
-    from sam6d.onboarding.renderer import render_views
+    from sam6d.render import render_views
     m = box_model((0.10, 0.10, 0.02))
     d = m.diameter
     R, t = np.eye(3), np.array([0.0, 0.0, 0.5])
@@ -147,7 +147,7 @@ def test_vsd_perfect_and_shifted(renderer):
 
 
 def test_vsd_occluded_gt_ignores_hidden_part(renderer):
-    from sam6d.onboarding.renderer import render_views
+    from sam6d.render import render_views
     m = box_model((0.10, 0.10, 0.02))
     R, t = np.eye(3), np.array([0.0, 0.0, 0.5])
     depth = render_views(renderer, m, R, t, K, 160, 120).depth[0].copy()

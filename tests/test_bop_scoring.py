@@ -176,7 +176,7 @@ def _scene_depth(renderer, ds, img):
 
 
 def test_vsd_scoring_gt_is_one_and_far_shift_is_zero():
-    from sam6d.onboarding.renderer import make_renderer
+    from sam6d.render import make_renderer
     r = make_renderer("auto")
     ds = make_dataset()
     for img in ds._images.values():
@@ -193,7 +193,7 @@ def test_vsd_scoring_gt_is_one_and_far_shift_is_zero():
 
 
 def test_coco_map_of_gt_masks_is_one():
-    from sam6d.onboarding.renderer import make_renderer
+    from sam6d.render import make_renderer
     r = make_renderer("auto")
     ds = make_dataset()
     dets = []
@@ -251,7 +251,7 @@ def test_real_bop_folder_ground_truth(tmp_path):
 def test_vsd_renders_each_pose_once_and_matches_pairwise_vsd_error(backend):
     from sam6d.eval.bop_scoring import VSD_THETAS, _ObjectCache, _vsd_matrix, score_image
     from sam6d.eval.vsd import VSD_TAUS, image_distance, vsd_error
-    from sam6d.onboarding.renderer import make_renderer
+    from sam6d.render import make_renderer
     r = make_renderer(backend)
     ds = make_dataset()
     img = ds.image(0, 0)

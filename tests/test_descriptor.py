@@ -7,10 +7,11 @@ import pytest
 import torch
 
 from sam6d.errors import InputError
-from sam6d.scoring.builtin_descriptor import HandcraftedDescriptor
-from sam6d.scoring.crops import IMAGENET_MEAN, IMAGENET_STD, crop_resize_pad, imagenet_normalize
-from sam6d.scoring.describe import describe_crops, describe_templates, mask_boxes
-from sam6d.scoring.ism import appearance_scores, patch_validity, semantic_scores
+from sam6d.description.handcrafted import HandcraftedDescriptor
+from sam6d.description.crops import IMAGENET_MEAN, IMAGENET_STD, crop_resize_pad, imagenet_normalize
+from sam6d.description.describe import describe_crops, describe_templates, mask_boxes
+from sam6d.description.patches import patch_validity
+from sam6d.matching.ism import appearance_scores, semantic_scores
 
 
 @pytest.fixture(scope="module")
@@ -153,7 +154,7 @@ def _two_pass_prepare_crops(images, masks, boxes, size=224, mode="bilinear"):
 
 @pytest.mark.parametrize("mode", ["nearest", "bilinear"])
 def test_prepare_crops_one_pass_equals_two_passes(mode):
-    from sam6d.scoring.describe import prepare_crops
+    from sam6d.description.describe import prepare_crops
     g = torch.Generator().manual_seed(0)
     n, H, W = 6, 97, 131
     for shared, dtype, size in ((True, torch.float32, 224), (False, torch.float32, 56), (True, torch.float64, 56)):

@@ -15,7 +15,7 @@ from sam6d.weights import WeightsMissing
 
 pytest.importorskip("timm")
 
-from sam6d.scoring.dinov2 import (ARCHS, Dinov2Config, Dinov2Descriptor, build_dinov2,  # noqa: E402
+from sam6d.description.dinov2 import (ARCHS, Dinov2Config, Dinov2Descriptor, build_dinov2,  # noqa: E402
                                   convert_official_state_dict, interpolate_pos_embed, official_layout)
 
 KEYS = Path(__file__).resolve().parent / "data" / "keys" / "dinov2_vitl14_keys.tsv"
@@ -269,8 +269,8 @@ def test_bfloat16_autocast(vits, out2):
 
 
 def test_describe_round_trip(vits):
-    from sam6d.scoring.describe import describe_crops, describe_templates
-    from sam6d.scoring.ism import appearance_scores, semantic_scores
+    from sam6d.description.describe import describe_crops, describe_templates
+    from sam6d.matching.ism import appearance_scores, semantic_scores
     _, _, desc = vits
     rng = np.random.default_rng(0)
     rgb = np.zeros((120, 160, 3), np.uint8)
@@ -310,7 +310,7 @@ def test_input_errors(vits):
 
 
 def test_timm_is_imported_lazily(monkeypatch):
-    code = ("import sys, sam6d, sam6d.scoring.dinov2, sam6d.config; "
+    code = ("import sys, sam6d, sam6d.description.dinov2, sam6d.config; "
             "assert 'timm' not in sys.modules, 'timm imported'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
     monkeypatch.setitem(sys.modules, "timm", None)

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from sam6d.scoring.crops import crop_resize_pad
-from sam6d.scoring.ism import (
+from sam6d.description.crops import crop_resize_pad
+from sam6d.description.patches import normalize_patches, patch_validity
+from sam6d.matching.ism import (
     IsmScoreConfig, aggregate_top_k, appearance_scores, box_iou, depth_translation, final_scores,
-    nms_per_object, normalize_patches, patch_validity, project_boxes, project_points_uv,
-    score_proposals, semantic_scores, visible_ratios)
+    nms_per_object, project_boxes, project_points_uv, score_proposals, semantic_scores, visible_ratios)
 from sam6d.types import Descriptors, ObjectModel, ObjectTemplates, Observation, Proposals
 
 VEC = Path(__file__).resolve().parent / "data" / "vectors" / "ism_scores.pt"
@@ -208,7 +208,7 @@ def test_appearance_and_visibility_hand_made():
 
 
 def test_template_descriptors_move_to_the_query_device_once(g):
-    from sam6d.scoring.ism import _object_tensors
+    from sam6d.matching.ism import _object_tensors
     _, _, query, tmpl = _scene(g, [0, 2])
     cpu = tmpl.descriptors
     assert _object_tensors([tmpl], query)[0] is cpu                  # same device: used as is

@@ -43,7 +43,7 @@ def test_empty_table_gives_an_empty_valid_result(tiny_scene, tiny_templates, bui
     from sam6d.data import procedural
     _, img = tiny_scene
     table = procedural.table()
-    from sam6d.onboarding.renderer import render_views
+    from sam6d.render import render_views
     from sam6d.geometry.transforms import look_at_rotation
     eye = np.array([0.3, 0.0, 0.5])
     Rwc = look_at_rotation(-eye, up=[0, 0, 1])

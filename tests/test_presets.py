@@ -51,7 +51,7 @@ def test_unknown_stage_names_list_what_exists():
 
 def test_builtin_segmenter_with_dinov2_descriptor_runs(empty_weights, tiny_scene):
     """Mixing: built-in proposals matched with DINOv2 ViT-S/14 (random weights in the official layout)."""
-    from sam6d.scoring.dinov2 import official_layout
+    from sam6d.description.dinov2 import official_layout
     gen = torch.Generator().manual_seed(0)
     sd = {k: torch.randn(shape, generator=gen) * 0.02 for k, shape in official_layout("vits14").items()}
     torch.save(sd, empty_weights / "dinov2_vits14_pretrain.pth")

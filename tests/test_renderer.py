@@ -5,7 +5,7 @@ import torch
 import trimesh
 
 from sam6d.errors import InputError, RendererUnavailable
-from sam6d.onboarding.renderer import make_renderer, render_views
+from sam6d.render import make_renderer, render_views
 from sam6d.types import ObjectModel
 
 torch.set_num_threads(1)
@@ -237,7 +237,7 @@ def test_rendering_first_then_importing_triton_does_not_crash():
     """triton's LLVM loaded after Mesa's llvmpipe segfaulted the process (timm/torchvision import it)."""
     import subprocess
     import sys
-    code = ("from sam6d.onboarding.renderer import make_renderer\n"
+    code = ("from sam6d.render import make_renderer\n"
             "r = make_renderer('auto'); r.name\n"
             "import torch._dynamo\n"
             "import importlib.util\n"

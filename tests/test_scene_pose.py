@@ -35,7 +35,7 @@ def test_gt_pose_agrees_and_wrong_poses_do_not(renderer, tiny_scene, frame):
 
 
 def test_crop_maps_back_to_the_full_image(renderer, tiny_scene, frame):
-    from sam6d.onboarding.renderer import render_views
+    from sam6d.render import render_views
     obj, g = _gt(tiny_scene, 3)
     r = render_hypotheses(renderer, obj, g.R[None], g.t[None], frame, VerifyConfig(crop_px=128))
     full = render_views(renderer, obj, g.R[None], g.t[None], frame.K, frame.shape[1], frame.shape[0]).mask[0]

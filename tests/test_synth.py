@@ -95,7 +95,7 @@ def test_ground_truth_matches_masks_and_depth(objects, renderer, dataset):
     from scipy import ndimage
 
     from sam6d.io.images import read_depth
-    from sam6d.onboarding.renderer import render_views
+    from sam6d.render import render_views
     cams, gts, infos = (_read(dataset, n) for n in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json"))
     by_id = {o.object_id: o for o in objects}
     n_visible = 0

@@ -88,7 +88,7 @@ def _upright_pose(model: ObjectModel, xy: np.ndarray, yaw: float) -> tuple[np.nd
 def make_demo_images(config: DemoSceneConfig = DemoSceneConfig(), renderer=None,
                      objects: list[ObjectModel] | None = None) -> tuple[list[ObjectModel], list[DemoImage]]:
     """Render ``config.n_images`` cluttered images; returns the target objects and the images."""
-    from ..onboarding.renderer import make_renderer, render_views
+    from ..render import make_renderer, render_views
     renderer = renderer or make_renderer("auto")
     objects = objects or procedural.demo_objects()
     by_id = {o.object_id: o for o in objects}

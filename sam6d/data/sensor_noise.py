@@ -88,10 +88,10 @@ def _focal(K: np.ndarray) -> float:
 def depth_normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(H, W, 3) unit normals of the back-projected depth (camera frame, facing the camera), from
     central differences; zero where a neighbour is missing."""
+    from ..geometry.camera import ray_grid
     H, W = depth.shape
     z = depth.astype(np.float64)
-    u, v = np.meshgrid(np.arange(W), np.arange(H))
-    pts = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)
+    pts = ray_grid(K, H, W) * z[..., None]
     du = np.zeros_like(pts)
     dv = np.zeros_like(pts)
     du[:, 1:-1] = pts[:, 2:] - pts[:, :-2]
@@ -111,9 +111,9 @@ def depth_normals(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 def incidence_cos(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(H, W) cosine between the viewing ray and the surface normal (1 = head-on, NaN = unknown)."""
     H, W = depth.shape
+    from ..geometry.camera import ray_grid
     n = depth_normals(depth, K)
-    u, v = np.meshgrid(np.arange(W), np.arange(H))
-    ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
+    ray = ray_grid(K, H, W)
     ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
     c = -(n * ray).sum(-1)
     return np.where(np.abs(n).sum(-1) > 0, c, np.nan)

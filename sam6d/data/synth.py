@@ -235,9 +235,9 @@ def _specular(depth: np.ndarray, K: np.ndarray, light: np.ndarray, glossy: np.nd
     under a strong highlight."""
     from .sensor_noise import depth_normals
     H, W = depth.shape
+    from ..geometry.camera import ray_grid
     n = depth_normals(depth, K)
-    u, v = np.meshgrid(np.arange(W), np.arange(H))
-    ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((H, W))], -1)
+    ray = ray_grid(K, H, W)
     to_cam = -ray / np.linalg.norm(ray, axis=-1, keepdims=True)
     to_light = -np.asarray(light, np.float64) / np.linalg.norm(light)
     half = to_cam + to_light
@@ -252,7 +252,7 @@ def _specular(depth: np.ndarray, K: np.ndarray, light: np.ndarray, glossy: np.nd
 def render_scene(layout: SceneLayout, config: SynthConfig, renderer, on_image=None) -> list[SynthImage]:
     """``config.images_per_scene`` images of a settled pile with ground truth for its targets
     (``on_image()`` is called after each image, e.g. to advance a progress bar)."""
-    from ..onboarding.renderer import render_views
+    from ..render import render_views
     from .demo_scene import noisy_depth
     rng, K, W, H = layout.rng, config.K(), config.width, config.height
     V = config.images_per_scene
@@ -320,7 +320,7 @@ def synthesize(objects: list[ObjectModel], out_dir: str | Path, config: SynthCon
     """
     from tqdm import tqdm
 
-    from ..onboarding.renderer import make_renderer
+    from ..render import make_renderer
     _check(objects, config)
     require_pybullet()
     renderer = renderer or make_renderer("auto")

@@ -104,7 +104,7 @@ def score_image(dataset, scene_id: int, im_id: int, targets: dict[int, int], est
             if dist_test is None:
                 dist_test = image_distance(depth, img.K)
                 if renderer is None:
-                    from ..onboarding.renderer import make_renderer
+                    from ..render import make_renderer
                     renderer = make_renderer("auto")
             err = _vsd_matrix(dist_test, img.K, cache.render_model(obj_id), R_e, t_e, R_g, t_g, diameter,
                               vsd_delta, renderer, vsd_offset)
@@ -171,7 +171,7 @@ def score_bop19(dataset, results: list[dict], *, metrics=ALL_METRICS, renderer=N
         vsd_convention = "bop-toolkit" if isinstance(dataset, BopDataset) else "opencv"
     vsd_offset = pixel_offset(vsd_convention)
     if "vsd" in metrics and renderer is None:
-        from ..onboarding.renderer import make_renderer
+        from ..render import make_renderer
         renderer = make_renderer("auto")
     by_image: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
     for t in dataset.targets():

@@ -43,9 +43,9 @@ def pixel_offset(convention: str) -> float:
 
 def depth_to_distance(depth: np.ndarray, K: np.ndarray, x0: int = 0, y0: int = 0) -> np.ndarray:
     """(H, W) depth (m, z) -> distance along the ray (m); (x0, y0) = offset of the crop in the image."""
+    from ..geometry.camera import normalized_coordinates
     H, W = depth.shape
-    u = (np.arange(W, dtype=np.float64) + x0 - K[0, 2]) / K[0, 0]
-    v = (np.arange(H, dtype=np.float64) + y0 - K[1, 2]) / K[1, 1]
+    u, v = normalized_coordinates(K, H, W, x0, y0)
     scale = np.sqrt(u[None, :] ** 2 + v[:, None] ** 2 + 1.0)
     return (depth * scale).astype(np.float64)
 
@@ -99,7 +99,7 @@ def render_distance_pair(model: ObjectModel, Rs: np.ndarray, ts: np.ndarray, K: 
     """Render the model at V poses in their common region -> (region, (V, h, w) distance images).
     ``offset`` (px) shifts the rendering's principal point up-left (`PIXEL_CONVENTIONS`); the
     depth -> distance conversion keeps the true K, as the BOP toolkit does."""
-    from ..onboarding.renderer import render_views
+    from ..render import render_views
     x0, x1, y0, y1 = _region(model, Rs, ts, K, W, H)
     if x1 <= x0 or y1 <= y0:
         return (x0, x1, y0, y1), None
@@ -159,7 +159,7 @@ def vsd_error(R_est, t_est, R_gt, t_gt, depth_test: np.ndarray, K: np.ndarray, m
     if not diameter > 0:
         raise InputError(f"diameter must be > 0 metres, got {diameter}")
     if renderer is None:
-        from ..onboarding.renderer import make_renderer
+        from ..render import make_renderer
         renderer = make_renderer("auto")
     K = np.asarray(K, np.float64)
     H, W = depth_test.shape

@@ -1,4 +1,4 @@
-"""Rotations, rigid transforms and pinhole projection (numpy and torch agnostic where cheap)."""
+"""Rotations and rigid transforms (numpy); the pinhole camera is in ``camera.py``."""
 from __future__ import annotations
 
 import numpy as np
@@ -29,31 +29,6 @@ def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     """Geodesic angle between rotations (…, 3, 3) in degrees."""
     c = (np.einsum("...ij,...ij->...", R_a, R_b) - 1) / 2
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
-
-
-def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Camera-frame points (…, 3) to pixel coordinates (…, 2) with the OpenCV convention."""
-    p = points @ np.asarray(K, points.dtype).T
-    return p[..., :2] / np.maximum(p[..., 2:3], 1e-12)
-
-
-def backproject_pixels(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixel columns u (M,), rows v (M,) and depths z (M,) m to camera points (M, 3) float32."""
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], 1).astype(np.float32)
-
-
-def backproject(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-    """Depth (H, W) m to camera points: (H, W, 3), or (M, 3) at ``mask`` pixels."""
-    H, W = depth.shape
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    if mask is not None:
-        v, u = np.nonzero(mask)
-        return backproject_pixels(u, v, depth[v, u], K)
-    u = np.arange(W, dtype=np.float32)[None, :]
-    v = np.arange(H, dtype=np.float32)[:, None]
-    z = depth.astype(np.float32)
-    return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], -1).astype(np.float32)
 
 
 def pose_batch(R, t, what: str = "poses") -> tuple[np.ndarray, np.ndarray]:

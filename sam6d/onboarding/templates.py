@@ -45,7 +45,7 @@ def template_camera(model: ObjectModel, config: OnboardingConfig) -> tuple[np.nd
 
 def render_templates(model: ObjectModel, renderer, config: OnboardingConfig = OnboardingConfig()) -> ObjectTemplates:
     """Render the template views (no descriptors yet)."""
-    from .renderer import render_views
+    from ..render import render_views
     R, t, K = template_camera(model, config)
     out = render_views(renderer, model, R, t, K, config.image_size, config.image_size)
     empty = np.nonzero(~out.mask.any(axis=(1, 2)))[0]
@@ -65,7 +65,7 @@ def _tilt_edge_on_views(model: ObjectModel, renderer, config: OnboardingConfig, 
     x, then y axis that shows the object; R / t of the view become the tilted pose."""
     from ..errors import MeshError
     from ..geometry.transforms import rotation_about_axis
-    from .renderer import render_views
+    from ..render import render_views
     centre = model.center.astype(np.float64)
     dist = config.distance_factor * float(np.linalg.norm(model.vertices - centre, axis=1).max())
     for v in views:
@@ -108,7 +108,7 @@ def onboard(model: ObjectModel, renderer, descriptor, config: OnboardingConfig =
     ``extra_key`` must change whenever what they compute changes (e.g. their config's repr).
     """
     from ..io.validate import check_mesh_units
-    from ..scoring.describe import describe_templates
+    from ..description.describe import describe_templates
     check_mesh_units(model, warn=True)              # before any rendering
     path = None
     if cache_dir is not None:

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ..geometry.mesh_ops import sample_surface_colored
-from ..geometry.transforms import backproject
+from ..geometry.camera import backproject
 from ..types import Detections, ObjectTemplates, Observation, PoseEstimates
 from .icp import FitnessWeights, IcpSchedule, fitness_to_score, icp_point_to_plane, pose_fitness, rotation_from_z
 from .nn_grid import ModelPointGrid

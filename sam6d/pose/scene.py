@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..geometry.transforms import backproject_pixels
+from ..geometry.camera import backproject_pixels
 from ..types import Detections, ObjectTemplates, Observation, PoseEstimates
 from .builtin import BuiltinPoseConfig, BuiltinPoseEstimator, PyramidStage, diverse_top, frame_tensors, \
     prepare_pose_grid
@@ -79,7 +79,7 @@ class Candidates:
 def segment_extents(obs: Observation, det: Detections) -> np.ndarray:
     """(N,) robust 3D extent (m) of each detection: the 5-95 % spread of its back-projected depth,
     the largest of the three axes (0 when it has no depth)."""
-    from ..geometry.transforms import backproject
+    from ..geometry.camera import backproject
     out = np.zeros(len(det))
     for i, m in enumerate(det.masks):
         pts = backproject(obs.depth, obs.K, mask=m & (obs.depth > 0))
@@ -113,7 +113,7 @@ class ScenePoseEstimator:
     @property
     def renderer(self):
         if self._renderer is None:
-            from ..onboarding.renderer import make_renderer
+            from ..render import make_renderer
             self._renderer = make_renderer("auto")
         return self._renderer
 

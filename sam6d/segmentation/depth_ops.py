@@ -78,10 +78,10 @@ def _shift_ok(ok: np.ndarray, step: int) -> np.ndarray:
 
 def backproject_planes(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Depth (H, W) m to channel-first camera points (3, H, W) float32 (fast per-channel maths)."""
+    from ..geometry.camera import normalized_coordinates
     H, W = depth.shape
     z = depth.astype(np.float32)
-    u = (np.arange(W, dtype=np.float32) - np.float32(K[0, 2])) / np.float32(K[0, 0])
-    v = (np.arange(H, dtype=np.float32) - np.float32(K[1, 2])) / np.float32(K[1, 1])
+    u, v = normalized_coordinates(K, H, W, dtype=np.float32)
     return np.stack([z * u[None, :], z * v[:, None], z])
 
 

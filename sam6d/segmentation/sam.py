@@ -141,7 +141,7 @@ def check_sam_state_dict(expected: dict, state_dict, model_type: str, source: st
 def _pixel_stats() -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Sam's non-persistent buffers (not in the checkpoint, build_sam.py): ImageNet mean and std in
     0..255, i.e. 255 x ``IMAGENET_MEAN`` / ``IMAGENET_STD`` (equal to SAM's constants in float32)."""
-    from ..scoring.crops import IMAGENET_MEAN, IMAGENET_STD
+    from ..description.crops import IMAGENET_MEAN, IMAGENET_STD
     return tuple(255 * v for v in IMAGENET_MEAN), tuple(255 * v for v in IMAGENET_STD)
 
 

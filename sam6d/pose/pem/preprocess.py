@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from ...errors import InputError
-from ...geometry.transforms import backproject
-from ...scoring.crops import imagenet_normalize
+from ...geometry.camera import backproject
+from ...description.crops import imagenet_normalize
 from ...types import ObjectTemplates, Observation
 
 __all__ = ["PemInstance", "square_bbox", "resize_choose", "sample_indices", "crop_rgb",

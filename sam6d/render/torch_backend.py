@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from ..types import ObjectModel
-from .renderer import RenderOutput, check_inputs, clip_planes, finish, mesh_arrays
+from .base import RenderOutput, check_inputs, clip_planes, finish, mesh_arrays
 
 __all__ = ["TorchRenderer"]
 

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 from ..errors import InputError
 from ..types import Descriptors
-from .ism import patch_validity
+from .patches import patch_validity
 
 __all__ = ["HandcraftedDescriptorConfig", "HandcraftedDescriptor"]
 
@@ -180,7 +180,7 @@ class HandcraftedDescriptor:
         """
         if crops.ndim != 4 or crops.shape[1] != 3 or masks.shape != (crops.shape[0],) + crops.shape[2:]:
             raise InputError(f"crops must be (N, 3, S, S) and masks (N, S, S); got {tuple(crops.shape)} "
-                             f"and {tuple(masks.shape)}; crop with sam6d.scoring.crops.crop_resize_pad")
+                             f"and {tuple(masks.shape)}; crop with sam6d.description.crops.crop_resize_pad")
         S = crops.shape[-1]
         if crops.shape[-2] != S or S % self.config.patch:
             raise InputError(f"crops must be square with a side divisible by {self.config.patch}, got "

@@ -14,10 +14,11 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import InputError
+from ..geometry.camera import backproject
 from ..types import Descriptors, Detections, ObjectTemplates, Observation, Proposals
 
 __all__ = [
-    "IsmScoreConfig", "patch_validity", "normalize_patches", "semantic_scores", "aggregate_top_k",
+    "IsmScoreConfig", "semantic_scores", "aggregate_top_k",
     "appearance_scores", "visible_ratios", "depth_translation", "project_points_uv", "project_boxes",
     "box_iou", "pairwise_box_iou", "pairwise_mask_iou", "final_scores", "nms_per_object",
     "score_proposals",
@@ -46,17 +47,6 @@ class IsmScoreConfig:
     final_score_threshold: float = 0.0
     official_box_iou: bool = False
     chunk: int = 64
-
-
-def patch_validity(crop_masks: torch.Tensor, patch: int = 14, thresh: float = 0.5) -> torch.Tensor:
-    """(N, S, S) crop masks in [0, 1] -> (N, (S/patch)²) bool: mean of each patch > thresh."""
-    pooled = F.avg_pool2d(crop_masks.float()[:, None], patch, patch)
-    return pooled.flatten(1) > thresh
-
-
-def normalize_patches(raw: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """(N, P, C) raw patch tokens, (N, P) bool -> L2-normalised rows, zero rows where invalid."""
-    return F.normalize(raw * valid[..., None].to(raw.dtype), dim=-1)
 
 
 def semantic_scores(query_global: torch.Tensor, template_global: torch.Tensor) -> torch.Tensor:
@@ -109,11 +99,9 @@ def depth_translation(masks: torch.Tensor, depth: torch.Tensor, K, weight_by_mas
     """
     Q, H, W = masks.shape
     dev = masks.device
-    K = torch.as_tensor(np.asarray(K, np.float64), device=dev)
     d = torch.as_tensor(depth, device=dev).double().reshape(H * W)
-    u = torch.arange(W, device=dev, dtype=torch.float64).repeat(H)
-    v = torch.arange(H, device=dev, dtype=torch.float64).repeat_interleave(W)
-    basis = torch.stack([d * (u - K[0, 2]) / K[0, 0], d * (v - K[1, 2]) / K[1, 1], d, (d > 0).double()], 1)
+    points = backproject(d.reshape(H, W), K).reshape(H * W, 3)
+    basis = torch.cat([points, (d > 0).double()[:, None]], 1)
     if Q == 0:
         return masks.new_zeros((0, 3), dtype=torch.float32)
     if masks.dtype == torch.bool or not weight_by_mask:

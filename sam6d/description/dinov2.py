@@ -15,7 +15,7 @@ Per crop (``__call__(crops, masks)``, the sam6d descriptor interface):
 
 * ImageNet normalisation of the RGB crop with the background (mask < 0.5) set to 0 **in normalised
   space**, which is what the official query path produces (normalise the image, multiply by the
-  mask, crop). Queries and templates go through this same call (``sam6d.scoring.describe``), so
+  mask, crop). Queries and templates go through this same call (``sam6d.description.describe``), so
   both are normalised identically; the official custom demo fed un-normalised templates with a
   black background (spec §9 item 5), which is fixed here.
 * ``x_norm_clstoken`` (the class token after the final LayerNorm) -> ``global_`` (L2-normalised);
@@ -43,7 +43,7 @@ from ..precision import autocast, check_precision
 from ..state_dict import compare_state_dict, read_checkpoint, state_hash
 from ..types import Descriptors
 from .crops import IMAGENET_MEAN, IMAGENET_STD
-from .ism import normalize_patches, patch_validity
+from .patches import normalize_patches, patch_validity
 
 __all__ = ["ARCHS", "Dinov2Arch", "Dinov2Config", "Dinov2Descriptor", "official_layout",
            "convert_official_state_dict", "interpolate_pos_embed", "load_official_state_dict",
@@ -299,7 +299,7 @@ class Dinov2Descriptor:
         if crops.ndim != 4 or crops.shape[1:] != (3, S, S) or masks.shape != (crops.shape[0], S, S):
             raise InputError(f"crops must be (N, 3, {S}, {S}) RGB in [0, 1] and masks (N, {S}, {S}); got "
                              f"{tuple(crops.shape)} and {tuple(masks.shape)}; crop with "
-                             "sam6d.scoring.describe.prepare_crops (size=img_size)")
+                             "sam6d.description.describe.prepare_crops (size=img_size)")
         crops = crops.to(self.device, torch.float32)
         masks = masks.to(self.device, torch.float32)
         n = crops.shape[0]

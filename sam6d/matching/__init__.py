@@ -1,0 +1,1 @@
+"""From descriptors to instances: ISM scores, instance selection, pose de-duplication."""
