@@ -7,8 +7,12 @@ of pem_ops.pt, pem_small.pt and ism_scores.pt, each against the tolerance of vec
 (features and embeddings 1e-5, logits 1e-4, poses 1e-5, pred_t 1e-6 m, indices exact). Where the
 README says a decision is bit-fragile (inverse-CDF sampling), the stored upstream indices are
 injected. Prints one line per stage, last:
-``parity: keys=<k>/462 stages_ok=<a>/<b> max_abs_diff=<e>`` (max over the entry-wise float stages;
-the float64 row/column checksums are checked against their own tolerance but left out of it).
+``parity: keys=<k>/462 stages_ok=<a>/<b> max_abs_diff=<e> train_ok=<c>/<d>`` (max over the entry-wise
+float stages; the float64 row/column checksums are checked against their own tolerance but left out
+of it). ``train_ok`` counts the checks of one official training iteration (pem_train.pt, or the
+pem_train_subset.pt kept in tests/data/vectors; `sam6d.training.golden`): schedule, pose noise,
+labels, per-layer and total loss (rtol 1e-5), every gradient (1e-4), parameters after one Adam
+step (1e-6), BatchNorm buffers.
 """
 from __future__ import annotations
 
@@ -210,6 +214,20 @@ def check_ism(rep: Report, g: dict) -> None:
               g["final_score"], 1e-6)
 
 
+def check_train(vec: Path) -> tuple[int, int]:
+    """One official training iteration (vectors README §6): prints one line per check, returns (passed, checked)."""
+    from sam6d.training.golden import compare_train_step, load_train_vectors, run_train_step
+    try:
+        d = load_train_vectors(vec)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"FAIL {'train: vectors':42s} {exc}")
+        return 0, 1
+    checks = compare_train_step(d, run_train_step(d))
+    for c in checks:
+        print(f"{'ok  ' if c.ok else 'FAIL'} {'train/' + c.name:42s} {c.diff:.2e}  ({c.how})")
+    return sum(c.ok for c in checks), len(checks)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--vectors", type=Path, default=ROOT / "tests" / "data" / "vectors")
@@ -227,10 +245,12 @@ def main(argv: list[str] | None = None) -> int:
     check_ops(rep, load("pem_ops.pt"))
     check_pem_small(rep, load("pem_small.pt"))
     check_ism(rep, load("ism_scores.pt"))
+    train_ok, train_n = check_train(vec)
     n_ok = sum(ok for _, ok, _ in rep.rows)
     diffs = [d for _, _, d in rep.rows if d == d]            # entry-wise stages (not the checksums)
-    print(f"parity: keys={keys}/462 stages_ok={n_ok}/{len(rep.rows)} max_abs_diff={max(diffs):.1e}")
-    return 0 if keys == 462 and n_ok == len(rep.rows) else 1
+    print(f"parity: keys={keys}/462 stages_ok={n_ok}/{len(rep.rows)} max_abs_diff={max(diffs):.1e} "
+          f"train_ok={train_ok}/{train_n}")
+    return 0 if keys == 462 and n_ok == len(rep.rows) and train_ok == train_n else 1
 
 
 if __name__ == "__main__":

@@ -90,7 +90,10 @@ class PositionalEncoding(nn.Module):
         for (radius, nsample), mlp in zip(self.scales, (self.mlp1, self.mlp2)):
             with torch.autocast(pts.device.type, enabled=False):
                 grouped = query_and_group(pts.float(), centres.float(), radius, nsample)   # (B,6,M,ns)
-            feats.append(mlp(grouped.to(pts.dtype)).amax(dim=3))                         # (B,128,M)
+            y = mlp(grouped.to(pts.dtype))                                                # (B,128,M,ns)
+            # max_pool2d, not amax: same values, but the gradient goes to one maximum as in the
+            # official pointnet2 code (amax splits it among ties, which moves the gradients ~1e-4)
+            feats.append(F.max_pool2d(y, kernel_size=(1, y.shape[3])).squeeze(3))       # (B,128,M)
         return self.mlp3(torch.cat(feats, dim=1)).transpose(1, 2)
 
     @staticmethod
