@@ -10,6 +10,21 @@ import time
 from pathlib import Path
 
 
+def stage_options(s) -> None:
+    """--segmenter/--descriptor/--pose/--refiner (help from the backend registries), --set, --config, --plugin."""
+    from .stages import REGISTRIES
+    for stage, reg in REGISTRIES.items():
+        s.add_argument(f"--{stage}", default=None, metavar="NAME",
+                       help=f"override the preset's {reg.kind}: {reg.describe()}" + ("; none" if stage == "refiner" else ""))
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="any pipeline setting, e.g. --set pose.keep_per_object=4 --set detection_threshold=0.5 "
+                        "--set ism.nms_iou=0.25 (repeatable; see docs/ARCHITECTURE.md)")
+    s.add_argument("--config", type=Path, default=None, metavar="FILE",
+                   help="settings from a JSON or TOML file (applied before --set)")
+    s.add_argument("--plugin", action="append", default=[], metavar="MODULE",
+                   help="import MODULE first (it registers more backends); repeatable")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sam6d", description="Zero-shot 6D object pose estimation (SAM-6D).")
     sub = p.add_subparsers(dest="command", required=True)
@@ -24,11 +39,7 @@ def _parser() -> argparse.ArgumentParser:
         s.add_argument("--precision", default="float32", choices=["float32", "bfloat16", "float16", "auto"],
                        help="network precision of weight-based backends (default: float32; auto = bfloat16 "
                             "where the device computes it natively, else float32)")
-        s.add_argument("--segmenter", default=None, help="override the preset's segmenter: builtin, sam, "
-                       "sam-vit-l, sam-vit-b, fastsam, fastsam-s")
-        s.add_argument("--descriptor", default=None, help="override the descriptor: handcrafted, dinov2, "
-                       "dinov2-vits14, ...")
-        s.add_argument("--pose", default=None, help="override the pose estimator: builtin, sam6d")
+        stage_options(s)
 
     s = sub.add_parser("onboard", help="render and describe object templates, cache them")
     s.add_argument("mesh", nargs="+", metavar="PATH[:ID]", help="object meshes, optionally PATH:ID (see run --mesh)")
@@ -61,6 +72,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_synth_parser(sub)
     _add_eval_parsers(sub)
     _add_weights_parser(sub)
+    sub.add_parser("backends", help="the registered backends of every stage (a Markdown table)")
     return p
 
 
@@ -162,12 +174,38 @@ def _stage_overrides(args) -> dict:
     return out
 
 
+def _settings(args) -> list[str]:
+    """--plugin modules imported, then the --config file's and --set settings as KEY=VALUE strings."""
+    import json
+
+    from .config import read_settings
+    from .stages import load_plugin
+    for module in getattr(args, "plugin", None) or []:
+        load_plugin(module)
+    out = []
+    if getattr(args, "config", None) is not None:
+        out += [f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in read_settings(args.config).items()]
+    if getattr(args, "refiner", None):
+        out.append(f"refiner={args.refiner}")
+    return out + list(getattr(args, "set", None) or [])
+
+
+def _pipeline_config(args):
+    """The PipelineConfig the command line asks for (errors for unknown names and options come here)."""
+    from .config import apply_settings, preset
+    return apply_settings(preset(args.preset, **_stage_overrides(args)), _settings(args))
+
+
+def _model(config):
+    from .pipeline import SAM6D
+    return SAM6D(config)
+
+
 def cmd_onboard(args) -> int:
     from tqdm import tqdm
 
     from .io.images import write_rgb
-    from .pipeline import SAM6D
-    model = SAM6D.from_preset(args.preset, **_stage_overrides(args))
+    model = _model(_pipeline_config(args))
     for obj in tqdm(_meshes(args), desc="onboarding"):
         t0 = time.perf_counter()
         tpl = model.onboard(obj, cache_dir=args.out)
@@ -187,37 +225,30 @@ def _contact_sheet(rgb, cols: int = 7, size: int = 128):
     return np.concatenate([np.concatenate(tiles[r:r + cols], 1) for r in range(0, len(tiles), cols)], 0)
 
 
-RUN_FILES = ("detection_ism.json", "detection_pem.json", "vis_ism.png", "vis_pem.png", "detections_coco.json",
-             "sam6d_custom-test.csv")
-
-
 def cmd_run(args) -> int:
-    from .errors import InputError
-    from .io.bop import pose_rows, write_bop_results_csv, write_coco_detections, detection_records
     import numpy as np
 
+    from .errors import InputError
+    from .io.observation import load_observation
     from .io.result_set import staged_output
+    from .io.results import RUN_FILES, write_run_outputs
     from .io.validate import check_depth_scale, check_mesh_units
-    from .pipeline import SAM6D, write_frame_outputs
     out = args.out
     with staged_output(out, RUN_FILES) as stage:     # checks that --out is writable before any work
-        overrides = _stage_overrides(args)
+        model_config = _pipeline_config(args)
         paths, ids = mesh_object_ids(args.mesh, args.object_id)
-        obs = _observation(args)
+        obs = load_observation(args.rgb, args.depth, camera=args.camera, depth_scale=args.depth_scale,
+                               image_id=args.image_id)
         objs = _load_objects(paths, args.units, ids)
         median = float(np.median(obs.depth[obs.depth > 0]))
         for o in objs:                               # before any rendering
             check_mesh_units(o, median)
         check_depth_scale(obs, objs)
-        model = SAM6D.from_preset(args.preset, **overrides)
+        model = _model(model_config)
         templates = [model.onboard(o, cache_dir=args.cache or out / "cache") for o in objs]
         res = model.run(obs, templates)
-        sid, iid, tt = obs.scene_id, obs.image_id, res.total_time
         try:
-            write_frame_outputs(stage, obs, res, templates, vis_threshold=args.vis_threshold)
-            write_coco_detections(stage / "detections_coco.json",
-                                  detection_records(res.instance_detections, sid, iid, tt))
-            write_bop_results_csv(stage / "sam6d_custom-test.csv", pose_rows(res.poses, sid, iid, tt))
+            write_run_outputs(stage, obs, res, templates, vis_threshold=args.vis_threshold)
         except OSError as exc:
             raise InputError(f"could not write the results ({exc.strerror or exc}); {out} keeps its previous "
                              "results: free some disk space or choose another --out") from None
@@ -230,14 +261,6 @@ def cmd_run(args) -> int:
               f"t = [{t_mm[0]:.1f}, {t_mm[1]:.1f}, {t_mm[2]:.1f}] mm")
     print(f"results written to {out}/")
     return 0
-
-
-def _observation(args):
-    from .io.camera import read_camera
-    from .types import Observation
-    K, scale = read_camera(args.camera, image_id=args.image_id)
-    scale = args.depth_scale if args.depth_scale is not None else scale
-    return Observation.from_files(args.rgb, args.depth, K=K, depth_scale=scale, image_id=args.image_id or 0)
 
 
 def cmd_demo(args) -> int:
@@ -315,6 +338,11 @@ def _add_eval_parsers(sub) -> None:
                    help="pixel convention of VSD's renders (default bop-toolkit: AR_VSD as the BOP toolkit and "
                         "leaderboard compute it; opencv: pixel centres at integers)")
     s.add_argument("--no-score", action="store_true", help="only write the result files")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="any pipeline setting, e.g. --set pose.keep_per_object=4 (repeatable)")
+    s.add_argument("--config", type=Path, default=None, metavar="FILE", help="settings from a JSON or TOML file")
+    s.add_argument("--plugin", action="append", default=[], metavar="MODULE",
+                   help="import MODULE first (it registers more backends)")
     s = sub.add_parser("score", help="score a BOP19 results CSV (and COCO detections) against a BOP dataset")
     s.add_argument("--dataset", type=Path, required=True)
     s.add_argument("--split", default="test")
@@ -347,7 +375,7 @@ def cmd_eval(args) -> int:
     paths = run_dataset(ds, args.out, preset=args.preset, objects=args.objects, method=args.method,
                         scenes=args.scenes, workers=args.workers, score=not args.no_score,
                         metrics=tuple(args.metrics), overrides={"device": check_device(args.device)} if args.device else None,
-                        vsd_convention=args.vsd_convention)
+                        vsd_convention=args.vsd_convention, settings=_settings(args) or None)
     print(f"{paths['n_images']} images ({paths['n_run']} run now, {paths['seconds']:.1f}s) -> {paths['csv']}, "
           f"{paths['detections']}")
     if not args.no_score:
@@ -380,6 +408,12 @@ def _add_weights_parser(sub) -> None:
     s = wsub.add_parser("verify", help="check the size and checksum of downloaded checkpoints")
     s.add_argument("names", nargs="*", metavar="NAME", help="names to check (default: every known file)")
     s.add_argument("--dir", "--weights-dir", dest="dir", default=None, help=folder_help)
+
+
+def cmd_backends(args) -> int:
+    from .stages import backend_table
+    print(backend_table())
+    return 0
 
 
 def cmd_weights(args) -> int:
@@ -417,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
     previous = warnings.showwarning
     warnings.showwarning = one_line
     try:
-        return {"onboard": cmd_onboard, "run": cmd_run, "demo": cmd_demo, "synth": cmd_synth, "eval": cmd_eval, "score": cmd_score, "weights": cmd_weights}[args.command](args)
+        return {"onboard": cmd_onboard, "run": cmd_run, "demo": cmd_demo, "synth": cmd_synth, "eval": cmd_eval, "score": cmd_score, "weights": cmd_weights, "backends": cmd_backends}[args.command](args)
     except Sam6dError as exc:
         print(f"sam6d {args.command}: error: {exc}", file=sys.stderr)
         return 2

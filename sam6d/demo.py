@@ -39,7 +39,8 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
     from .io.bop_dataset import BopDataset
     from .geometry.transforms import rotation_angle_deg
     from .io.bop import pose_rows, write_bop_results_csv
-    from .pipeline import SAM6D, write_frame_outputs
+    from .io.results import write_frame_outputs
+    from .pipeline import SAM6D
     from .types import ObjectModel
 
     out = Path(out_dir)

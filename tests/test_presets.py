@@ -19,7 +19,7 @@ def empty_weights(tmp_path, monkeypatch):
 def test_paper_presets_use_sam_or_fastsam_dinov2_and_the_pem():
     for name, seg in (("sam6d-sam", "sam"), ("sam6d-fastsam", "fastsam")):
         cfg = PRESETS[name]
-        assert (cfg.segmenter, cfg.descriptor, cfg.pose) == (seg, "dinov2", "sam6d")
+        assert (cfg.segmenter.name, cfg.descriptor.name, cfg.pose.name) == (seg, "dinov2", "sam6d")
         assert cfg.detection_threshold == 0.2       # the official ISM -> PEM threshold
 
 
@@ -43,7 +43,7 @@ def test_fastsam_stage_names_its_file_or_its_package(empty_weights):
 
 
 def test_unknown_stage_names_list_what_exists():
-    with pytest.raises(InputError, match="available: builtin, sam"):
+    with pytest.raises(InputError, match="available: builtin, fastsam"):
         SAM6D.from_preset("builtin", segmenter="sam2")
     with pytest.raises(InputError, match="dinov2"):
         SAM6D.from_preset("builtin", descriptor="clip")

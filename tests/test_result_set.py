@@ -10,7 +10,7 @@ import time
 import pytest
 
 from sam6d import SAM6D
-from sam6d.cli import RUN_FILES
+from sam6d.io.results import RUN_FILES
 from sam6d.cli import main as cli_main
 from sam6d.errors import InputError
 from sam6d.io import atomic, images

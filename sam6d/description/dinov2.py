@@ -1,4 +1,4 @@
-"""The official ISM descriptor: DINOv2 ViT/14 (spec §6.3), built with timm, official checkpoints.
+"""The official ISM descriptor: DINOv2 ViT/14 (Official: ISM/model/dinov2.py:CustomDINOv2) in timm, official weights.
 
 The network is timm's ``vit_{small,base,large,giant}_patch14_dinov2`` (patch 14, LayerScale, ViT-g
 with the packed SwiGLU MLP) made through ``timm.create_model`` for 224-px input (16x16 = 256 patch
@@ -17,7 +17,7 @@ Per crop (``__call__(crops, masks)``, the sam6d descriptor interface):
   space**, which is what the official query path produces (normalise the image, multiply by the
   mask, crop). Queries and templates go through this same call (``sam6d.description.describe``), so
   both are normalised identically; the official custom demo fed un-normalised templates with a
-  black background (spec §9 item 5), which is fixed here.
+  black background (Official: ISM/run_inference_custom.py:run_inference), which is fixed here.
 * ``x_norm_clstoken`` (the class token after the final LayerNorm) -> ``global_`` (L2-normalised);
   ``x_norm_patchtokens`` (the 256 patch tokens after the final LayerNorm) -> ``patches``.
 * Patch validity as the official code: ``AvgPool2d(14)`` of the 224x224 crop mask > 0.5; invalid
@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Mapping
 
@@ -41,6 +41,7 @@ import torch.nn.functional as F
 from ..errors import InputError
 from ..precision import autocast, check_precision
 from ..state_dict import compare_state_dict, read_checkpoint, state_hash
+from ..stages import Descriptor, StageContext, register_descriptor
 from ..types import Descriptors
 from .crops import IMAGENET_MEAN, IMAGENET_STD
 from .patches import normalize_patches, patch_validity
@@ -233,7 +234,7 @@ def build_dinov2(arch: str, state_dict: Mapping[str, torch.Tensor], img_size: in
     return model.eval().requires_grad_(False)
 
 
-class Dinov2Descriptor:
+class Dinov2Descriptor(Descriptor):
     """Callable ``(crops (N,3,S,S) RGB [0,1] background 0, masks (N,S,S) [0,1]) -> Descriptors``
     with DINOv2: global_ (N, D) unit class tokens, patches (N, (S/14)², D) unit patch tokens (zero
     where invalid), patch_valid (N, (S/14)²). D = 384 / 768 / 1024 / 1536 for s / b / l / g.
@@ -318,3 +319,11 @@ class Dinov2Descriptor:
 
     def __repr__(self) -> str:
         return f"Dinov2Descriptor({self.config!r})"
+
+
+@register_descriptor("dinov2", variants=("vitl14", "vits14", "vitb14", "vitg14"), config=Dinov2Config,
+                     requires="sam6d[dinov2] + DINOv2 checkpoint",
+                     summary="DINOv2 class token and patch tokens through timm (official ISM: ViT-L/14)")
+def _build(context: StageContext, variant: str | None, config: Dinov2Config) -> Dinov2Descriptor:
+    return Dinov2Descriptor(replace(config, arch=str(variant), weights_dir=context.weights_dir,
+                                    precision=context.precision, device=context.device))

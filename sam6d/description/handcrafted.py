@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import InputError
+from ..stages import Descriptor, StageContext, register_descriptor
 from ..types import Descriptors
 from .patches import patch_validity
 
@@ -81,7 +82,7 @@ def _hellinger_centred(h: torch.Tensor, dim: int = -1) -> torch.Tensor:
     return F.normalize(s, dim=dim)
 
 
-class HandcraftedDescriptor:
+class HandcraftedDescriptor(Descriptor):
     """Callable ``(crops (N,3,S,S) RGB [0,1], masks (N,S,S) [0,1]) -> Descriptors``; S = 16 x 14."""
 
     name = "handcrafted"
@@ -200,3 +201,9 @@ class HandcraftedDescriptor:
         valid = patch_validity(masks, self.config.patch, self.config.valid_thresh)
         patches = torch.cat(p) * valid[..., None].to(crops.dtype)
         return Descriptors(torch.cat(g), patches, valid)
+
+
+@register_descriptor("handcrafted", config=HandcraftedDescriptorConfig,
+                     summary="colour, edge-strength and orientation histograms, global + 16x16 patches (no weights)")
+def _build(context: StageContext, variant: str | None, config: HandcraftedDescriptorConfig) -> HandcraftedDescriptor:
+    return HandcraftedDescriptor(config)

@@ -110,21 +110,21 @@ def _onboard(model, dataset: BopDataset, obj_ids: list[int], cache: Path, progre
 
 def _run_image(model, dataset: BopDataset, templates: dict, scene_id: int, im_id: int,
                obj_ids: list[int]) -> dict:
-    from ..io.bop import detection_records, pose_rows
+    from ..io.results import frame_records
     t0 = time.perf_counter()
     obs = dataset.image(scene_id, im_id).observation()
     res = model.run(obs, [templates[o] for o in obj_ids])
     dt = time.perf_counter() - t0          # whole image: reading + all stages (onboarding excluded)
+    poses, dets = frame_records(res, scene_id, im_id, dt)
     rows = [{"obj_id": r["obj_id"], "score": r["score"], "R": r["R"].ravel().tolist(), "t": r["t"].tolist()}
-            for r in pose_rows(res.poses, scene_id, im_id, dt)]
-    dets = detection_records(res.instance_detections, scene_id, im_id, dt)
+            for r in poses]
     return {"v": _JOURNAL_VERSION, "scene_id": scene_id, "im_id": im_id, "time": dt, "poses": rows,
             "detections": dets}
 
 
 def _run_scenes(dataset: BopDataset, out_dir: Path, preset: str, work: dict, progress: bool,
                 model=None, templates: dict | None = None, n_threads: int | None = None,
-                overrides: dict | None = None) -> int:
+                overrides: dict | None = None, settings: list[str] | None = None) -> int:
     """Run the unfinished images of ``work``; returns how many images were run."""
     from tqdm import tqdm
 
@@ -135,7 +135,7 @@ def _run_scenes(dataset: BopDataset, out_dir: Path, preset: str, work: dict, pro
     todo = _todo(out_dir, work)
     if not todo:
         return 0
-    model = model or SAM6D.from_preset(preset, **(overrides or {}))
+    model = model or SAM6D.from_preset(preset, settings=settings, **(overrides or {}))
     if templates is None:
         templates = _onboard(model, dataset, _needed(todo), out_dir / "cache", progress=False)
     for s, i, objs in tqdm(todo, desc="images", disable=not progress, unit="img"):
@@ -144,10 +144,11 @@ def _run_scenes(dataset: BopDataset, out_dir: Path, preset: str, work: dict, pro
 
 
 def _worker(root: str, split: str, split_type: str | None, out_dir: str, preset: str, work: dict,
-            n_threads: int, overrides: dict | None) -> int:
+            n_threads: int, overrides: dict | None, settings: list[str] | None = None) -> int:
     """Process-pool entry: its own dataset reader, pipeline and journal (one per scene)."""
     ds = BopDataset(root, split, split_type)
-    return _run_scenes(ds, Path(out_dir), preset, work, progress=False, n_threads=n_threads, overrides=overrides)
+    return _run_scenes(ds, Path(out_dir), preset, work, progress=False, n_threads=n_threads, overrides=overrides,
+                       settings=settings)
 
 
 def _merge(dataset: BopDataset, out_dir: Path, work: dict, method: str,
@@ -177,10 +178,11 @@ def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: s
                 objects: list[int] | None = None, method: str = "sam6d", scenes: list[int] | None = None,
                 workers: int = 1, progress: bool = True, score: bool = True,
                 metrics: tuple[str, ...] = ("vsd", "mssd", "mspd"), overrides: dict | None = None,
-                vsd_convention: str | None = None) -> dict:
+                vsd_convention: str | None = None, settings: list[str] | None = None) -> dict:
     """Onboard the target objects once (cache OUT/cache), run every unfinished target image, merge the
     journals into the BOP19 CSV and COCO JSON, then score them. ``overrides`` are PipelineConfig
-    fields (e.g. ``{"device": "cuda"}``); a rerun in the same ``out_dir`` must use the same settings.
+    fields (e.g. ``{"device": "cuda"}``), ``settings`` dotted settings (``["pose.keep_per_object=4"]``,
+    see ``sam6d.config.apply_settings``); a rerun in the same ``out_dir`` must use the same ones.
 
     Returns {"csv", "detections", "scores", "report", "plots", "n_images", "n_run", "seconds"}.
     """
@@ -205,14 +207,16 @@ def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: s
     if not work:
         raise InputError(f"no target images in {ds.split_dir} for objects={objects} scenes={scenes}; "
                          "check --objects / the targets file")
-    _check_run_record(out, {"version": _JOURNAL_VERSION, "preset": preset, "method": method,
-                            "dataset": str(ds.root), "split": ds.split_dir.name,
-                            "overrides": repr(sorted((overrides or {}).items()))})
+    record = {"version": _JOURNAL_VERSION, "preset": preset, "method": method, "dataset": str(ds.root),
+              "split": ds.split_dir.name, "overrides": repr(sorted((overrides or {}).items()))}
+    if settings:
+        record["settings"] = list(settings)
+    _check_run_record(out, record)
     t0 = time.perf_counter()
     todo = _todo(out, work)
     n_run = 0
     if todo:
-        model = SAM6D.from_preset(preset, **(overrides or {}))
+        model = SAM6D.from_preset(preset, settings=settings, **(overrides or {}))
         templates = _onboard(model, ds, _needed(todo), out / "cache", progress)   # once, before any worker starts
         pending = {s: work[s] for s in sorted({s for s, _, _ in todo})}
         workers = max(1, min(int(workers), len(pending)))
@@ -223,7 +227,7 @@ def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: s
             threads = max(1, (os.cpu_count() or 1) // workers)
             with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
                 futs = [pool.submit(_worker, str(ds.root), ds.split, ds.split_type, str(out), preset, {s: items},
-                                    threads, overrides) for s, items in pending.items()]
+                                    threads, overrides, settings) for s, items in pending.items()]
                 for f in tqdm(futs, desc="scenes", disable=not progress):
                     n_run += f.result()
     run_s = time.perf_counter() - t0

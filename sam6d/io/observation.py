@@ -15,7 +15,7 @@ __all__ = ["load_observation"]
 
 def load_observation(rgb: str | Path | np.ndarray, depth: str | Path | np.ndarray,
                      camera: str | Path | None = None, K: np.ndarray | None = None,
-                     depth_scale: float | None = None, scene_id: int = 0, image_id: int = 0) -> Observation:
+                     depth_scale: float | None = None, scene_id: int = 0, image_id: int | None = None) -> Observation:
     """Read one RGB-D frame.
 
     ``camera`` (demo camera.json or BOP scene_camera.json, entry ``image_id``) gives K and
@@ -32,4 +32,4 @@ def load_observation(rgb: str | Path | np.ndarray, depth: str | Path | np.ndarra
     scale = depth_scale if depth_scale is not None else (cam_scale if cam_scale is not None else 1.0)
     rgb_img = read_rgb(rgb) if isinstance(rgb, (str, Path)) else rgb
     depth_m = read_depth(depth, depth_scale=scale) if isinstance(depth, (str, Path)) else depth
-    return Observation(rgb=rgb_img, depth=depth_m, K=K, scene_id=int(scene_id), image_id=int(image_id))
+    return Observation(rgb=rgb_img, depth=depth_m, K=K, scene_id=int(scene_id), image_id=int(image_id or 0))

@@ -11,7 +11,7 @@ import numpy as np
 from ..errors import InputError
 
 __all__ = ["validate_observation", "validate_rgb", "validate_depth", "validate_K", "check_mesh_units",
-           "check_depth_scale", "check_run_inputs", "MAX_MEDIAN_DEPTH_M", "MIN_MEDIAN_DEPTH_M",
+           "check_depth_scale", "check_run_inputs", "check_pipeline_inputs", "MAX_MEDIAN_DEPTH_M", "MIN_MEDIAN_DEPTH_M",
            "SENSOR_RANGE_M"]
 
 MAX_MEDIAN_DEPTH_M = 20.0
@@ -187,3 +187,16 @@ def check_run_inputs(observation, templates) -> None:
         if not isinstance(t, ObjectTemplates):
             raise InputError(f"templates[{i}] is a {type(t).__name__}; pass ObjectTemplates from model.onboard(obj)")
     check_depth_scale(observation, [t.object for t in templates])
+
+
+def check_pipeline_inputs(observation, templates) -> dict:
+    """All entry checks of ``SAM6D.run`` (``check_run_inputs``, one object id per object, mesh units
+    against the observed depth) -> {object_id: ObjectTemplates}."""
+    check_run_inputs(observation, templates)
+    by_id = {t.object_id: t for t in templates}
+    if len(by_id) != len(templates):
+        raise InputError("two onboarded objects share an object_id; give each object its own object_id")
+    median = float(np.median(observation.depth[observation.depth > 0]))
+    for t in templates:
+        check_mesh_units(t.object, median)
+    return by_id

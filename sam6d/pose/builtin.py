@@ -15,6 +15,7 @@ import torch
 
 from ..geometry.mesh_ops import sample_surface_colored
 from ..geometry.camera import backproject
+from ..stages import PoseEstimator, StageContext, register_pose_estimator
 from ..types import Detections, ObjectTemplates, Observation, PoseEstimates
 from .icp import FitnessWeights, IcpSchedule, fitness_to_score, icp_point_to_plane, pose_fitness, rotation_from_z
 from .nn_grid import ModelPointGrid
@@ -120,7 +121,7 @@ def frame_tensors(obs: Observation, device: torch.device) -> tuple[torch.Tensor,
     return torch.from_numpy(obs.depth).to(device), torch.from_numpy(obs.K.astype(np.float32)).to(device)
 
 
-class BuiltinPoseEstimator:
+class BuiltinPoseEstimator(PoseEstimator):
     """Pose stage of the ``builtin`` preset. Call with (observation, detections, {object_id: templates})."""
 
     name = "builtin"
@@ -129,9 +130,9 @@ class BuiltinPoseEstimator:
         self.config = config
         self.device = torch.device(device)
 
-    def prepare(self, templates: ObjectTemplates) -> ModelPointGrid:
-        """The object's model point grid (CPU, a zero-copy view of ``templates.extras``), built once."""
-        return prepare_pose_grid(templates, self.config)
+    def prepare(self, templates: ObjectTemplates) -> None:
+        """The object's model point grid, built once into ``templates.extras``."""
+        prepare_pose_grid(templates, self.config)
 
     def __call__(self, obs: Observation, detections: Detections,
                  templates: dict[int, ObjectTemplates]) -> PoseEstimates:
@@ -157,7 +158,7 @@ class BuiltinPoseEstimator:
         """
         cfg = self.config
         diameter = tpl.object.diameter
-        grid = self.prepare(tpl).to(self.device)
+        grid = prepare_pose_grid(tpl, self.config).to(self.device)
         results: list = [None] * len(masks)
         samples, active = [], []
         for d, mask in enumerate(masks):
@@ -208,7 +209,7 @@ class BuiltinPoseEstimator:
                                      self.device)
         if sample is None:
             return int(np.argmax(poses.scores))
-        grid = self.prepare(tpl).to(self.device)
+        grid = prepare_pose_grid(tpl, self.config).to(self.device)
         fit = pose_fitness(torch.from_numpy(poses.R).to(self.device), torch.from_numpy(poses.t).to(self.device),
                            *sample, grid, tpl.object.diameter, *frame_tensors(obs, self.device), self.config.fitness)
         return int(torch.argmax(fit["fitness"]))
@@ -232,3 +233,9 @@ class BuiltinPoseEstimator:
         m_vis = (facing @ pts) / facing.sum(1, keepdim=True).clamp_min(1)
         t = centroid[None] - torch.einsum("hij,hj->hi", R, m_vis)
         return R, t
+
+
+@register_pose_estimator("builtin", config=BuiltinPoseConfig,
+                         summary="template-ICP pyramid on each ISM-selected segment (no weights)")
+def _build(context: StageContext, variant: str | None, config: BuiltinPoseConfig) -> BuiltinPoseEstimator:
+    return BuiltinPoseEstimator(config, device=context.device)

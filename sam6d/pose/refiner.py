@@ -6,6 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..stages import Refiner, StageContext, register_refiner
 from ..types import ObjectTemplates, Observation, PoseEstimates
 from .builtin import BuiltinPoseConfig, frame_tensors, prepare_pose_grid, sampled_observation
 from .icp import FitnessWeights, IcpSchedule, fitness_to_score, icp_point_to_plane, pose_fitness
@@ -20,7 +21,7 @@ class IcpRefinerConfig:
     seed: int = 0
 
 
-class DepthIcpRefiner:
+class DepthIcpRefiner(Refiner):
     """Refine each pose on the back-projected depth inside its detection mask."""
 
     name = "icp"
@@ -55,3 +56,8 @@ class DepthIcpRefiner:
         det_scores = poses.scores / np.maximum(poses.pose_scores, 1e-12)
         return PoseEstimates(poses.object_ids, R_out, t_out, (s_out * det_scores).astype(np.float32),
                              s_out.astype(np.float32), poses.detection_index, poses.masks)
+
+
+@register_refiner("icp", config=IcpRefinerConfig, summary="point-to-plane depth ICP of every pose (no weights)")
+def _build(context: StageContext, variant: str | None, config: IcpRefinerConfig) -> DepthIcpRefiner:
+    return DepthIcpRefiner(config, device=context.device)

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from ..geometry.camera import backproject_pixels
+from ..stages import PoseEstimator, StageContext, register_pose_estimator
 from ..types import Detections, ObjectTemplates, Observation, PoseEstimates
 from .builtin import BuiltinPoseConfig, BuiltinPoseEstimator, PyramidStage, diverse_top, frame_tensors, \
     prepare_pose_grid
@@ -89,7 +90,7 @@ def segment_extents(obs: Observation, det: Detections) -> np.ndarray:
     return out
 
 
-class ScenePoseEstimator:
+class ScenePoseEstimator(PoseEstimator):
     """Pose stage that interprets the whole scene. Call with (observation, detections, {id: templates});
     ``detections`` are every ISM-scored proposal (any score), used as evidence."""
 
@@ -97,12 +98,15 @@ class ScenePoseEstimator:
     interprets_scene = True
 
     def __init__(self, config: ScenePoseConfig = ScenePoseConfig(), device: str | torch.device = "cpu",
-                 confidence: ConfidenceModel = DEFAULT_CONFIDENCE, renderer=None):
+                 confidence: ConfidenceModel = DEFAULT_CONFIDENCE, renderer=None, renderer_provider=None):
+        """``renderer``: the renderer of the verification, or ``renderer_provider()`` makes it on first
+        use (the pipeline's shared one), else ``make_renderer("auto")``."""
         self.config = config
         self.device = torch.device(device)
         self.confidence = confidence
         self._segments = BuiltinPoseEstimator(config.segments, device=device)
         self._renderer = renderer
+        self._renderer_provider = renderer_provider
         self.last_candidates: list[Candidates] = []      # of the last call, for calibration and debugging
         self._ppf_models: dict = {}                      # object content hash -> PpfModel (lookup tables)
 
@@ -112,6 +116,8 @@ class ScenePoseEstimator:
 
     @property
     def renderer(self):
+        if self._renderer is None and self._renderer_provider is not None:
+            self._renderer = self._renderer_provider()
         if self._renderer is None:
             from ..render import make_renderer
             self._renderer = make_renderer("auto")
@@ -243,3 +249,10 @@ class ScenePoseEstimator:
         self.last_candidates = cands
         from .interpret import interpret_scene
         return interpret_scene(cands, templates, frame, self.config, self.confidence)
+
+
+@register_pose_estimator("scene", config=ScenePoseConfig,
+                         summary="PPF + template-ICP hypotheses, render-based verification, calibrated "
+                                 "confidence, scene interpretation (no weights)")
+def _build(context: StageContext, variant: str | None, config: ScenePoseConfig) -> ScenePoseEstimator:
+    return ScenePoseEstimator(config, device=context.device, renderer_provider=context.renderer)

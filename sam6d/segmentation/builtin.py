@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..stages import Segmenter, StageContext, register_segmenter
 from ..types import Observation, Proposals
 from . import depth_ops as ops
 
@@ -134,7 +135,7 @@ class _Maps:
     kernel: np.ndarray
 
 
-class BuiltinSegmenter:
+class BuiltinSegmenter(Segmenter):
     """Observation -> Proposals from depth geometry (plus colour edges), no learned weights."""
 
     name = "builtin"
@@ -351,3 +352,8 @@ class BuiltinSegmenter:
             boxes[k] = (x0, y0, x1, y1)
         return Proposals(masks, boxes, np.clip(scores[order], 0, 1).astype(np.float32))
 
+
+@register_segmenter("builtin", config=BuiltinSegmenterConfig,
+                    summary="RGB-D proposals: support planes, depth/normal/colour edges (no weights)")
+def _build(context: StageContext, variant: str | None, config: BuiltinSegmenterConfig) -> BuiltinSegmenter:
+    return BuiltinSegmenter(config)

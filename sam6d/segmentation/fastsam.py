@@ -5,7 +5,7 @@ checkpoints, with ``ultralytics.YOLO`` and runs its segmentation predictor on ev
 official ``ISM/model/fast_sam.py`` does, with the settings of its config: ``iou`` 0.9, ``conf``
 0.05, ``max_det`` 200, ``imgsz`` 640, low-resolution masks (``retina_masks`` off).
 
-Fixed against the official wrapper (spec §9 item 7):
+Fixed against the official wrapper (Official: ISM/model/fast_sam.py:CustomYOLO.__init__, FastSAM.postprocess_resize):
 
 * ``conf`` is the configured 0.05; the official code overwrites it with 0.25 after reading the
   config, so it keeps fewer proposals than its config says. ``FastSamConfig(conf=0.25)`` gives the
@@ -30,13 +30,14 @@ from __future__ import annotations
 
 import contextlib
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
 from ..precision import autocast, check_precision
+from ..stages import Segmenter, StageContext, register_segmenter
 from ..types import Observation, Proposals
 
 __all__ = ["FastSamConfig", "FastSamSegmenter", "unletterbox_masks", "write_random_checkpoint", "EXTRA"]
@@ -137,7 +138,7 @@ def unletterbox_masks(masks, height: int, width: int, chunk: int = 32):
     return out
 
 
-class FastSamSegmenter:
+class FastSamSegmenter(Segmenter):
     """Observation -> Proposals with FastSAM; the checkpoint is loaded on construction.
 
     Proposals: masks (N, H, W) bool at the image size, boxes (N, 4) xyxy float32 (exclusive max,
@@ -274,3 +275,10 @@ def write_random_checkpoint(path: str | Path, model: str = "FastSAM-s", seed: in
         head.dfl.conv.weight.copy_(torch.arange(16.0).view(1, 16, 1, 1))   # fixed in every YOLOv8
     yolo.save(str(path))
     return {k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}
+
+
+@register_segmenter("fastsam", variants=("x", "s"), config=FastSamConfig, requires="sam6d[fastsam] + FastSAM checkpoint",
+                    summary="FastSAM (ultralytics YOLOv8-seg) proposals with the official settings")
+def _build(context: StageContext, variant: str | None, config: FastSamConfig) -> FastSamSegmenter:
+    return FastSamSegmenter(replace(config, model=f"FastSAM-{variant}", weights_dir=context.weights_dir,
+                                    precision=context.precision, device=context.device))

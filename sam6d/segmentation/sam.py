@@ -1,11 +1,11 @@
-"""Segment Anything (SAM) proposals, as the official SAM-6D ISM makes them (spec §6.1).
+"""Segment Anything (SAM) proposals, as the official SAM-6D ISM makes them.
 
 The model and the automatic mask generator (AMG) come from the ``segment-anything`` package
 (``pip install sam6d[sam]``), used through its public API only: ``sam_model_registry[model_type]``
 builds the network, the official checkpoint (a raw state_dict, ``sam_vit_{h,l,b}_*.pth``) is
 loaded strictly, and ``SamAutomaticMaskGenerator.generate`` produces the masks.
 
-Per observation (what ``ISM/model/sam.py`` does, with spec §9 item 9 fixed):
+Per observation (Official: ISM/model/sam.py:CustomSamAutomaticMaskGenerator.generate_masks, soft masks fixed):
 
 1. the RGB image is resized to ``resize_width`` (640) pixels wide, height
    ``int(640 * H / W)`` (truncated, as the official code), with cv2 bilinear interpolation;
@@ -30,7 +30,7 @@ time, under autocast; the prompt encoder, mask decoder and the AMG's thresholds 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +38,7 @@ import numpy as np
 from ..errors import InputError, name_list
 from ..precision import check_precision
 from ..state_dict import compare_state_dict, read_checkpoint
+from ..stages import Segmenter, StageContext, register_segmenter
 from ..types import Observation, Proposals
 from ..weights import resolve_weights
 
@@ -59,7 +60,7 @@ def _import_segment_anything():
 
 @dataclass(frozen=True)
 class SamSegmenterConfig:
-    """SAM model, checkpoint and the official automatic-mask-generator settings (spec §6.1)."""
+    """SAM model, checkpoint and the official AMG settings (Official: ISM/configs/model/segmentor_model/sam.yaml)."""
 
     model_type: str = "vit_h"                 # "vit_h" (official ISM) | "vit_l" | "vit_b"
     weights: str | Path | None = None         # checkpoint file; None: registry "sam-vit-*" in weights_dir
@@ -221,7 +222,7 @@ def masks_to_size(masks: np.ndarray, height: int, width: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------- segmenter
-class SamSegmenter:
+class SamSegmenter(Segmenter):
     """Observation -> Proposals with Segment Anything's automatic mask generator."""
 
     name = "sam"
@@ -279,3 +280,11 @@ class SamSegmenter:
         order = np.argsort(-scores, kind="stable")
         masks = masks[order]
         return Proposals(masks, mask_boxes(masks), scores[order].astype(np.float32))
+
+
+@register_segmenter("sam", variants=("vit-h", "vit-l", "vit-b"), config=SamSegmenterConfig,
+                    requires="sam6d[sam] + SAM checkpoint",
+                    summary="Segment Anything automatic masks with the official ISM settings")
+def _build(context: StageContext, variant: str | None, config: SamSegmenterConfig) -> SamSegmenter:
+    return SamSegmenter(replace(config, model_type=str(variant).replace("-", "_"), weights_dir=context.weights_dir,
+                                precision=context.precision, device=context.device))

@@ -8,13 +8,14 @@ of ``chunk_size`` instances so memory stays bounded whatever their number.
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 
 from ...errors import InputError
 from ...precision import autocast, check_precision, torch_dtype
+from ...stages import PoseEstimator, StageContext, register_pose_estimator
 from ...types import Detections, ObjectTemplates, Observation, PoseEstimates
 
 EXTRA_KEY = "pem"
@@ -37,7 +38,7 @@ class PemEstimatorConfig:
     seed: int = 1
 
 
-class PemPoseEstimator:
+class PemPoseEstimator(PoseEstimator):
     """Pose stage of the presets that use the official PEM. Call with (observation, detections, {id: templates}).
 
     ``model`` may be given directly (e.g. built from another configuration; with a precision
@@ -199,3 +200,10 @@ def _model_points(templates: ObjectTemplates, n: int, seed: int) -> np.ndarray:
     obj = templates.object
     pts, _ = sample_surface(obj.vertices, obj.faces, n, seed=seed)
     return np.ascontiguousarray(pts, np.float32)
+
+
+@register_pose_estimator("sam6d", config=PemEstimatorConfig, requires="sam6d[pem] + sam-6d-pem-base.pth",
+                         summary="the official SAM-6D Pose Estimation Model (released checkpoint)")
+def _build(context: StageContext, variant: str | None, config: PemEstimatorConfig) -> PemPoseEstimator:
+    return PemPoseEstimator(replace(config, weights_dir=context.weights_dir, precision=context.precision),
+                            device=context.device)
