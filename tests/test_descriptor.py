@@ -134,7 +134,8 @@ def test_crop_resize_pad_bilinear_and_normalisation():
     rows = torch.nonzero(out[0, 0].sum(1) > 0).flatten()
     assert rows.min().item() == 84 and rows.max().item() == 139 and torch.allclose(out[0, 0, 84:140], torch.ones(56, 224))
     near = crop_resize_pad(img.repeat(2, 1, 1, 1), torch.tensor([[10, 10, 50, 20], [0, 0, 100, 50]]), 224, "nearest")
-    # official nearest quirk: float32 reciprocal scale gives a 223 x 55 resize, padded (spec 6.3)
+    # official nearest quirk (Official: ISM/utils/bbox_utils.py:CropResizePad): float32 reciprocal
+    # scale gives a 223 x 55 resize, padded
     assert near.shape == (2, 1, 224, 224) and near[0, 0, 84:139, :223].min() == 1 and near[0, 0].sum() == 223 * 55
     with pytest.raises(InputError):
         crop_resize_pad(img, torch.tensor([[0, 0, 10, 10]]), mode="bicubic")

@@ -27,7 +27,8 @@ def test_object_poses_equal_official(level):
     ours = object_poses(level)
     assert np.abs(ours[:, :3, :3] - ref[:, :3, :3]).max() < 1e-6
     assert np.abs(ours[:, :3, 3] - ref[:, :3, 3] / 1000.0).max() < 1e-6
-    # SAM-6D's template poses: level-2 poses picked by the level-0 index equal level 0 (spec 6.4)
+    # SAM-6D's template poses (Official: ISM/run_inference_custom.py:run_inference): level-2 poses
+    # picked by the level-0 index equal level 0
     if level == 0:
         sel = object_poses(2)[level_indices_in_level2(0)]
         assert np.abs(sel - ours).max() < 1e-4

@@ -79,7 +79,7 @@ def crop_resize_pad(images: torch.Tensor, boxes, size: int = 224, mode: str = "n
 
     images (N, C, H, W) float, or (1, C, H, W) shared by all boxes (no per-box copy of the full
     image); boxes (N, 4) xyxy pixels, exclusive max (the crop is ``[y1:y2, x1:x2]``).
-    mode "nearest" reproduces the official ``CropResizePad`` exactly (spec 6.3);
+    mode "nearest" reproduces the official crop exactly (Official: ISM/utils/bbox_utils.py:CropResizePad);
     "bilinear" is the antialiased variant used by the built-in descriptor.
     Returns (N, C, size, size) in the images' dtype and device.
     """

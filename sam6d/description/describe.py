@@ -2,7 +2,8 @@
 
 Queries (proposals in the observed image) and templates (rendered views) go through the SAME
 preprocessing: square crop of the box (``crop_resize_pad``), background set to 0, RGB in [0, 1].
-(The official custom demo normalised only the query crops, spec 9.5; here any normalisation is the
+(The official custom demo normalised only the query crops, Official:
+ISM/run_inference_custom.py:run_inference; here any normalisation is the
 descriptor's own business, applied identically to both.)
 
 A descriptor is any callable ``(crops (n,3,S,S) float [0,1], masks (n,S,S) float) -> Descriptors``

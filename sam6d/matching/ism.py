@@ -1,4 +1,5 @@
-"""ISM scores (spec 6.5-6.6): pure torch functions shared by every descriptor backend, plus
+"""ISM scores (Official: ISM/model/detector.py:Instance_Segmentation_Model.compute_*_score): pure torch
+functions shared by every descriptor backend, plus
 ``score_proposals`` which turns proposals and their descriptors into ``Detections``.
 
 Every function follows its inputs' device. Values match the official SAM-6D code (see
@@ -249,7 +250,8 @@ def size_ok(proposals: Proposals, config: IsmScoreConfig = IsmScoreConfig()) -> 
 
 def score_proposals(observation: Observation, proposals: Proposals, query: Descriptors,
                     templates: list[ObjectTemplates], config: IsmScoreConfig = IsmScoreConfig()) -> Detections:
-    """Score every proposal against every object's templates and keep the matches (spec 6.5-6.6).
+    """Score every proposal against every object's templates and keep the matches
+    (Official: ISM/model/detector.py:Instance_Segmentation_Model.test_step).
 
     query: descriptors of the N proposals (same order). Each proposal is assigned to the object with
     the best top-k semantic score; its best template (argmax of the raw cosines) gives the

@@ -1,4 +1,8 @@
-"""Loading the released PEM checkpoint (`sam-6d-pem-base.pth`) and MAE ViT-B init weights (spec §2.1).
+"""Loading the released PEM checkpoint (`sam-6d-pem-base.pth`) and MAE ViT-B init weights.
+
+Official: PEM/run_inference_custom.py (`gorilla.solver.load_checkpoint`, strict); written by
+PEM/utils/solver.py:Solver.solve (`gorilla.solver.save_checkpoint`); MAE init in
+PEM/model/feature_extraction.py:ViT_AE.__init__.
 
 The official file is a gorilla training checkpoint `{'meta', 'model', 'optimizer', 'scheduler'}`;
 older or re-saved copies may be `{'state_dict': ...}`, a raw state_dict, or carry DataParallel's

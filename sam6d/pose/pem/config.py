@@ -1,4 +1,5 @@
-"""Architecture and inference constants of the PEM (`PEM/config/base.yaml` plus code constants, spec §1.0)."""
+"""Architecture and inference constants of the PEM (Official: PEM/config/base.yaml, plus constants
+in the code of PEM/model/ and PEM/utils/model_utils.py)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
@@ -43,7 +44,8 @@ class PemConfig:
     focusing_factor: float = 3
     fine_dist_thresh: float = 0.15
     bg_point: float = 100.0
-    official_sparse_offset: bool = True   # reproduce the released SDPT gather off-by-one (spec 1.6.3)
+    # reproduce the released SDPT gather off-by-one (Official: PEM/model/transformer.py:SparseToDenseTransformer)
+    official_sparse_offset: bool = True
 
     @classmethod
     def from_official(cls, cfg: dict[str, Any], **overrides: Any) -> PemConfig:

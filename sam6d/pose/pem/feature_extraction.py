@@ -1,11 +1,13 @@
-"""PEM image features: a timm ViT with a multi-level linear up-sampling head (spec §1.1).
+"""PEM image features: a timm ViT with a multi-level linear up-sampling head (Official:
+PEM/model/feature_extraction.py:ViTEncoder, ViT_AE).
 
 `ViTEncoder.rgb_net` (`ViTAutoEncoder`) holds the official children `vit` (timm `VisionTransformer`
 with its unused 1000-class head) and `output_upscaling` (Linear), so the state_dict keys are the
 official `rgb_net.vit.*` / `rgb_net.output_upscaling.*`.
 
 Images are the PEM crops: (B, 3, 224, 224), **BGR** channel order normalised with the ImageNet RGB
-statistics (spec §0). Pixel indices (`choose`) are flat `row * 224 + col` indices into the crop.
+statistics, as the official inputs (Official: PEM/run_inference_custom.py:_get_template, get_test_data).
+Pixel indices (`choose`) are flat `row * 224 + col` indices into the crop.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Attention and embedding layers of the PEM (official `PEM/model/transformer.py`, spec §1.2-1.3, 1.6.3).
+"""Attention and embedding layers of the PEM (Official: PEM/model/transformer.py, same class names).
 
 Attribute names follow the official state_dict keys. All layers are post-norm (residual, then
 LayerNorm), have no dropout and use `num_heads` heads.
@@ -378,7 +378,8 @@ def gather_tokens(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 
 class SparseToDenseTransformer(nn.Module):
-    """Sparse-to-dense point transformer (spec 1.6.3), shared by both point sets.
+    """Sparse-to-dense point transformer, shared by both point sets
+    (Official: PEM/model/transformer.py:SparseToDenseTransformer).
 
     dense feats (B,1+N,C) with the bg token first; fps_idx (B,S) indexes the N points *without* the
     bg token; embeddings (B,1+S,1+S,C). Sparse tokens = [bg, dense gathered at fps_idx], processed by

@@ -1,4 +1,4 @@
-"""The official SAM-6D Pose Estimation Model (`PEM/model/pose_estimation_model.py`, spec §1).
+"""The official SAM-6D Pose Estimation Model (Official: PEM/model/pose_estimation_model.py:Net).
 
 Units: inputs in metres; inside, points are divided by `radius + 1e-6` (radius = max norm of the
 template points, per object); `init_t` is in those normalised units, `pred_t` in metres.

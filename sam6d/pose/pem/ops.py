@@ -1,6 +1,7 @@
 """Point-cloud ops of the official PEM (pointnet2 CUDA kernels), in pure PyTorch.
 
-Semantics follow the official kernels (spec §3) so the released weights see the same inputs:
+Semantics follow the official kernels (Official: PEM/model/pointnet2/pointnet2_utils.py:
+furthest_point_sample, gather_operation, ball_query, QueryAndGroup) so the released weights see the same inputs:
 farthest point sampling, gather, ball query and grouping, plus the official squared-distance
 expansion. Device and dtype follow the inputs.
 """
@@ -30,8 +31,9 @@ def _check_points(name: str, x: torch.Tensor, dims: int = 3) -> None:
 def pairwise_sq_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Squared distances (B, N, M) between x (B, N, 3) and y (B, M, 3), any matching leading dims.
 
-    Uses the official expansion ``|x|^2 - 2 x.y + |y|^2`` clamped at 0 (bit-compatible with the
-    official ``pairwise_distance``). It loses precision far from the origin (spec §9 item 27);
+    Uses the official expansion ``|x|^2 - 2 x.y + |y|^2`` clamped at 0, bit-compatible with the
+    official function (Official: PEM/utils/model_utils.py:pairwise_distance). It loses precision far
+    from the origin (fp32 squared-distance error ~1e-7 |p|^2);
     that is kept on purpose, the weights were trained with it.
     """
     if x.shape[-1] != y.shape[-1]:

@@ -1,8 +1,9 @@
 """Pose solvers of the official PEM: weighted Procrustes, coarse hypotheses, fine soft-correspondence pose.
 
-All points are in radius-normalised units (spec §1.1); poses map object to camera,
-``p_obs = R p_obj + t``. The math follows the official ``compute_coarse_Rt`` /
-``compute_fine_Rt`` (spec §1.5, §1.6.4, §1.6.5) so the released weights give the same poses;
+All points are in radius-normalised units (Official: PEM/model/feature_extraction.py:ViTEncoder.forward);
+poses map object to camera, ``p_obs = R p_obj + t``. The math follows the official ``compute_coarse_Rt`` /
+``compute_fine_Rt`` / ``weighted_procrustes`` (Official: PEM/utils/model_utils.py) so the released weights give
+the same poses;
 what differs is memory (distance tensors are chunked) and degenerate inputs (no NaN, no crash:
 a ``valid`` flag and a finite fallback pose instead).
 """
@@ -161,7 +162,7 @@ def coarse_pose(logits: torch.Tensor, sparse_pm: torch.Tensor, sparse_po: torch.
                 n_proposal1: int = 6000, n_proposal2: int = 300, *, generator: torch.Generator | None = None,
                 uniforms: torch.Tensor | None = None, sample_idx: torch.Tensor | None = None,
                 return_details: bool = False) -> CoarsePose:
-    """Official coarse hypothesis generation and selection (spec §1.5).
+    """Official coarse hypothesis generation and selection (Official: PEM/utils/model_utils.py:compute_coarse_Rt).
 
     logits (B, N1+1, N2+1) coarse similarity; sparse_pm (B, N1, 3) observed points, sparse_po
     (B or 1, N2, 3) template points, model_pts (B or 1, M, 3) CAD samples, all normalised units.
@@ -236,7 +237,7 @@ def coarse_pose(logits: torch.Tensor, sparse_pm: torch.Tensor, sparse_po: torch.
 
 def fine_pose(logits: torch.Tensor, p1: torch.Tensor, p2: torch.Tensor, model_pts: torch.Tensor,
               dist_thresh: float = 0.15, *, return_details: bool = False) -> FinePose:
-    """Official fine pose and score from soft correspondences (spec §1.6.4, §1.6.5).
+    """Official fine pose and score from soft correspondences (Official: PEM/utils/model_utils.py:compute_fine_Rt).
 
     logits (B, N1+1, N2+1); p1 (B, N1, 3) observed points (normalised, camera frame, not moved by
     the coarse pose), p2 (B or 1, N2, 3) template points, model_pts (B or 1, M, 3) CAD samples.
