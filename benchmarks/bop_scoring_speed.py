@@ -67,7 +67,8 @@ def _objects():
 
 def build(n_images: int, n_est: int, seed: int = 0):
     from sam6d.geometry.transforms import rotation_about_axis
-    from sam6d.io.bop_dataset import BopGt, BopModelInfo
+    from sam6d.io.bop_dataset import BopModelInfo
+    from sam6d.types import GroundTruth
     from sam6d.render import make_renderer
     rng = np.random.default_rng(seed)
     objs = _objects()
@@ -89,7 +90,7 @@ def build(n_images: int, n_est: int, seed: int = 0):
             axis = rng.normal(size=3)
             R = rotation_about_axis(axis / np.linalg.norm(axis), rng.uniform(0, np.pi))
             t = np.array([*xy[k] + rng.normal(0, 0.01, 2), 0.7 + rng.normal(0, 0.02)])
-            gts.append(BopGt(o, R, t, k, 1.0))
+            gts.append(GroundTruth(o, R, t, k, 1.0))
         models = [objs[g.obj_id] for g in gts]
         out = renderer.render(models, np.stack([g.R for g in gts])[None], np.stack([g.t for g in gts])[None],
                               K, 640, 480)

@@ -178,7 +178,8 @@ def bench_fastsam(args) -> list[dict]:
     upper bound."""
     import tempfile
 
-    from sam6d.segmentation.fastsam import FastSamConfig, FastSamSegmenter, write_random_checkpoint
+    from sam6d.segmentation.fastsam import FastSamConfig, FastSamSegmenter
+    from sam6d.testing import write_random_checkpoint
     device = torch.device(args.device)
     obs, width, height = _synthetic_observation(args.fastsam_size)
     rows = []

@@ -35,7 +35,7 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
              min_visib: float = 0.3, echo=print, scene: str = "procedural") -> dict:
     """``scene``: "procedural" (rendered clutter, the default) or "synth" (physics, needs pybullet)."""
     from .errors import InputError
-    from .eval.metrics import mssd
+    from .eval.pose_errors import mssd_errors
     from .io.bop_dataset import BopDataset
     from .geometry.transforms import rotation_angle_deg
     from .io.bop import pose_rows, write_bop_results_csv
@@ -82,7 +82,7 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
             if len(cand) == 0:
                 echo(f"  {obj.label:8s} visib {g.visib_fract:.2f}: not found")
                 continue
-            errs = [mssd(res.poses.R[j], res.poses.t[j], g.R, g.t, obj.points) for j in cand]
+            errs = [mssd_errors(res.poses.R[j], res.poses.t[j], g.R, g.t, obj.points) for j in cand]
             j = cand[int(np.argmin(errs))]
             ok = min(errs) < 0.1 * obj.diameter
             n_found += ok

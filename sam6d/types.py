@@ -265,6 +265,32 @@ class Detections:
 
 
 @dataclass
+class GroundTruth:
+    """One annotated object instance, as BOP's scene_gt + scene_gt_info hold it: object id, pose
+    object -> camera (R (3, 3), t (3,) metres), ``gt_index`` = position in scene_gt, visibility when
+    known; ``mask`` / ``mask_visib`` (H, W) bool (amodal and visible) where the data was made here."""
+
+    obj_id: int
+    R: np.ndarray
+    t: np.ndarray
+    gt_index: int = 0
+    visib_fract: float | None = None
+    px_count_visib: int | None = None
+    bbox_visib: list[int] | None = None
+    mask: np.ndarray | None = None
+    mask_visib: np.ndarray | None = None
+
+    @classmethod
+    def from_masks(cls, obj_id: int, R: np.ndarray, t: np.ndarray, mask: np.ndarray, mask_visib: np.ndarray,
+                   gt_index: int = 0) -> "GroundTruth":
+        """An instance with its masks; the visibility statistics are computed from them (BOP's way)."""
+        from .geometry.boxes import mask_bbox_xywh
+        n_all, n_vis = int(mask.sum()), int(mask_visib.sum())
+        return cls(int(obj_id), R, t, gt_index, n_vis / n_all if n_all else 0.0, n_vis, mask_bbox_xywh(mask_visib),
+                   mask, mask_visib)
+
+
+@dataclass
 class PoseEstimates:
     """6D poses: object_ids (N,), R (N, 3, 3), t (N, 3) metres, scores (N,) in [0, 1] (pose score x
     detection score), pose_scores (N,) the estimator's own score, detection_index (N,) into the

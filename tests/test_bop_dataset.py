@@ -56,7 +56,7 @@ def test_cameras_gt_and_depth_round_trip(tiny):
         np.testing.assert_allclose(im.K, ims[i].K, atol=1e-9)
         assert len(im.gt) == len(ims[i].gt) == 3
         for g, ref in zip(im.gt, ims[i].gt):
-            assert g.obj_id == ref.object_id
+            assert g.obj_id == ref.obj_id and g.gt_index == ref.gt_index
             np.testing.assert_allclose(g.t, ref.t, atol=1e-6)          # written in mm, read in metres
             np.testing.assert_allclose(g.R, ref.R, atol=1e-6)
         d = im.depth()

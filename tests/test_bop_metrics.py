@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from sam6d.errors import InputError
-from sam6d.eval.metrics import mspd, mssd
+from sam6d.testing import mspd_reference as mspd, mssd_reference as mssd
 from sam6d.eval.pose_errors import SymmetricPoints, mspd_errors, mspd_matrix, mssd_errors, mssd_matrix
 from sam6d.eval.symmetry import continuous_steps, symmetry_transforms
 from sam6d.eval.vsd import VSD_TAUS, vsd_error

@@ -10,7 +10,8 @@ from sam6d.errors import InputError
 from sam6d.eval.bop_scoring import greedy_match, score_bop19
 from sam6d.eval.coco_map import score_coco
 from sam6d.geometry.transforms import rotation_about_axis
-from sam6d.io.bop_dataset import BopGt, BopModelInfo, BopTarget
+from sam6d.io.bop_dataset import BopModelInfo, BopTarget
+from sam6d.types import GroundTruth
 from sam6d.io.rle import mask_to_compressed_rle
 
 from test_bop_metrics import box_model, rz
@@ -75,11 +76,11 @@ def make_dataset(width: int = 160) -> FakeDataset:
     """Image (0,0): obj1 x1, obj2 x2 + one obj2 only 5 % visible; image (0,1): obj1 x1. 4 targets."""
     objs = {1: box_model((0.10, 0.06, 0.02), 1), 2: box_model((0.05, 0.04, 0.03), 2)}
     R = rotation_about_axis([1, 0, 0], 0.3)
-    g0 = [BopGt(1, R, np.array([-0.08, 0.0, 0.6]), 0, 0.9),
-          BopGt(2, rz(40), np.array([0.05, 0.03, 0.55]), 1, 0.8),
-          BopGt(2, rz(-30), np.array([0.09, -0.04, 0.65]), 2, 0.5),
-          BopGt(2, rz(10), np.array([0.0, -0.06, 0.7]), 3, 0.05)]
-    g1 = [BopGt(1, rz(75), np.array([0.0, 0.0, 0.5]), 0, 1.0)]
+    g0 = [GroundTruth(1, R, np.array([-0.08, 0.0, 0.6]), 0, 0.9),
+          GroundTruth(2, rz(40), np.array([0.05, 0.03, 0.55]), 1, 0.8),
+          GroundTruth(2, rz(-30), np.array([0.09, -0.04, 0.65]), 2, 0.5),
+          GroundTruth(2, rz(10), np.array([0.0, -0.06, 0.7]), 3, 0.05)]
+    g1 = [GroundTruth(1, rz(75), np.array([0.0, 0.0, 0.5]), 0, 1.0)]
     imgs = [FakeImage(0, 0, K, width, 120, g0), FakeImage(0, 1, K, width, 120, g1)]
     return FakeDataset(objs, imgs, syms={1: [flip_sym()]})
 
@@ -227,7 +228,7 @@ def test_real_bop_folder_ground_truth(tmp_path):
     rows = []
     for i, img in enumerate(images):
         for g in img.gt:
-            rows.append({"scene_id": 0, "im_id": i, "obj_id": g.object_id, "score": 1.0, "R": g.R, "t": g.t,
+            rows.append({"scene_id": 0, "im_id": i, "obj_id": g.obj_id, "score": 1.0, "R": g.R, "t": g.t,
                          "time": 0.25})
     from sam6d.io.bop import read_bop_results_csv, write_bop_results_csv
     rows = read_bop_results_csv(write_bop_results_csv(tmp_path / "sam6d_tiny-test.csv", rows))   # mm round trip
@@ -240,7 +241,7 @@ def test_real_bop_folder_ground_truth(tmp_path):
     s2 = score_bop19(ds, rows[::2], metrics=("mssd", "mspd"), progress=False)
     assert s2["bop19_average_recall"] == pytest.approx(sum(visib[::2]) / sum(visib))
     # box mAP of the visible GT boxes (scene_gt_info bbox_visib) as detections
-    dets = [{"scene_id": 0, "image_id": i, "category_id": g.object_id, "score": 1.0,
+    dets = [{"scene_id": 0, "image_id": i, "category_id": g.obj_id, "score": 1.0,
              "bbox": [float(v) for v in g.bbox_visib]}
             for i, img in enumerate(images) for g in img.gt if g.visib_fract >= 0.1]
     res = score_coco(ds, dets, "bbox")

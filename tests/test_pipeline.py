@@ -7,7 +7,7 @@ import pytest
 from sam6d import SAM6D
 from sam6d.cli import main as cli_main
 from sam6d.errors import InputError
-from sam6d.eval.metrics import mspd, mssd
+from sam6d.testing import mspd_reference as mspd, mssd_reference as mssd
 from sam6d.geometry.transforms import rotation_about_axis
 from sam6d.types import ObjectModel, Observation
 
@@ -30,8 +30,8 @@ def test_pipeline_finds_and_poses_every_instance(tiny_scene, tiny_templates, bui
     res = builtin_model.run(Observation(img.rgb, img.depth, img.K), tiny_templates)
     assert set(res.timings) >= {"segmentation", "matching", "pose"}
     for g in img.gt:
-        obj = next(o for o in objects if o.object_id == g.object_id)
-        cand = np.nonzero(res.poses.object_ids == g.object_id)[0]
+        obj = next(o for o in objects if o.object_id == g.obj_id)
+        cand = np.nonzero(res.poses.object_ids == g.obj_id)[0]
         assert len(cand), f"{obj.label} not found"
         best = min(mssd(res.poses.R[j], res.poses.t[j], g.R, g.t, obj.points) for j in cand)
         assert best < 0.1 * obj.diameter, obj.label

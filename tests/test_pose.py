@@ -2,7 +2,7 @@
 import numpy as np
 import torch
 
-from sam6d.eval.metrics import mssd
+from sam6d.testing import mssd_reference as mssd
 from sam6d.geometry.transforms import rotation_about_axis, rotation_angle_deg
 from sam6d.render import render_views
 from sam6d.pose.builtin import BuiltinPoseEstimator, diverse_top, observed_points, prepare_pose_grid

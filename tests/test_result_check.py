@@ -67,7 +67,7 @@ def test_cli_score_prints_one_line_for_a_bad_csv(tmp_path, capsys):
     objects, images = make_demo_images(cfg)
     write_bop_scene(tmp_path / "tiny", objects, images)
     g = images[0].gt[0]
-    rows = [{"scene_id": 0, "im_id": 0, "obj_id": g.object_id, "score": 1.0, "R": -g.R, "t": g.t, "time": 1.0}]
+    rows = [{"scene_id": 0, "im_id": 0, "obj_id": g.obj_id, "score": 1.0, "R": -g.R, "t": g.t, "time": 1.0}]
     csv = write_bop_results_csv(tmp_path / "sam6d_tiny-test.csv", rows)
     assert main(["score", "--dataset", str(tmp_path / "tiny"), "--results", str(csv), "--metrics", "mssd"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -17,7 +17,7 @@ def frame(tiny_scene):
 def _gt(tiny_scene, object_id):
     objects, image = tiny_scene
     obj = next(o for o in objects if o.object_id == object_id)
-    return obj, next(g for g in image.gt if g.object_id == object_id)
+    return obj, next(g for g in image.gt if g.obj_id == object_id)
 
 
 def test_gt_pose_agrees_and_wrong_poses_do_not(renderer, tiny_scene, frame):
@@ -81,7 +81,7 @@ def test_scene_preset_finds_present_objects_and_not_an_absent_one(tiny_scene, ti
     import trimesh
 
     from sam6d import SAM6D
-    from sam6d.eval.metrics import mssd
+    from sam6d.testing import mssd_reference as mssd
     from sam6d.types import ObjectModel
     objects, image = tiny_scene
     model = SAM6D.from_preset("builtin-scene")
@@ -93,10 +93,10 @@ def test_scene_preset_finds_present_objects_and_not_an_absent_one(tiny_scene, ti
     assert 9 not in set(res.poses.object_ids.tolist())
     by_id = {o.object_id: o for o in objects}
     for g in image.gt:
-        cand = np.nonzero(res.poses.object_ids == g.object_id)[0]
-        assert len(cand), f"object {g.object_id} not found"
-        err = min(mssd(res.poses.R[j], res.poses.t[j], g.R, g.t, by_id[g.object_id].points) for j in cand)
-        assert err < 0.1 * by_id[g.object_id].diameter
+        cand = np.nonzero(res.poses.object_ids == g.obj_id)[0]
+        assert len(cand), f"object {g.obj_id} not found"
+        err = min(mssd(res.poses.R[j], res.poses.t[j], g.R, g.t, by_id[g.obj_id].points) for j in cand)
+        assert err < 0.1 * by_id[g.obj_id].diameter
     # the accepted instances are the result's detections, with their visible masks
     assert len(res.instance_detections) == len(res.poses)
     assert np.all(res.poses.scores >= model.config.pose_threshold)

@@ -42,7 +42,7 @@ def test_score_records_the_convention_default_toolkit_for_bop_datasets(tmp_path)
     cfg = DemoSceneConfig(n_images=1, width=120, height=90, fx=110.0, fy=110.0, seed=3)
     objects, images = make_demo_images(cfg)
     write_bop_scene(tmp_path / "tiny", objects, images)
-    rows = [{"scene_id": 0, "im_id": 0, "obj_id": g.object_id, "score": 1.0, "R": g.R, "t": g.t, "time": 1.0}
+    rows = [{"scene_id": 0, "im_id": 0, "obj_id": g.obj_id, "score": 1.0, "R": g.R, "t": g.t, "time": 1.0}
             for g in images[0].gt]
     csv = write_bop_results_csv(tmp_path / "sam6d_tiny-test.csv", rows)
     ds = BopDataset(tmp_path / "tiny")

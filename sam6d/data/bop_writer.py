@@ -17,20 +17,9 @@ import numpy as np
 
 from ..geometry.boxes import mask_bbox_xywh
 from ..io.bop_dataset import VISIB_MIN
-from ..types import ObjectModel
+from ..types import GroundTruth, ObjectModel
 
-__all__ = ["SynthInstance", "SynthImage", "write_models", "write_scene", "write_targets"]
-
-
-@dataclass
-class SynthInstance:
-    """One annotated instance: pose object -> camera (R (3,3), t (3,) metres) and its masks (H,W) bool."""
-
-    obj_id: int
-    R: np.ndarray
-    t: np.ndarray
-    mask: np.ndarray          # full (amodal) mask, inside the image
-    mask_visib: np.ndarray    # visible mask
+__all__ = ["SynthImage", "write_models", "write_scene", "write_targets"]
 
 
 @dataclass
@@ -40,10 +29,10 @@ class SynthImage:
     rgb: np.ndarray
     depth: np.ndarray
     K: np.ndarray
-    instances: list[SynthInstance]
+    instances: list[GroundTruth]
 
 
-def gt_info(inst: SynthInstance, depth: np.ndarray) -> dict:
+def gt_info(inst: GroundTruth, depth: np.ndarray) -> dict:
     """scene_gt_info.json record: pixel counts, visible fraction and boxes of one instance."""
     n_all = int(inst.mask.sum())
     n_vis = int(inst.mask_visib.sum())

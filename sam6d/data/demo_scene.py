@@ -11,9 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry.boxes import mask_bbox_xywh
 from ..geometry.transforms import look_at_rotation, rotation_about_axis
-from ..types import ObjectModel
+from ..types import GroundTruth, ObjectModel
 from . import procedural
 
 
@@ -32,37 +31,11 @@ class DemoSceneConfig:
 
 
 @dataclass
-class GroundTruthInstance:
-    object_id: int
-    R: np.ndarray          # (3, 3) object -> camera
-    t: np.ndarray          # (3,) metres
-    mask: np.ndarray       # (H, W) bool, full (amodal) mask
-    mask_visib: np.ndarray  # (H, W) bool, visible mask
-
-    @property
-    def px_count_all(self) -> int:
-        return int(self.mask.sum())
-
-    @property
-    def px_count_visib(self) -> int:
-        return int(self.mask_visib.sum())
-
-    @property
-    def visib_fract(self) -> float:
-        return self.px_count_visib / max(self.px_count_all, 1)
-
-    @property
-    def bbox_visib(self) -> list[int]:
-        """[x, y, w, h] of the visible mask; [-1, -1, -1, -1] when not visible."""
-        return mask_bbox_xywh(self.mask_visib)
-
-
-@dataclass
 class DemoImage:
     rgb: np.ndarray
     depth: np.ndarray      # metres, noisy, 1 mm quantised
     K: np.ndarray
-    gt: list[GroundTruthInstance]
+    gt: list[GroundTruth]
 
 
 def _place(rng, footprints: list[float], radius: float = 0.2, tries: int = 500) -> np.ndarray:
@@ -117,9 +90,9 @@ def make_demo_images(config: DemoSceneConfig = DemoSceneConfig(), renderer=None,
         gt = []
         for k, m in enumerate(targets):
             alone = render_views(renderer, m, R_cam[:, k + 1], t_cam[:, k + 1], K, config.width, config.height)
-            gt.append(GroundTruthInstance(m.object_id, R_cam[0, k + 1].astype(np.float32),
-                                          t_cam[0, k + 1].astype(np.float32), alone.mask[0].astype(bool),
-                                          scene.instance[0] == k + 1))
+            gt.append(GroundTruth.from_masks(m.object_id, R_cam[0, k + 1].astype(np.float32),
+                                             t_cam[0, k + 1].astype(np.float32), alone.mask[0].astype(bool),
+                                             scene.instance[0] == k + 1, gt_index=k))
         rgb = np.clip(scene.rgb[0].astype(np.float32) + rng.normal(0, 2.0, scene.rgb[0].shape), 0, 255).astype(np.uint8)
         depth = noisy_depth(scene.depth[0], rng, config.depth_noise_m, config.dropout)
         images.append(DemoImage(rgb, depth, K, gt))
@@ -144,11 +117,9 @@ def write_bop_scene(out_dir: str | Path, objects: list[ObjectModel], images: lis
                     scene_id: int = 0) -> Path:
     """Write the images as BOP scene ``scene_id`` (the ``sam6d synth`` writer: masks, gt_info, models, and
     targets of every scene on disk)."""
-    from .bop_writer import SynthImage, SynthInstance, write_models, write_scene, write_targets
+    from .bop_writer import SynthImage, write_models, write_scene, write_targets
     write_models(out_dir, objects)
-    frames = [SynthImage(img.rgb, img.depth, img.K,
-                         [SynthInstance(g.object_id, g.R, g.t, g.mask, g.mask_visib) for g in img.gt])
-              for img in images]
+    frames = [SynthImage(img.rgb, img.depth, img.K, img.gt) for img in images]
     scene = write_scene(out_dir, scene_id, frames, depth_scale=1.0)    # the demo depth is already 1 mm quantised
     write_targets(out_dir)
     return scene

@@ -24,10 +24,10 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry.transforms import look_at_rotation
-from ..types import ObjectModel
+from ..types import GroundTruth, ObjectModel
 from . import procedural
 from .assets import DISTRACTOR_ASSETS
-from .bop_writer import SynthImage, SynthInstance, write_models, write_scene, write_targets
+from .bop_writer import SynthImage, write_models, write_scene, write_targets
 from .physics import require_pybullet, simulate_pile
 from .sensor_noise import SensorNoiseConfig
 
@@ -288,7 +288,8 @@ def render_scene(layout: SceneLayout, config: SynthConfig, renderer, on_image=No
             depth = noisy_depth(scene.depth[0], rng, config.depth_noise_m, config.dropout)
         else:
             depth = scene.depth[0].astype(np.float32)
-        instances = [SynthInstance(layout.models[k].object_id, R_cam[v, k], t_cam[v, k], full[k - 1][v], inst == k)
+        instances = [GroundTruth.from_masks(layout.models[k].object_id, R_cam[v, k], t_cam[v, k], full[k - 1][v],
+                                             inst == k, gt_index=k - 1)
                      for k in range(1, layout.n_targets + 1)]
         images.append(SynthImage(np.clip(rgb, 0, 255).astype(np.uint8), depth, K, instances))
         if on_image is not None:

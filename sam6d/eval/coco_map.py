@@ -1,7 +1,7 @@
 """COCO mAP@[.5:.95] / AP50 / AP75 of BOP22 detection records with pycocotools.
 
 Ground truth is **modal**: the ``mask_visib`` masks (segm) and ``bbox_visib`` boxes (bbox) of the
-target images (BOP22 defaults to amodal boxes; BopGt carries only visible boxes). GT instances with
+target images (BOP22 defaults to amodal boxes; GroundTruth carries only visible boxes). GT instances with
 visib_fract < 0.1 are marked crowd, so detections of them are neither rewarded nor penalised.
 Image ids are ``scene_id * 1_000_000 + im_id``; category ids are object ids.
 """

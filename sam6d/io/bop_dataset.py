@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..types import ObjectModel, Observation
+from ..types import GroundTruth, ObjectModel, Observation
 from .camera import camera_entry
 
-__all__ = ["BopGt", "BopImage", "BopModelInfo", "BopTarget", "BopDataset", "TARGETS_FILE"]
+__all__ = ["BopImage", "BopModelInfo", "BopTarget", "BopDataset", "TARGETS_FILE"]
 
 TARGETS_FILE = "test_targets_bop19.json"
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
@@ -61,19 +61,6 @@ def _image_size(path: Path) -> tuple[int, int]:
 VISIB_MIN = 0.1
 
 @dataclass
-class BopGt:
-    """One annotated instance: R (3,3) object->camera, t (3,) metres, gt_index = position in scene_gt."""
-
-    obj_id: int
-    R: np.ndarray
-    t: np.ndarray
-    gt_index: int
-    visib_fract: float | None = None
-    px_count_visib: int | None = None
-    bbox_visib: list[int] | None = None
-
-
-@dataclass
 class BopImage:
     """One image of a scene: K (3,3), depth_scale (mm per depth unit), file paths, ground truth."""
 
@@ -85,7 +72,7 @@ class BopImage:
     height: int
     rgb_path: Path | None
     depth_path: Path | None
-    gt: list[BopGt] = field(default_factory=list)
+    gt: list[GroundTruth] = field(default_factory=list)
     mask_dir: Path | None = None
 
     def depth(self) -> np.ndarray:
@@ -264,7 +251,7 @@ class BopDataset:
                 raise InputError(f"scene {scene_id} image {im_id} gt {k} in scene_gt.json is malformed ({e}); "
                                  "expected {obj_id, cam_R_m2c (9), cam_t_m2c (3, mm)}") from e
             inf = info_list[k] if info_list is not None else {}
-            gt.append(BopGt(obj_id=obj_id, R=R, t=t, gt_index=k,
+            gt.append(GroundTruth(obj_id=obj_id, R=R, t=t, gt_index=k,
                             visib_fract=float(inf["visib_fract"]) if "visib_fract" in inf else None,
                             px_count_visib=int(inf["px_count_visib"]) if "px_count_visib" in inf else None,
                             bbox_visib=[int(v) for v in inf["bbox_visib"]] if "bbox_visib" in inf else None))

@@ -40,7 +40,7 @@ from ..precision import autocast, check_precision
 from ..stages import Segmenter, StageContext, register_segmenter
 from ..types import Observation, Proposals
 
-__all__ = ["FastSamConfig", "FastSamSegmenter", "unletterbox_masks", "write_random_checkpoint", "EXTRA"]
+__all__ = ["FastSamConfig", "FastSamSegmenter", "unletterbox_masks", "EXTRA"]
 
 EXTRA = "fastsam"
 _MODELS = ("fastsam-x", "fastsam-s")   # lower-cased config model names = their weights registry names
@@ -208,73 +208,6 @@ class FastSamSegmenter(Segmenter):
             return Proposals.empty(H, W)
         return Proposals(masks.cpu().numpy(), boxes.cpu().numpy().astype(np.float32),
                          scores.cpu().numpy().astype(np.float32))
-
-
-def write_random_checkpoint(path: str | Path, model: str = "FastSAM-s", seed: int = 0) -> dict:
-    """Write an ultralytics checkpoint with FastSAM's layout and random weights (tests, benchmarks).
-
-    The network is ultralytics' bundled ``yolov8{s,x}-seg.yaml`` with one class (FastSAM-x.pt's
-    657 tensors for "FastSAM-x"), saved with ``YOLO.save`` (fp16 module under ``"model"``). The
-    weights are seeded, BatchNorm statistics are set from one synthetic image and the head is
-    biased so that a frame gives a hundred or more proposals (the untrained head's prior would give
-    none); FastSAM-s scores straddle 0.25. Returns the state_dict written (fp16).
-    """
-    import tempfile
-
-    import torch
-    import yaml
-
-    size = {"fastsam-x": "x", "fastsam-s": "s"}[FastSamConfig(model=model).model.lower()]
-    ultralytics = _import_ultralytics()
-    from ultralytics.nn.tasks import yaml_model_load
-
-    d = yaml_model_load(f"yolov8{size}-seg.yaml")
-    cfg = {k: d[k] for k in ("scales", "backbone", "head")}
-    cfg["nc"] = 1
-    with tempfile.TemporaryDirectory() as tmp:
-        yml = Path(tmp) / f"yolov8{size}-seg.yaml"          # ultralytics reads the scale from the name
-        yml.write_text(yaml.safe_dump(cfg))
-        yolo = ultralytics.YOLO(str(yml))
-    g = torch.Generator().manual_seed(seed)
-    rn = lambda t, s: torch.randn(t.shape, generator=g) * s  # noqa: E731
-    net = yolo.model
-    with torch.no_grad():
-        for mod in net.modules():
-            if isinstance(mod, (torch.nn.Conv2d, torch.nn.ConvTranspose2d)):   # the proto upsampler is the latter
-                mod.weight.copy_(rn(mod.weight, (1.0 / mod.weight[0].numel()) ** 0.5))
-                if mod.bias is not None:
-                    mod.bias.copy_(rn(mod.bias, 0.1))
-            elif isinstance(mod, torch.nn.BatchNorm2d):
-                mod.weight.copy_(1 + rn(mod.weight, 0.1))
-                mod.bias.copy_(rn(mod.bias, 0.1))
-            elif list(mod.parameters(recurse=False)):
-                raise RuntimeError(f"write_random_checkpoint: {type(mod).__name__} parameters not randomised")
-        # BatchNorm statistics of a structured image (running averages over one pass): unit-variance
-        # activations at every depth, so the heads see varied features instead of saturated ones
-        bns = [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d)]
-        for bn in bns:
-            bn.reset_running_stats()
-            bn.momentum = None
-        yy, xx = torch.meshgrid(torch.linspace(0, 1, 256), torch.linspace(0, 1, 320), indexing="ij")
-        img = torch.stack([(xx * 7).sin(), ((xx + yy) * 5).cos(), ((xx - yy) * 9).sin() * (yy > 0.5)]) * 0.5 + 0.5
-        net.train()
-        net(img[None])
-        net.eval()
-        for bn in bns:
-            bn.momentum = 0.1
-        head = net.model[-1]
-        for seq in head.cv3:           # class logits around -2.5 (FastSAM-s: scores ~0.08-0.3)
-            seq[-1].bias.fill_(-2.5)
-            seq[-1].weight.mul_(0.05)
-        for seq in head.cv2:           # DFL bins favour short distances: boxes of a few strides
-            seq[-1].bias.copy_((-0.6 * torch.arange(16.0)).repeat(4))
-            seq[-1].weight.mul_(0.2)
-        for seq in head.cv4:           # mask coefficients ~1: masks = mostly the sum of the prototypes (smooth)
-            seq[-1].bias.fill_(1.0)
-            seq[-1].weight.mul_(0.05)
-        head.dfl.conv.weight.copy_(torch.arange(16.0).view(1, 16, 1, 1))   # fixed in every YOLOv8
-    yolo.save(str(path))
-    return {k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}
 
 
 @register_segmenter("fastsam", variants=("x", "s"), config=FastSamConfig, requires="sam6d[fastsam] + FastSAM checkpoint",
