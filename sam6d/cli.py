@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+from .training.cli import _add_train_parser, cmd_train   # light: argparse only until run
+
 
 def stage_options(s) -> None:
     """--segmenter/--descriptor/--pose/--refiner (help from the backend registries), --set, --config, --plugin."""
@@ -72,6 +74,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_synth_parser(sub)
     _add_eval_parsers(sub)
     _add_weights_parser(sub)
+    _add_train_parser(sub)
     sub.add_parser("backends", help="the registered backends of every stage (a Markdown table)")
     return p
 
@@ -232,7 +235,8 @@ def cmd_run(args) -> int:
     from .io.observation import load_observation
     from .io.result_set import staged_output
     from .io.results import RUN_FILES, write_run_outputs
-    from .io.validate import check_depth_scale, check_mesh_units
+    from .checks import check_mesh_units
+    from .io.validate import check_depth_scale
     out = args.out
     with staged_output(out, RUN_FILES) as stage:     # checks that --out is writable before any work
         model_config = _pipeline_config(args)
@@ -451,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
     previous = warnings.showwarning
     warnings.showwarning = one_line
     try:
-        return {"onboard": cmd_onboard, "run": cmd_run, "demo": cmd_demo, "synth": cmd_synth, "eval": cmd_eval, "score": cmd_score, "weights": cmd_weights, "backends": cmd_backends}[args.command](args)
+        return {"onboard": cmd_onboard, "run": cmd_run, "demo": cmd_demo, "synth": cmd_synth, "eval": cmd_eval, "score": cmd_score, "weights": cmd_weights, "backends": cmd_backends, "train": cmd_train}[args.command](args)
     except Sam6dError as exc:
         print(f"sam6d {args.command}: error: {exc}", file=sys.stderr)
         return 2

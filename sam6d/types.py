@@ -88,7 +88,7 @@ class ObjectModel:
                   label: str | None = None, **kwargs) -> "ObjectModel":
         """Load .ply/.obj/.stl/.glb (via trimesh). ``units`` is the file's unit: "mm" or "m"."""
         from .io.mesh import load_mesh
-        from .io.validate import check_mesh_units
+        from .checks import check_mesh_units
         model = load_mesh(path, units=units, object_id=object_id, label=label, **kwargs)
         check_mesh_units(model, warn=True)          # a 0.2 mm object is a mesh in metres read as mm
         return model
@@ -128,7 +128,7 @@ class Observation:
     image_id: int = 0
 
     def __post_init__(self) -> None:
-        from .io.validate import validate_observation
+        from .checks import validate_observation
         self.rgb, self.depth, self.K = validate_observation(self.rgb, self.depth, self.K)
 
     @classmethod

@@ -13,7 +13,8 @@ from PIL import Image
 from pycocotools import mask as mask_utils
 
 from sam6d.errors import InputError, MeshError
-from sam6d.io import atomic, bop, camera, images, mesh, observation, rle, validate
+from sam6d import checks
+from sam6d.io import atomic, bop, camera, images, mesh, observation, rle
 from sam6d.types import Detections, ObjectModel, Observation, PoseEstimates
 
 K_DEMO = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1]])
@@ -139,7 +140,7 @@ def test_validate_observation_normalises():
     rgb = np.full((48, 64), 7, np.uint8)
     d = _depth()
     d[0, 0] = np.nan
-    r, dd, K = validate.validate_observation(rgb, d, K_SMALL.ravel().tolist())
+    r, dd, K = checks.validate_observation(rgb, d, K_SMALL.ravel().tolist())
     assert r.shape == (48, 64, 3) and r.flags.c_contiguous and dd.dtype == np.float32 and dd[0, 0] == 0
     assert K.shape == (3, 3) and K.dtype == np.float64
 
@@ -171,15 +172,15 @@ def _box_model(extent_m: float) -> ObjectModel:
 
 
 def test_check_mesh_units():
-    validate.check_mesh_units(_box_model(0.1), 1.0)
+    checks.check_mesh_units(_box_model(0.1), 1.0)
     with pytest.raises(InputError, match='units="mm"'):
-        validate.check_mesh_units(_box_model(100.0))
+        checks.check_mesh_units(_box_model(100.0))
     with pytest.raises(InputError, match='units="m"'):
-        validate.check_mesh_units(_box_model(1e-4))
+        checks.check_mesh_units(_box_model(1e-4))
     with pytest.raises(InputError, match='units="m"'):
-        validate.check_mesh_units(_box_model(0.003), 5.0)   # 3 m car loaded as mm
+        checks.check_mesh_units(_box_model(0.003), 5.0)   # 3 m car loaded as mm
     with pytest.raises(InputError, match='units="mm"'):
-        validate.check_mesh_units(_box_model(2.0), 0.05)
+        checks.check_mesh_units(_box_model(2.0), 0.05)
 
 
 # ------------------------------------------------------------------ mesh

@@ -13,7 +13,7 @@ _EXPORTS = {
     "images": ["read_rgb", "read_depth", "write_rgb", "write_depth_png"],
     "camera": ["read_camera", "write_camera", "write_scene_camera"],
     "mesh": ["load_mesh", "save_mesh_ply"],
-    "validate": ["validate_observation", "check_mesh_units"],
+    "validate": ["check_depth_scale", "check_run_inputs", "check_pipeline_inputs"],
     "observation": ["load_observation"],
     "rle": ["mask_to_rle", "rle_to_mask", "mask_to_compressed_rle"],
     "bop": ["pose_rows", "write_bop_results_csv", "read_bop_results_csv", "check_result_filename",

@@ -107,7 +107,7 @@ def onboard(model: ObjectModel, renderer, descriptor, config: OnboardingConfig =
     estimator's per-object precomputation, which stores arrays in ``templates.extras``);
     ``extra_key`` must change whenever what they compute changes (e.g. their config's repr).
     """
-    from ..io.validate import check_mesh_units
+    from ..checks import check_mesh_units
     from ..description.describe import describe_templates
     check_mesh_units(model, warn=True)              # before any rendering
     path = None
