@@ -366,16 +366,21 @@ class PemTrainDataset(Dataset):
     def __len__(self) -> int:
         return self.length
 
-    def image_index(self, index: int) -> int:
+    def image_index(self, index: int, epoch: int | None = None) -> int:
         n = len(self.source)
-        g = torch.Generator().manual_seed(item_seed(self.seed, self.epoch.value, -1))
-        if self.length <= n:
-            return int(torch.randperm(n, generator=g)[index])
-        return int(torch.randint(n, (self.length,), generator=g)[index])
+        epoch = self.epoch.value if epoch is None else int(epoch)
+        cached = getattr(self, "_order", None)
+        if cached is None or cached[0] != epoch:           # one draw per epoch (and per worker)
+            g = torch.Generator().manual_seed(item_seed(self.seed, epoch, -1))
+            order = torch.randperm(n, generator=g) if self.length <= n else torch.randint(n, (self.length,), generator=g)
+            self._order = cached = (epoch, order)
+        return int(cached[1][index])
 
-    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        g = torch.Generator().manual_seed(item_seed(self.seed, self.epoch.value, index))
-        img = self.image_index(index)
+    def __getitem__(self, index: int | tuple[int, int]) -> dict[str, torch.Tensor]:
+        """Item `index` of the current epoch, or of epoch e when given `(e, index)` (trainer samplers)."""
+        epoch, index = (int(index[0]), int(index[1])) if isinstance(index, tuple) else (self.epoch.value, int(index))
+        g = torch.Generator().manual_seed(item_seed(self.seed, epoch, index))
+        img = self.image_index(index, epoch)
         for tries in range(self.max_tries):
             sample, reason = make_sample(self.source.image(img), self.source.templates, self.cfg, g)
             if sample is not None:
