@@ -59,12 +59,11 @@ def _make_scenes(preset: str, root: str, scene_ids: list[int], n_scenes: int, im
 def ensure_dataset(preset: str, root: Path, n_scenes: int, images: int, workers: int) -> tuple[Path, bool]:
     """The preset's dataset under ``root`` (made unless a complete one of the same size/seed is there);
     returns (root, made_now)."""
+    import hashlib
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
     from sam6d.data.bop_writer import write_targets
-    import hashlib
-
     from sam6d.data.synth_presets import synth_preset
     cfg = repr(synth_preset(preset, n_scenes=n_scenes, images_per_scene=images, seed=SEED.get(preset, 0)))
     stamp = {"preset": preset, "scenes": n_scenes, "images": images, "seed": SEED.get(preset, 0), "version": 1,

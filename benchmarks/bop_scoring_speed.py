@@ -68,8 +68,8 @@ def _objects():
 def build(n_images: int, n_est: int, seed: int = 0):
     from sam6d.geometry.transforms import rotation_about_axis
     from sam6d.io.bop_dataset import BopModelInfo
-    from sam6d.types import GroundTruth
     from sam6d.render import make_renderer
+    from sam6d.types import GroundTruth
     rng = np.random.default_rng(seed)
     objs = _objects()
     flip = np.eye(4)

@@ -77,7 +77,8 @@ def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent:
                 continue
             gts = [g for g in img.gt if g.obj_id == c.object_id]
             if gts:
-                err = mssd_matrix(c.R, c.t, np.stack([g.R for g in gts]), np.stack([g.t for g in gts]), sps[c.object_id])
+                err = mssd_matrix(c.R, c.t, np.stack([g.R for g in gts]), np.stack([g.t for g in gts]),
+                                  sps[c.object_id])
                 ok = err.min(1) < 0.1 * ds.models[c.object_id].diameter
             else:
                 ok = np.zeros(len(c.R), bool)
@@ -131,7 +132,8 @@ def main() -> None:
     for src in np.unique(cat["source"]):
         s = cat["source"] == src
         print(f"source {src}: {int(s.sum())} hypotheses, {int(cat['correct'][s].sum())} correct, "
-              f"{int((cat['accepted'] & s).sum())} accepted of which {int((cat['accepted'] & s & cat['correct']).sum())} correct")
+              f"{int((cat['accepted'] & s).sum())} accepted of which "
+              f"{int((cat['accepted'] & s & cat['correct']).sum())} correct")
     X = feature_matrix(cat, FEATURES)
     y = cat["correct"].astype(float)
     train = cat["scene"] % 2 == 0

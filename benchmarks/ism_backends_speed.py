@@ -120,6 +120,7 @@ def _synthetic_observation(size: str):
     """Observation of ``_sam_image`` for a "WIDTHxHEIGHT" string: flat 0.7 m depth, 600 px focal length.
     Returns (observation, width, height)."""
     import numpy as np
+
     from sam6d.types import Observation
     width, height = (int(v) for v in size.lower().split("x"))
     K = np.array([[600.0, 0, (width - 1) / 2], [0, 600.0, (height - 1) / 2], [0, 0, 1]])
@@ -128,6 +129,7 @@ def _synthetic_observation(size: str):
 
 def bench_sam(args) -> list[dict]:
     from segment_anything import sam_model_registry
+
     from sam6d.segmentation.sam import SamSegmenter, SamSegmenterConfig
     device = torch.device(args.device)
     obs, width, height = _synthetic_observation(args.sam_size)
@@ -148,11 +150,12 @@ def bench_sam(args) -> list[dict]:
             predictor, enc = seg.generator.predictor, []
             set_image = predictor.set_image
 
-            def timed_set_image(image, *a, **kw):          # the image encoder's share of the call
+            # the image encoder's share of the call
+            def timed_set_image(image, *a, _set_image=set_image, _enc=enc, **kw):
                 t0 = time.perf_counter()
-                set_image(image, *a, **kw)
+                _set_image(image, *a, **kw)
                 _sync(device)
-                enc.append(time.perf_counter() - t0)
+                _enc.append(time.perf_counter() - t0)
             predictor.set_image = timed_set_image
             _sync(device)
             t, c = time.perf_counter(), time.process_time()
@@ -237,7 +240,8 @@ def main(argv=None) -> int:
     g.add_argument("--sam-keep-all", action="store_true", help="no IoU / stability filters (upper bound)")
     g.add_argument("--sam-no-warmup", action="store_true", help="time the first call (saves one call)")
     g = p.add_argument_group("fastsam")
-    g.add_argument("--fastsam-models", nargs="+", default=["FastSAM-s", "FastSAM-x"], choices=["FastSAM-s", "FastSAM-x"])
+    g.add_argument("--fastsam-models", nargs="+", default=["FastSAM-s", "FastSAM-x"],
+                   choices=["FastSAM-s", "FastSAM-x"])
     g.add_argument("--fastsam-precisions", nargs="+", default=["float32"], choices=["float32", "bfloat16", "float16"])
     g.add_argument("--fastsam-imgsz", nargs="+", type=int, default=[640], help="network input long side(s)")
     g.add_argument("--fastsam-size", default="640x480", help="synthetic image WIDTHxHEIGHT")

@@ -24,8 +24,8 @@ def main() -> None:
 
     from sam6d import SAM6D
     from sam6d.data.demo_scene import DemoSceneConfig, make_demo_images
-    from sam6d.onboarding.templates import render_templates
     from sam6d.description.describe import describe_templates
+    from sam6d.onboarding.templates import render_templates
     from sam6d.types import Observation
 
     model = SAM6D.from_preset(args.preset)

@@ -185,8 +185,17 @@ def check_pem_small(rep: Report, d: dict) -> None:
 def check_ism(rep: Report, g: dict) -> None:
     from sam6d.description.crops import crop_resize_pad
     from sam6d.description.patches import normalize_patches, patch_validity
-    from sam6d.matching.ism import (aggregate_top_k, appearance_scores, box_iou, depth_translation, final_scores,
-                                   project_boxes, project_points_uv, semantic_scores, visible_ratios)
+    from sam6d.matching.ism import (
+        aggregate_top_k,
+        appearance_scores,
+        box_iou,
+        depth_translation,
+        final_scores,
+        project_boxes,
+        project_points_uv,
+        semantic_scores,
+        visible_ratios,
+    )
     crops = crop_resize_pad(g["proposal_masks"][:, None], g["proposal_boxes"], 224, "nearest")[:, 0]
     rep.close("ism/query_crop_masks", crops, g["query_crop_masks"], 0.0)
     qv, tv = patch_validity(g["query_crop_masks"]), patch_validity(g["template_crop_masks"].float())

@@ -68,7 +68,8 @@ def _accuracy(model, model32, batch, po, fo, model_pts, obj, device, precision) 
     float32 coarse pose to measure what the precision alone costs there.
     """
     b = {k: v[:8].to(device) for k, v in batch.items()}
-    u = torch.rand(b["pts"].shape[0], 3 * model.config.n_proposal1, generator=torch.Generator().manual_seed(1)).to(device)
+    u = torch.rand(b["pts"].shape[0], 3 * model.config.n_proposal1,
+                   generator=torch.Generator().manual_seed(1)).to(device)
     mp = model_pts.to(device)
     with torch.inference_mode():
         obj32 = model32.prepare_object(po.to(device), fo.to(device))
@@ -162,7 +163,8 @@ def main() -> None:
     for prec in args.precision:
         for n in args.instances:
             r = run("speed", n, prec, args)
-            line = f"pem {prec:8s} instances={n:3d}  {r['per_instance_s']:.3f} s/instance  total {r['total_s']:.2f} s  peak_rss {r['peak_rss_gb']:.2f} GB"
+            line = (f"pem {prec:8s} instances={n:3d}  {r['per_instance_s']:.3f} s/instance  "
+                    f"total {r['total_s']:.2f} s  peak_rss {r['peak_rss_gb']:.2f} GB")
             print(line + (f"  peak_cuda {r['peak_cuda_gb']:.2f} GB" if "peak_cuda_gb" in r else ""), flush=True)
         r = run("templates", 0, prec, args)
         print(f"pem {prec:8s} template features (42 views x 5000 pts -> 2048)  {r['template_features_s']:.2f} s  "

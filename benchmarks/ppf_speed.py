@@ -71,9 +71,9 @@ def main() -> None:
     from sam6d.data import procedural
     from sam6d.data.demo_scene import DemoSceneConfig, make_demo_images
     from sam6d.geometry.mesh_ops import sample_surface
-    from sam6d.render import make_renderer
     from sam6d.pose.ppf import PpfConfig, PpfModel, ppf_hypotheses
     from sam6d.pose.scene_cloud import scene_cloud
+    from sam6d.render import make_renderer
 
     cfg = PpfConfig(skip_flat=args.skip_flat, **({} if args.sampling is None else {"sampling": args.sampling}))
     scene_cfg = DemoSceneConfig(n_images=args.images, instances=(1, 3), n_distractors=3, seed=args.seed)
@@ -85,7 +85,8 @@ def main() -> None:
     models = {}
     for o in objects:
         pts, nrm = sample_surface(o.vertices, o.faces, 20000, seed=0)
-        models[o.object_id], tb = _best_time(lambda: PpfModel.build(pts, nrm, o.diameter, cfg), args.repeats)
+        models[o.object_id], tb = _best_time(lambda pts=pts, nrm=nrm, o=o: PpfModel.build(pts, nrm, o.diameter, cfg),
+                                                  args.repeats)
         m = models[o.object_id]
         size = sum(a.nbytes for a in m.to_arrays().values()) / 2 ** 20
         print(f"build {o.label:8s} diameter {o.diameter:.3f} m: {tb:.3f} s, {len(m.points)} points, "
@@ -97,7 +98,7 @@ def main() -> None:
         for g in im.gt:
             o = next(o for o in objects if o.object_id == g.object_id)
             model = models[o.object_id]
-            (pts, nrm), ts = _best_time(lambda: scene_cloud(im.depth, im.K, cfg.sampling * o.diameter),
+            (pts, nrm), ts = _best_time(lambda im=im, o=o: scene_cloud(im.depth, im.K, cfg.sampling * o.diameter),
                                         args.repeats)
             region = cv2.dilate(g.mask_visib.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
             uv = pts @ im.K.T
@@ -105,14 +106,15 @@ def main() -> None:
             h, w = region.shape
             sel = region[np.clip(uv[:, 1], 0, h - 1), np.clip(uv[:, 0], 0, w - 1)]
             # no detection: drop the table (RANSAC plane inliers facing along its normal), vote on the rest
-            plane, tp = _best_time(lambda: ransac_plane(pts, np.random.default_rng(0), 200, 2000, 0.004, 0.7),
+            plane, tp = _best_time(lambda pts=pts: ransac_plane(pts, np.random.default_rng(0), 200, 2000, 0.004, 0.7),
                                    args.repeats)
             off = (np.abs(pts @ plane.normal + plane.offset) > 0.006) | (np.abs(nrm @ plane.normal) < 0.94)
             for mode in modes:
                 kw = {"mask": dict(ref_mask=sel, pair_mask=sel), "ref-mask": dict(ref_mask=sel),
                       "no-plane": dict(ref_mask=off, pair_mask=off), "full": {}}[mode]
                 reps = 1 if mode == "full" else args.repeats
-                (R, t, v), th = _best_time(lambda: ppf_hypotheses(model, pts, nrm, cfg, **kw), reps)
+                (R, t, v), th = _best_time(
+                    lambda model=model, pts=pts, nrm=nrm, kw=kw: ppf_hypotheses(model, pts, nrm, cfg, **kw), reps)
                 (r1, t1), (rb, tb_) = _errors(R, t, g.R, g.t, o.diameter)
                 ok = "ok" if rb < 10 and tb_ < 0.1 else "MISS"
                 rows.append((mode, th, r1 < 10 and t1 < 0.1, rb < 10 and tb_ < 0.1))

@@ -45,7 +45,8 @@ def main() -> None:
         o.object_id = 100 + k
     objects = (present + extra)[:max(args.counts)]
     print(f"{len(frames)} images, objects present: {len(present)}")
-    print(f"{'preset':16s} " + " ".join(f"{n:>3d} obj" for n in args.counts) + "   (s/image; per stage at the largest count)")
+    print(f"{'preset':16s} " + " ".join(f"{n:>3d} obj" for n in args.counts)
+          + "   (s/image; per stage at the largest count)")
     for name in args.presets:
         model = SAM6D.from_preset(name)
         tpls = [model.onboard(o, cache_dir=ROOT / "out" / "cache") for o in objects]

@@ -8,6 +8,7 @@ count (full per-sample processing: 2048 observed / 5000 template points, colour 
 A training step is forward + loss + backward + Adam on --batch samples after one warm-up step.
 Last line: ``train_speed: device=<d> model=<m> data_sps=<main>,<w workers>... step_sps=<s>``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,8 +26,10 @@ sys.path.insert(0, str(ROOT))
 def _make_data(folder: Path) -> Path:
     from sam6d.data import procedural
     from sam6d.data.synth import SynthConfig, synthesize
-    synthesize([procedural.toolbox(1)], folder, SynthConfig(n_scenes=2, images_per_scene=4, split="train_pbr"),
-               progress=False)
+
+    synthesize(
+        [procedural.toolbox(1)], folder, SynthConfig(n_scenes=2, images_per_scene=4, split="train_pbr"), progress=False
+    )
     return folder
 
 
@@ -66,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             dl = DataLoader(ds, batch_size=1, num_workers=w, worker_init_fn=lambda _: torch.set_num_threads(1))
             it = iter(dl)
-            next(it)                                  # workers started
+            next(it)  # workers started
             t = time.perf_counter()
             for _ in range(n - 1):
                 next(it)
@@ -77,9 +80,15 @@ def main(argv: list[str] | None = None) -> int:
     net = build_model(cfg).to(dev).train()
     loss_fn = PemLoss()
     opt = build_optimizer(net.parameters())
-    batches = [torch.utils.data.default_collate([ds[i * args.batch + k] for k in range(args.batch)])
-               for i in range(args.steps + 1)]
-    ctx = torch.autocast(dev.type, dtype=torch.bfloat16) if args.amp == "bf16" else torch.autocast(dev.type, enabled=False)
+    batches = [
+        torch.utils.data.default_collate([ds[i * args.batch + k] for k in range(args.batch)])
+        for i in range(args.steps + 1)
+    ]
+    ctx = (
+        torch.autocast(dev.type, dtype=torch.bfloat16)
+        if args.amp == "bf16"
+        else torch.autocast(dev.type, enabled=False)
+    )
     times = []
     for i, b in enumerate(batches):
         b = {k: v.to(dev) for k, v in b.items() if k != "n_replaced"}
@@ -97,8 +106,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"step {i}: {times[-1]:.2f} s, loss {float(lo.loss):.3f}")
     step_sps = args.batch / (sum(times[1:]) / max(1, len(times) - 1))
     mem = f" peak_mem={torch.cuda.max_memory_allocated() / 2**30:.1f}GiB" if dev.type == "cuda" else ""
-    print(f"train_speed: device={dev.type} threads={torch.get_num_threads()} model={args.model} batch={args.batch} "
-          f"data_sps={','.join(f'{w}w:{r:.2f}' for w, r in zip(args.workers, rates))} step_sps={step_sps:.3f}{mem}")
+    print(
+        f"train_speed: device={dev.type} threads={torch.get_num_threads()} model={args.model} batch={args.batch} "
+        f"data_sps={','.join(f'{w}w:{r:.2f}' for w, r in zip(args.workers, rates))} step_sps={step_sps:.3f}{mem}"
+    )
     return 0
 
 

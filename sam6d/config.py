@@ -169,7 +169,8 @@ def read_settings(path: str | Path) -> dict[str, Any]:
             try:
                 import tomllib
             except ImportError:  # Python 3.10
-                raise InputError(f"reading TOML ('{p}') needs Python 3.11 or later; write the settings as JSON") from None
+                raise InputError(f"reading TOML ('{p}') needs Python 3.11 or later; "
+                                 "write the settings as JSON") from None
             data = tomllib.loads(p.read_text())
         else:
             data = json.loads(p.read_text())

@@ -36,9 +36,9 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
     """``scene``: "procedural" (rendered clutter, the default) or "synth" (physics, needs pybullet)."""
     from .errors import InputError
     from .eval.pose_errors import mssd_errors
-    from .io.bop_dataset import BopDataset
     from .geometry.transforms import rotation_angle_deg
     from .io.bop import pose_rows, write_bop_results_csv
+    from .io.bop_dataset import BopDataset
     from .io.results import write_frame_outputs
     from .pipeline import SAM6D
     from .types import ObjectModel
@@ -86,9 +86,11 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
             j = cand[int(np.argmin(errs))]
             ok = min(errs) < 0.1 * obj.diameter
             n_found += ok
-            echo(f"  {obj.label:8s} visib {g.visib_fract:.2f}: rot err {float(rotation_angle_deg(res.poses.R[j], g.R)):6.2f} deg, "
+            echo(f"  {obj.label:8s} visib {g.visib_fract:.2f}: "
+                 f"rot err {float(rotation_angle_deg(res.poses.R[j], g.R)):6.2f} deg, "
                  f"trans err {np.linalg.norm(res.poses.t[j] - g.t) * 1000:6.1f} mm, "
-                 f"mssd {min(errs) / obj.diameter:.3f} x diam, score {res.poses.scores[j]:.2f} {'ok' if ok else 'MISS'}")
+                 f"mssd {min(errs) / obj.diameter:.3f} x diam, score {res.poses.scores[j]:.2f} "
+                 f"{'ok' if ok else 'MISS'}")
         sid, iid = frame.scene_id, frame.im_id
         rows += pose_rows(res.poses, scene_id=sid, im_id=iid, time_s=res.total_time)
         write_frame_outputs(out, obs, res, templates, suffix=f"_{i:06d}")

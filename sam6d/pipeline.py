@@ -66,7 +66,7 @@ class SAM6D:
         self.refiner = REFINERS.build(config.refiner, context) if config.refiner is not None else None
 
     @classmethod
-    def from_preset(cls, name: str = "builtin", settings: list[str] | dict | None = None, **overrides) -> "SAM6D":
+    def from_preset(cls, name: str = "builtin", settings: list[str] | dict | None = None, **overrides) -> SAM6D:
         """The named preset with fields overridden (``device="cuda"``) and dotted ``settings`` applied
         (``["pose.iterations=20"]``, see :func:`sam6d.config.apply_settings`)."""
         config = preset(name, **overrides)

@@ -20,7 +20,7 @@ _BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")    # x86 /proc/cpuinfo flags of na
 _warned_slow_bf16 = False
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _cpuinfo_flags() -> frozenset[str]:
     """The CPU feature flags of /proc/cpuinfo ("flags" on x86, "Features" on arm64); empty if unreadable."""
     try:

@@ -23,9 +23,10 @@ import dataclasses
 import importlib
 import json
 import pkgutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -114,7 +115,7 @@ class StageSpec:
     options: tuple[tuple[str, Any], ...] = ()
 
     @classmethod
-    def of(cls, value: "StageSpec | str | dict") -> "StageSpec":
+    def of(cls, value: StageSpec | str | dict) -> StageSpec:
         """A spec from a name, a {"name": ..., option: value} mapping, or a spec."""
         if isinstance(value, StageSpec):
             return value
@@ -126,7 +127,7 @@ class StageSpec:
             return cls(value["name"]).with_options(**opts)
         raise InputError(f"a stage is a backend name or {{'name': ..., option: value}}, got {value!r}")
 
-    def with_options(self, **options: Any) -> "StageSpec":
+    def with_options(self, **options: Any) -> StageSpec:
         merged = dict(self.options)
         merged.update(options)
         return StageSpec(self.name, tuple(sorted(merged.items())))
@@ -190,7 +191,7 @@ class Backend:
 
     kind: str
     name: str
-    build: Callable[[StageContext, "str | None", Any], Any]
+    build: Callable[[StageContext, str | None, Any], Any]
     variants: tuple[str, ...] = ()
     default_variant: str | None = None
     config: type | None = None

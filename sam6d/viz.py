@@ -54,7 +54,7 @@ def draw_poses(rgb: np.ndarray, poses: PoseEstimates, templates: dict[int, Objec
         obj = templates[int(poses.object_ids[i])].object
         R, t = poses.R[i].astype(np.float64), poses.t[i].astype(np.float64)
 
-        def proj(p):
+        def proj(p, R=R, t=t):
             q = (p @ R.T + t) @ K.T
             return (q[:, :2] / np.maximum(q[:, 2:3], 1e-9)).round().astype(int)
         col = tuple(int(c) for c in colors[i])

@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 
 from sam6d.errors import InputError
-from sam6d.testing import mspd_reference as mspd, mssd_reference as mssd
 from sam6d.eval.pose_errors import SymmetricPoints, mspd_errors, mspd_matrix, mssd_errors, mssd_matrix
 from sam6d.eval.symmetry import continuous_steps, symmetry_transforms
 from sam6d.eval.vsd import VSD_TAUS, vsd_error
 from sam6d.geometry.transforms import rotation_about_axis
+from sam6d.testing import mspd_reference as mspd
+from sam6d.testing import mssd_reference as mssd
 from sam6d.types import ObjectModel
 
 K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])

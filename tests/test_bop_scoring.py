@@ -5,16 +5,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+from test_bop_metrics import box_model, rz
 
 from sam6d.errors import InputError
 from sam6d.eval.bop_scoring import greedy_match, score_bop19
 from sam6d.eval.coco_map import score_coco
 from sam6d.geometry.transforms import rotation_about_axis
 from sam6d.io.bop_dataset import BopModelInfo, BopTarget
-from sam6d.types import GroundTruth
 from sam6d.io.rle import mask_to_compressed_rle
-
-from test_bop_metrics import box_model, rz
+from sam6d.types import GroundTruth
 
 K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
 

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from sam6d.errors import InputError
-from sam6d.description.handcrafted import HandcraftedDescriptor
 from sam6d.description.crops import IMAGENET_MEAN, IMAGENET_STD, crop_resize_pad, imagenet_normalize
 from sam6d.description.describe import describe_crops, describe_templates, mask_boxes
+from sam6d.description.handcrafted import HandcraftedDescriptor
 from sam6d.description.patches import patch_validity
+from sam6d.errors import InputError
 from sam6d.matching.ism import appearance_scores, semantic_scores
 
 
@@ -132,7 +132,8 @@ def test_crop_resize_pad_bilinear_and_normalisation():
     out = crop_resize_pad(img, torch.tensor([[10, 10, 50, 20]]), 224, "bilinear")
     assert out.shape == (1, 1, 224, 224)
     rows = torch.nonzero(out[0, 0].sum(1) > 0).flatten()
-    assert rows.min().item() == 84 and rows.max().item() == 139 and torch.allclose(out[0, 0, 84:140], torch.ones(56, 224))
+    assert (rows.min().item() == 84 and rows.max().item() == 139
+            and torch.allclose(out[0, 0, 84:140], torch.ones(56, 224)))
     near = crop_resize_pad(img.repeat(2, 1, 1, 1), torch.tensor([[10, 10, 50, 20], [0, 0, 100, 50]]), 224, "nearest")
     # official nearest quirk (Official: ISM/utils/bbox_utils.py:CropResizePad): float32 reciprocal
     # scale gives a 223 x 55 resize, padded

@@ -15,8 +15,15 @@ from sam6d.weights import WeightsMissing
 
 pytest.importorskip("timm")
 
-from sam6d.description.dinov2 import (ARCHS, Dinov2Config, Dinov2Descriptor, build_dinov2,  # noqa: E402
-                                  convert_official_state_dict, interpolate_pos_embed, official_layout)
+from sam6d.description.dinov2 import (  # noqa: E402
+    ARCHS,
+    Dinov2Config,
+    Dinov2Descriptor,
+    build_dinov2,
+    convert_official_state_dict,
+    interpolate_pos_embed,
+    official_layout,
+)
 
 KEYS = Path(__file__).resolve().parent / "data" / "keys" / "dinov2_vitl14_keys.tsv"
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)

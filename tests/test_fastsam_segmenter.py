@@ -16,8 +16,7 @@ import torch
 os.environ.setdefault("YOLO_CONFIG_DIR", str(Path(tempfile.gettempdir()) / "sam6d-tests-ultralytics"))
 
 from sam6d.errors import InputError  # noqa: E402
-from sam6d.segmentation.fastsam import (FastSamConfig, FastSamSegmenter, _import_ultralytics,  # noqa: E402
-                                        unletterbox_masks)
+from sam6d.segmentation.fastsam import FastSamConfig, FastSamSegmenter, _import_ultralytics, unletterbox_masks  # noqa: E402
 from sam6d.testing import write_random_checkpoint  # noqa: E402
 from sam6d.types import Observation, Proposals  # noqa: E402
 from sam6d.weights import WeightsMissing  # noqa: E402

@@ -10,8 +10,19 @@ import torch
 from sam6d.description.crops import crop_resize_pad
 from sam6d.description.patches import normalize_patches, patch_validity
 from sam6d.matching.ism import (
-    IsmScoreConfig, aggregate_top_k, appearance_scores, box_iou, depth_translation, final_scores,
-    nms_per_object, project_boxes, project_points_uv, score_proposals, semantic_scores, visible_ratios)
+    IsmScoreConfig,
+    aggregate_top_k,
+    appearance_scores,
+    box_iou,
+    depth_translation,
+    final_scores,
+    nms_per_object,
+    project_boxes,
+    project_points_uv,
+    score_proposals,
+    semantic_scores,
+    visible_ratios,
+)
 from sam6d.types import Descriptors, ObjectModel, ObjectTemplates, Observation, Proposals
 
 VEC = Path(__file__).resolve().parent / "data" / "vectors" / "ism_scores.pt"

@@ -9,8 +9,13 @@ import pytest
 import torch
 
 from sam6d.errors import InputError
-from sam6d.pose.pem.checkpoint import (check_state_dict, load_mae_weights, load_pem_checkpoint,
-                                       official_state_dict, resize_pos_embed)
+from sam6d.pose.pem.checkpoint import (
+    check_state_dict,
+    load_mae_weights,
+    load_pem_checkpoint,
+    official_state_dict,
+    resize_pos_embed,
+)
 from sam6d.pose.pem.feature_extraction import ViTEncoder
 from sam6d.pose.pem.model import PemConfig, build_pem
 
@@ -118,7 +123,8 @@ def test_bad_keys_raise_input_error_naming_them(small, tmp_path):
         load_pem_checkpoint(extra, model=model)
 
     shaped = dict(sd, **{key: torch.zeros(5, 5)})
-    with pytest.raises(InputError, match=r"1 mis-shaped: geo_embedding.proj_d.weight \(model \(32, 32\), file \(5, 5\)\)"):
+    with pytest.raises(InputError,
+                       match=r"1 mis-shaped: geo_embedding.proj_d.weight \(model \(32, 32\), file \(5, 5\)\)"):
         load_pem_checkpoint(shaped, model=model)
 
     many = {k: v for i, (k, v) in enumerate(sd.items()) if i % 9 or k in HEAD}

@@ -8,9 +8,15 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from sam6d.pose.pem.layers import (GeometricStructureEmbedding, GeometricTransformer, LinearAttention,
-                                   MultiHeadAttention, RPEMultiHeadAttention, SinusoidalPositionalEmbedding,
-                                   SparseToDenseTransformer)
+from sam6d.pose.pem.layers import (
+    GeometricStructureEmbedding,
+    GeometricTransformer,
+    LinearAttention,
+    MultiHeadAttention,
+    RPEMultiHeadAttention,
+    SinusoidalPositionalEmbedding,
+    SparseToDenseTransformer,
+)
 
 KEYS_TSV = Path(__file__).resolve().parent / "data" / "keys" / "pem_state_dict.tsv"
 
@@ -73,7 +79,8 @@ def test_geometric_embedding_matches_official(pem_small, s):
     real = ours - emb[:, :, 0].double() + pem_small[f"geo_{s}_emb_col0"].double()
     torch.testing.assert_close(real[:, 1:], ref_sum[:, 1:], atol=1e-4, rtol=0)
     torch.testing.assert_close(ours, ref_sum, atol=1e-3, rtol=0)
-    assert abs(emb.double().sum().item() - pem_small[f"geo_{s}_emb_sum_f64"]) < 1e-6 * abs(pem_small[f"geo_{s}_emb_sum_f64"])
+    ref_emb_sum = pem_small[f"geo_{s}_emb_sum_f64"]
+    assert abs(emb.double().sum().item() - ref_emb_sum) < 1e-6 * abs(ref_emb_sum)
 
 
 def test_geometric_embedding_chunking_is_exact(pem_small):

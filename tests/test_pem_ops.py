@@ -9,7 +9,6 @@ from sam6d.pose.pem import ops
 from sam6d.pose.pem.fps_cpu import furthest_point_sample_blocked
 from sam6d.pose.pem.ops import ball_query, furthest_point_sample, gather_points, pairwise_sq_distance, query_and_group
 
-
 # ---- golden vectors ---------------------------------------------------------------------------
 
 @pytest.mark.parametrize("case", ["fps0_uniform", "fps1_gauss_metres", "fps2_shell", "fps3_m_equals_N",
@@ -21,7 +20,8 @@ def test_fps_matches_official(pem_ops, case):
     assert torch.equal(idx, c["idx"].long())
 
 
-@pytest.mark.parametrize("case", ["bq_centres_r0.1_ns32", "bq_centres_r0.2_ns64", "bq_self_r0.1_ns32", "bq_self_r0.2_ns64"])
+@pytest.mark.parametrize("case", ["bq_centres_r0.1_ns32", "bq_centres_r0.2_ns64",
+                                  "bq_self_r0.1_ns32", "bq_self_r0.2_ns64"])
 def test_ball_query_matches_official(pem_ops, case):
     c = pem_ops["ball_query"][case]
     idx = ball_query(c["new_xyz"], c["xyz"], c["radius"], c["nsample"])
@@ -171,4 +171,5 @@ def test_ops_on_cuda_match_cpu(pem_ops):
     c = pem_ops["fps"]["fps2_shell"]
     assert torch.equal(furthest_point_sample(c["xyz"].cuda(), c["npoint"]).cpu(), c["idx"].long())
     c = pem_ops["ball_query"]["bq_self_r0.2_ns64"]
-    assert torch.equal(ball_query(c["new_xyz"].cuda(), c["xyz"].cuda(), c["radius"], c["nsample"]).cpu(), c["idx"].long())
+    assert torch.equal(ball_query(c["new_xyz"].cuda(), c["xyz"].cuda(), c["radius"], c["nsample"]).cpu(),
+                       c["idx"].long())

@@ -7,8 +7,15 @@ import pytest
 import torch
 
 from sam6d.errors import InputError
-from sam6d.pose.pem.preprocess import (PemInstance, crop_rgb, prepare_instance, prepare_templates,
-                                       resize_choose, square_bbox, stack_instances)
+from sam6d.pose.pem.preprocess import (
+    PemInstance,
+    crop_rgb,
+    prepare_instance,
+    prepare_templates,
+    resize_choose,
+    square_bbox,
+    stack_instances,
+)
 from sam6d.types import ObjectModel, ObjectTemplates, Observation
 
 MEAN = np.array([0.485, 0.456, 0.406])

@@ -73,7 +73,8 @@ def test_sampler_on_stored_P_reproduces_official_cdf_and_indices(pem_small):
 def _check_draws_against_stored(idx, pem_small, tol=CDF_ATOL):
     """Draws whose uniform is more than ``tol`` from the stored CDF's bin edges pick the stored index;
     the few others (a CDF a few ulp away may move them) pick a bin whose edges are within ``tol``."""
-    cdf, u, ref = pem_small["coarse_cdf"].double(), pem_small["coarse_uniforms"].double(), pem_small["coarse_sample_idx"]
+    cdf, u = pem_small["coarse_cdf"].double(), pem_small["coarse_uniforms"].double()
+    ref = pem_small["coarse_sample_idx"]
     lower = torch.cat([torch.zeros_like(cdf[:, :1]), cdf], 1)          # lower[:, i] = cdf[:, i - 1]
     robust = (u - lower.gather(1, ref) > tol) & (cdf.gather(1, ref.clamp(max=cdf.shape[1] - 1)) - u > tol)
     assert robust.float().mean() > 0.95            # ~2 % lie within tol of an edge; 3-4 of them move
@@ -91,8 +92,8 @@ def test_coarse_pose_sampling_end_to_end(pem_small):
     _check_draws_against_stored(out.details["sample_idx"], pem_small)
     assert torch.allclose(out.R, pem_small["init_R"], atol=1e-5, rtol=0)
     # A generator seeded like the official run draws the same uniforms.
-    again = coarse_pose(pem_small["coarse_logits"], pem_small["sparse_pm"], pem_small["sparse_po"], _model_pts(pem_small),
-                        generator=torch.Generator().manual_seed(1234), return_details=True)
+    again = coarse_pose(pem_small["coarse_logits"], pem_small["sparse_pm"], pem_small["sparse_po"],
+                        _model_pts(pem_small), generator=torch.Generator().manual_seed(1234), return_details=True)
     assert torch.equal(again.details["sample_idx"], out.details["sample_idx"])
     assert torch.allclose(again.R, pem_small["init_R"], atol=1e-5, rtol=0)
 
@@ -166,7 +167,8 @@ def test_coarse_pose_degenerate_triplets_give_finite_invalid_pose(kind):
 
 def test_coarse_pose_rejects_mismatched_shapes(pem_small):
     with pytest.raises(InputError):
-        coarse_pose(pem_small["coarse_logits"], pem_small["sparse_pm"][:, :10], pem_small["sparse_po"], _model_pts(pem_small))
+        coarse_pose(pem_small["coarse_logits"], pem_small["sparse_pm"][:, :10], pem_small["sparse_po"],
+                    _model_pts(pem_small))
     with pytest.raises(InputError):
         coarse_pose(pem_small["coarse_logits"], pem_small["sparse_pm"], pem_small["sparse_po"], _model_pts(pem_small),
                     uniforms=torch.rand(2, 10))
@@ -181,7 +183,8 @@ def test_fine_pose_recovers_known_pose(dtype):
     assert out.valid.item()
     assert torch.allclose(out.R[0], R0, atol=1e-5) and torch.allclose(out.t[0], t0, atol=1e-5)
     assert out.score.item() == pytest.approx(1.0, abs=1e-6)
-    assert (out.details["label1"] > 0).all() and torch.allclose(out.details["corr_weights"], torch.ones(1, 60, dtype=dtype), atol=1e-6)
+    assert (out.details["label1"] > 0).all() and torch.allclose(out.details["corr_weights"],
+                                                                torch.ones(1, 60, dtype=dtype), atol=1e-6)
 
 
 def test_fine_pose_score_counts_foreground_fraction_and_inliers():

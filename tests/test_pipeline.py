@@ -7,8 +7,9 @@ import pytest
 from sam6d import SAM6D
 from sam6d.cli import main as cli_main
 from sam6d.errors import InputError
-from sam6d.testing import mspd_reference as mspd, mssd_reference as mssd
 from sam6d.geometry.transforms import rotation_about_axis
+from sam6d.testing import mspd_reference as mspd
+from sam6d.testing import mssd_reference as mssd
 from sam6d.types import ObjectModel, Observation
 
 
@@ -43,8 +44,8 @@ def test_empty_table_gives_an_empty_valid_result(tiny_scene, tiny_templates, bui
     from sam6d.data import procedural
     _, img = tiny_scene
     table = procedural.table()
-    from sam6d.render import render_views
     from sam6d.geometry.transforms import look_at_rotation
+    from sam6d.render import render_views
     eye = np.array([0.3, 0.0, 0.5])
     Rwc = look_at_rotation(-eye, up=[0, 0, 1])
     out = render_views(renderer, table, Rwc.T[None], (-Rwc.T @ eye)[None], img.K, 320, 240)

@@ -2,13 +2,13 @@
 import numpy as np
 import torch
 
-from sam6d.testing import mssd_reference as mssd
 from sam6d.geometry.transforms import rotation_about_axis, rotation_angle_deg
-from sam6d.render import render_views
 from sam6d.pose.builtin import BuiltinPoseEstimator, diverse_top, observed_points, prepare_pose_grid
 from sam6d.pose.icp import IcpSchedule, icp_point_to_plane, skew_exp
 from sam6d.pose.nn_grid import ModelPointGrid
 from sam6d.pose.refiner import DepthIcpRefiner
+from sam6d.render import render_views
+from sam6d.testing import mssd_reference as mssd
 from sam6d.types import Detections, Observation
 
 

@@ -8,8 +8,17 @@ import pytest
 
 from sam6d.geometry.mesh_ops import sample_surface
 from sam6d.geometry.transforms import look_at_rotation, rotation_about_axis, rotation_angle_deg
-from sam6d.pose.ppf import (PpfConfig, PpfModel, _cluster, _quantise, _rot_x, pair_alpha, pair_features,
-                            point_frames, ppf_hypotheses)
+from sam6d.pose.ppf import (
+    PpfConfig,
+    PpfModel,
+    _cluster,
+    _quantise,
+    _rot_x,
+    pair_alpha,
+    pair_features,
+    point_frames,
+    ppf_hypotheses,
+)
 from sam6d.pose.scene_cloud import SceneClouds, scene_cloud, voxel_downsample
 
 W, H = 320, 240

@@ -47,7 +47,8 @@ def test_translations_in_metres_are_caught():
     rows = _rows()
     for r in rows:
         r["t"] = r["t"] / 1000.0                                # metres written where BOP wants mm
-    with pytest.raises(InputError, match="t looks like metres; the BOP19 CSV stores t in millimetres: multiply t by 1000"):
+    with pytest.raises(InputError,
+                       match="t looks like metres; the BOP19 CSV stores t in millimetres: multiply t by 1000"):
         _check(rows)
 
 

@@ -10,11 +10,11 @@ import time
 import pytest
 
 from sam6d import SAM6D
-from sam6d.io.results import RUN_FILES
 from sam6d.cli import main as cli_main
 from sam6d.errors import InputError
 from sam6d.io import atomic, images
 from sam6d.io.result_set import check_output_dir, clean_stale_staging, staged_output
+from sam6d.io.results import RUN_FILES
 
 
 def _snapshot(folder):

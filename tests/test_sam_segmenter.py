@@ -20,10 +20,16 @@ pytest.importorskip("segment_anything")
 from segment_anything import sam_model_registry  # noqa: E402
 from segment_anything.modeling import ImageEncoderViT, MaskDecoder, PromptEncoder, Sam, TwoWayTransformer  # noqa: E402
 
-from sam6d.errors import InputError  # noqa: E402
 from sam6d.description.describe import mask_boxes  # noqa: E402
-from sam6d.segmentation.sam import (SamSegmenter, SamSegmenterConfig, check_sam_state_dict, load_sam,  # noqa: E402
-                                    masks_to_size, resize_for_sam)
+from sam6d.errors import InputError  # noqa: E402
+from sam6d.segmentation.sam import (  # noqa: E402
+    SamSegmenter,
+    SamSegmenterConfig,
+    check_sam_state_dict,
+    load_sam,
+    masks_to_size,
+    resize_for_sam,
+)
 from sam6d.types import Observation, Proposals  # noqa: E402
 from sam6d.weights import WeightsMissing  # noqa: E402
 

@@ -11,8 +11,7 @@ import pytest
 
 from sam6d.config import PRESETS, apply_settings, preset, read_settings
 from sam6d.errors import InputError
-from sam6d.stages import (DESCRIPTORS, POSE_ESTIMATORS, REFINERS, SEGMENTERS, Segmenter, StageSpec,
-                          backend_table)
+from sam6d.stages import DESCRIPTORS, POSE_ESTIMATORS, REFINERS, SEGMENTERS, Segmenter, StageSpec, backend_table
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -63,7 +62,8 @@ def test_readme_backend_table_is_the_generated_one():
 def test_stage_options_reach_the_stage_config():
     pose = POSE_ESTIMATORS.build(StageSpec("builtin").with_options(**{"fitness.color": "0.25", "model_points": 500}))
     assert pose.config.model_points == 500 and pose.config.fitness.color == 0.25
-    with pytest.raises(InputError, match="unknown pose estimator option 'nope' for BuiltinPoseConfig; valid: .*model_points"):
+    with pytest.raises(InputError,
+                       match="unknown pose estimator option 'nope' for BuiltinPoseConfig; valid: .*model_points"):
         POSE_ESTIMATORS.build(StageSpec("builtin", (("nope", 1),)))
     with pytest.raises(InputError, match="must be a int like"):
         POSE_ESTIMATORS.build(StageSpec("builtin", (("model_points", "many"),)))

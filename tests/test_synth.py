@@ -128,7 +128,8 @@ def test_ground_truth_matches_masks_and_depth(objects, renderer, dataset):
 
 def test_targets_and_models_files(objects, dataset):
     infos, gts = _read(dataset, "scene_gt_info.json"), _read(dataset, "scene_gt.json")
-    want = sorted((0, int(im), g["obj_id"]) for im in gts for g, i in zip(gts[im], infos[im]) if i["visib_fract"] >= 0.1)
+    want = sorted((0, int(im), g["obj_id"])
+                  for im in gts for g, i in zip(gts[im], infos[im]) if i["visib_fract"] >= 0.1)
     targets = json.loads((dataset / "test_targets_bop19.json").read_text())
     assert sorted((t["scene_id"], t["im_id"], t["obj_id"]) for t in targets) == want
     assert all(t["inst_count"] == 1 for t in targets)

@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 from sam6d.errors import InputError
-from sam6d.onboarding.viewpoints import (N_VIEWS, camera_poses, level_indices_in_level2, object_poses,
-                                         view_directions)
+from sam6d.onboarding.viewpoints import N_VIEWS, camera_poses, level_indices_in_level2, object_poses, view_directions
 
 POSES = Path(__file__).resolve().parent / "data" / "predefined_poses"
 
@@ -51,9 +50,9 @@ def test_rotations_orthonormal_and_looking_at_origin(level):
     # the optical axis (third column) points from the camera to the origin
     assert np.abs(R[:, :, 2] + t / np.linalg.norm(t, axis=1, keepdims=True)).max() < 1e-12
     # the object origin projects to the image centre in the object->camera poses
-    O = object_poses(level, distance=0.7)
-    assert np.abs(O[:, :3, 3] - [0, 0, 0.7]).max() < 1e-6
-    assert np.abs(np.einsum("vij,vjk->vik", O, T) - np.eye(4)).max() < 1e-12
+    obj = object_poses(level, distance=0.7)
+    assert np.abs(obj[:, :3, 3] - [0, 0, 0.7]).max() < 1e-6
+    assert np.abs(np.einsum("vij,vjk->vik", obj, T) - np.eye(4)).max() < 1e-12
 
 
 def test_level0_spacing_and_poles():

@@ -15,8 +15,18 @@ import pytest
 
 from sam6d import weights as W
 from sam6d.errors import InputError
-from sam6d.weights import (REGISTRY, WeightsChecksumError, WeightsDownloadError, WeightsFile, WeightsMissing,
-                           WeightsNotDownloadable, download, verify, weights_dir, weights_path)
+from sam6d.weights import (
+    REGISTRY,
+    WeightsChecksumError,
+    WeightsDownloadError,
+    WeightsFile,
+    WeightsMissing,
+    WeightsNotDownloadable,
+    download,
+    verify,
+    weights_dir,
+    weights_path,
+)
 
 PAYLOAD = random.Random(0).randbytes(300_000)
 SHA = hashlib.sha256(PAYLOAD).hexdigest()

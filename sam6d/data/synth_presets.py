@@ -16,8 +16,8 @@ symmetric shapes (lego brick, ball, cube, jenga block) appear only as distractor
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Callable
 
 from ..errors import InputError
 from ..types import ObjectModel

@@ -12,7 +12,7 @@ has a config with a chunk (else 16).
 """
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch

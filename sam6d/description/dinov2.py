@@ -31,17 +31,17 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Mapping
 
 import torch
 import torch.nn.functional as F
 
 from ..errors import InputError
 from ..precision import autocast, check_precision
-from ..state_dict import compare_state_dict, read_checkpoint, state_hash
 from ..stages import Descriptor, StageContext, register_descriptor
+from ..state_dict import compare_state_dict, read_checkpoint, state_hash
 from ..types import Descriptors
 from .crops import IMAGENET_MEAN, IMAGENET_STD
 from .patches import normalize_patches, patch_validity

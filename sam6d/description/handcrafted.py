@@ -109,7 +109,8 @@ class HandcraftedDescriptor(Descriptor):
         sat = torch.sqrt(a * a + bb * bb) / val.clamp(min=1e-6)
         chroma = ((sat - c.chroma_lo) / (c.chroma_hi - c.chroma_lo)).clamp(0, 1)
         chroma = chroma * ((val - c.dark) / c.dark).clamp(0, 1)
-        hs = _soft_bins(hue, c.hue_bins, True)[..., :, None] * _soft_bins(sat.clamp(0, 1), c.sat_bins, False)[..., None, :]
+        hs = (_soft_bins(hue, c.hue_bins, True)[..., :, None]
+              * _soft_bins(sat.clamp(0, 1), c.sat_bins, False)[..., None, :])
         hs = hs.flatten(-2) * chroma[..., None]
         grey = _soft_bins(val, c.grey_bins, False) * (1 - chroma)[..., None]
         return torch.cat([hs, grey], -1).permute(0, 3, 1, 2)

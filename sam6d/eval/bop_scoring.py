@@ -11,7 +11,7 @@ ARs of the metrics scored. Estimates of images or objects that are not targets a
 from __future__ import annotations
 
 from collections import defaultdict
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 

@@ -255,9 +255,10 @@ def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: s
 def _coco(ds: BopDataset, det_path: Path | None) -> dict:
     if det_path is None:
         return {}
+    import warnings
+
     from ..io.bop import read_coco_detections
     from .coco_map import score_coco
-    import warnings
     dets = read_coco_detections(det_path)
     out = {}
     for ann in ("segm", "bbox"):

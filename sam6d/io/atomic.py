@@ -101,6 +101,7 @@ def atomic_write_json(path: str | Path, obj: Any, indent: int | None = None) -> 
 def encode_image(image: np.ndarray, ext: str = ".png") -> bytes:
     """Encode an RGB(A) or grey image to file bytes. uint8 (H,W)/(H,W,3)/(H,W,4); uint16 (H,W) for PNG."""
     import cv2
+
     from ..errors import InputError
 
     img = np.asarray(image)

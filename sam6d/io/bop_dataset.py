@@ -293,7 +293,7 @@ class BopDataset:
                 out += [BopTarget(s, int(key), o, n) for o, n in sorted(counts.items())]
         return out
 
-    def restrict(self, objects: list[int] | None = None, scenes: list[int] | None = None) -> "BopDataset":
+    def restrict(self, objects: list[int] | None = None, scenes: list[int] | None = None) -> BopDataset:
         """A view of this dataset whose targets keep only ``objects`` / ``scenes`` (None = all)."""
         import copy
         view = copy.copy(self)

@@ -8,7 +8,6 @@ row = (1 - v) * (h - 1). A material whose image failed to load falls back to its
 from __future__ import annotations
 
 import logging
-
 import re
 from pathlib import Path
 

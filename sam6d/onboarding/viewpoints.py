@@ -21,7 +21,7 @@ affected ties in ``_TIE_ORDER`` (2 pairs at level 1, 14 pairs and one triple at 
 """
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -85,7 +85,7 @@ def _normalise_py(v: np.ndarray) -> np.ndarray:
     return (v64 / np.sqrt((v64 ** 2).sum(1, keepdims=True))).astype(np.float32)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _positions(level: int) -> np.ndarray:
     """Unit camera positions (V, 3) float32 in the official order (read-only)."""
     v = (_BLENDER_ICO * (np.float32(1.0) / np.float32(200.0))).astype(np.float32)

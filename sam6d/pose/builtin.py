@@ -13,8 +13,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from ..geometry.mesh_ops import sample_surface_colored
 from ..geometry.camera import backproject
+from ..geometry.mesh_ops import sample_surface_colored
 from ..stages import PoseEstimator, StageContext, register_pose_estimator
 from ..types import Detections, ObjectTemplates, Observation, PoseEstimates
 from .icp import FitnessWeights, IcpSchedule, fitness_to_score, icp_point_to_plane, pose_fitness, rotation_from_z

@@ -12,6 +12,7 @@ import torch
 
 from .nn_grid import ModelPointGrid
 
+
 def nearest_model_points(q: torch.Tensor, grid: ModelPointGrid) -> torch.Tensor:
     """Model-frame queries (H, N, 3) -> index (H, N) of a nearest model point (voxel-grid lookup).
 
@@ -168,5 +169,6 @@ def rotation_from_z(d: torch.Tensor) -> torch.Tensor:
     axis = torch.cross(z, d, dim=0)
     s, c = axis.norm(), torch.dot(z, d)
     if s < 1e-9:
-        return torch.eye(3, dtype=d.dtype, device=d.device) if c > 0 else torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=d.dtype, device=d.device))
+        return (torch.eye(3, dtype=d.dtype, device=d.device) if c > 0
+                else torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=d.dtype, device=d.device)))
     return skew_exp((axis / s * math.atan2(float(s), float(c)))[None])[0]

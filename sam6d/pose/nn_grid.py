@@ -27,7 +27,7 @@ class ModelPointGrid:
 
     @classmethod
     def build(cls, points: np.ndarray, normals: np.ndarray, colors: np.ndarray,
-              diameter: float, resolution: int = 48, margin: float = 0.35, candidates: int = 6) -> "ModelPointGrid":
+              diameter: float, resolution: int = 48, margin: float = 0.35, candidates: int = 6) -> ModelPointGrid:
         from scipy.spatial import cKDTree
         lo = points.min(0) - margin * diameter
         hi = points.max(0) + margin * diameter
@@ -45,11 +45,11 @@ class ModelPointGrid:
                 "index": self.index.numpy(), "origin": self.origin.numpy(), "cell": np.float32(self.cell)}
 
     @classmethod
-    def from_arrays(cls, a: dict[str, np.ndarray]) -> "ModelPointGrid":
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> ModelPointGrid:
         return cls(*(torch.from_numpy(np.asarray(a[k])) for k in ("points", "normals", "colors", "index", "origin")),
                    float(a["cell"]))
 
-    def to(self, device: str | torch.device) -> "ModelPointGrid":
+    def to(self, device: str | torch.device) -> ModelPointGrid:
         """The grid with all its tensors on ``device`` (this grid itself when they already are)."""
         device = torch.device(device)
         if self.points.device == device:

@@ -128,7 +128,7 @@ class PpfModel:
 
     @classmethod
     def build(cls, points: np.ndarray, normals: np.ndarray, diameter: float,
-              config: PpfConfig = PpfConfig()) -> "PpfModel":
+              config: PpfConfig = PpfConfig()) -> PpfModel:
         """Model points (P, 3) m with unit normals (P, 3) -> PPF model (all pairs within ``diameter``)."""
         step = config.sampling * diameter
         pts, nrm = voxel_downsample(points, normals, step, config.split_deg)
@@ -173,7 +173,7 @@ class PpfModel:
                 "entries": self.entries}
 
     @classmethod
-    def from_arrays(cls, a: dict[str, np.ndarray]) -> "PpfModel":
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> PpfModel:
         """Inverse of ``to_arrays``."""
         return cls(np.asarray(a["points"], np.float32), np.asarray(a["normals"], np.float32),
                    float(a["diameter"]), float(a["step"]), float(a["angle_step"]), int(a["alpha_bins"]),

@@ -20,14 +20,19 @@ import torch
 from ..geometry.camera import backproject_pixels
 from ..stages import PoseEstimator, StageContext, register_pose_estimator
 from ..types import Detections, ObjectTemplates, Observation, PoseEstimates
-from .builtin import BuiltinPoseConfig, BuiltinPoseEstimator, PyramidStage, diverse_top, frame_tensors, \
-    prepare_pose_grid
+from .builtin import (
+    BuiltinPoseConfig,
+    BuiltinPoseEstimator,
+    PyramidStage,
+    diverse_top,
+    frame_tensors,
+    prepare_pose_grid,
+)
 from .confidence import DEFAULT_CONFIDENCE, ConfidenceModel
 from .icp import IcpSchedule, icp_point_to_plane
 from .ppf import PpfConfig
 from .ppf_source import PPF_CONFIG
 from .verify import FrameEvidence, HypothesisRenders, VerifyConfig, hypothesis_features, render_hypotheses
-
 
 # the template-ICP source only has to land near a pose (the stage refines and verifies it), so a
 # lighter pyramid than the builtin estimator's: 6 in-plane turns, 252 -> 16 -> 4 -> 1 hypotheses

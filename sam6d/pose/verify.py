@@ -55,7 +55,7 @@ class FrameEvidence:
     K: np.ndarray
 
     @classmethod
-    def from_observation(cls, obs: Observation, config: VerifyConfig = VerifyConfig()) -> "FrameEvidence":
+    def from_observation(cls, obs: Observation, config: VerifyConfig = VerifyConfig()) -> FrameEvidence:
         valid = obs.depth > 0
         de = depth_jump_edges(obs.depth, valid, config.depth_jump_m, config.depth_jump_rel)
         # the border of a hole in the depth is an edge too (dark objects, shadows)
@@ -99,7 +99,7 @@ class HypothesisRenders:
     def __len__(self) -> int:
         return int(self.depth.shape[0])
 
-    def select(self, idx) -> "HypothesisRenders":
+    def select(self, idx) -> HypothesisRenders:
         idx = np.asarray(idx, dtype=np.int64)
         return HypothesisRenders(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
 

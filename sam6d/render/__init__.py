@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 
 from ..errors import InputError, RendererUnavailable
-from .base import MeshArrays, RenderOutput, Renderer, mesh_arrays, render_views
+from .base import MeshArrays, Renderer, RenderOutput, mesh_arrays, render_views
 
 log = logging.getLogger(__name__)
 

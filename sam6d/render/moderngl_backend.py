@@ -2,14 +2,13 @@
 from __future__ import annotations
 
 from collections import OrderedDict
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
 from ..errors import RendererUnavailable
 from ..types import ObjectModel
 from .base import MeshArrays, RenderOutput, check_inputs, clip_planes, finish, mesh_arrays
-
 
 _VERT = """
 #version 330

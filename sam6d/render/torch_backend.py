@@ -9,7 +9,7 @@ table. Geometry per triangle/row is float64, per-pixel work float32.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch

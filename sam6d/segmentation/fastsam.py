@@ -210,7 +210,8 @@ class FastSamSegmenter(Segmenter):
                          scores.cpu().numpy().astype(np.float32))
 
 
-@register_segmenter("fastsam", variants=("x", "s"), config=FastSamConfig, requires="sam6d[fastsam] + FastSAM checkpoint",
+@register_segmenter("fastsam", variants=("x", "s"), config=FastSamConfig,
+                    requires="sam6d[fastsam] + FastSAM checkpoint",
                     summary="FastSAM (ultralytics YOLOv8-seg) proposals with the official settings")
 def _build(context: StageContext, variant: str | None, config: FastSamConfig) -> FastSamSegmenter:
     return FastSamSegmenter(replace(config, model=f"FastSAM-{variant}", weights_dir=context.weights_dir,

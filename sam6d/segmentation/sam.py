@@ -37,8 +37,8 @@ import numpy as np
 
 from ..errors import InputError, name_list
 from ..precision import check_precision
-from ..state_dict import compare_state_dict, read_checkpoint
 from ..stages import Segmenter, StageContext, register_segmenter
+from ..state_dict import compare_state_dict, read_checkpoint
 from ..types import Observation, Proposals
 from ..weights import resolve_weights
 

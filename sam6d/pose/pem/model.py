@@ -31,8 +31,9 @@ Stage hooks (used by the parity tests and `benchmarks/parity.py`)
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import torch
 import torch.nn.functional as F

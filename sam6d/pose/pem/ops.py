@@ -37,7 +37,8 @@ def pairwise_sq_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     that is kept on purpose, the weights were trained with it.
     """
     if x.shape[-1] != y.shape[-1]:
-        raise InputError(f"pairwise_sq_distance: last dims differ ({x.shape[-1]} vs {y.shape[-1]}); pass points of the same dimension")
+        raise InputError(f"pairwise_sq_distance: last dims differ ({x.shape[-1]} vs {y.shape[-1]}); "
+                         "pass points of the same dimension")
     xy = torch.matmul(x, y.transpose(-1, -2))
     x2 = torch.sum(x ** 2, dim=-1).unsqueeze(-1)
     y2 = torch.sum(y ** 2, dim=-1).unsqueeze(-2)
@@ -89,7 +90,8 @@ def furthest_point_sample(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
 def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """Rows of x (B, N, C) at idx (B, M) -> (B, M, C) (the official gather_operation, channels last)."""
     if x.dim() != 3 or idx.dim() != 2 or idx.shape[0] != x.shape[0]:
-        raise InputError(f"gather_points: expected x (B, N, C) and idx (B, M), got {tuple(x.shape)} and {tuple(idx.shape)}")
+        raise InputError(f"gather_points: expected x (B, N, C) and idx (B, M), "
+                         f"got {tuple(x.shape)} and {tuple(idx.shape)}")
     return torch.gather(x, 1, idx.long().unsqueeze(-1).expand(-1, -1, x.shape[-1]))
 
 
@@ -110,7 +112,8 @@ def ball_query_multi(centres: torch.Tensor, xyz: torch.Tensor, specs: list[tuple
     _check_points("centres", centres)
     _check_points("xyz", xyz)
     if centres.shape[0] != xyz.shape[0]:
-        raise InputError(f"ball_query: batch sizes differ (centres {centres.shape[0]}, xyz {xyz.shape[0]}); pass matching batches")
+        raise InputError(f"ball_query: batch sizes differ (centres {centres.shape[0]}, xyz {xyz.shape[0]}); "
+                         "pass matching batches")
     if any(int(ns) < 1 for _, ns in specs):
         raise InputError(f"ball_query: nsample must be >= 1, got {[ns for _, ns in specs]}")
     B, M, _ = centres.shape

@@ -21,9 +21,9 @@ import cv2
 import numpy as np
 import torch
 
+from ...description.crops import imagenet_normalize
 from ...errors import InputError
 from ...geometry.camera import backproject
-from ...description.crops import imagenet_normalize
 from ...types import ObjectTemplates, Observation
 
 __all__ = ["PemInstance", "square_bbox", "resize_choose", "sample_indices", "crop_rgb",

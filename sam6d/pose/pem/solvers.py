@@ -15,7 +15,6 @@ import torch
 
 from sam6d.errors import InputError
 
-
 __all__ = ["weighted_procrustes", "soft_assignment", "coarse_pose", "fine_pose", "CoarsePose", "FinePose"]
 
 # Elements of one chunk of hypothesis-to-model distances (hypotheses x points x model points).
@@ -55,10 +54,12 @@ def weighted_procrustes(src: torch.Tensor, ref: torch.Tensor, weights: torch.Ten
     Unbatched (N, 3) input gives (3, 3) and (3,).
     """
     if src.shape != ref.shape or src.dim() < 2 or src.shape[-1] != 3:
-        raise InputError(f"weighted_procrustes: src and ref must both be (..., N, 3), got {tuple(src.shape)} and {tuple(ref.shape)}")
+        raise InputError(f"weighted_procrustes: src and ref must both be (..., N, 3), "
+                         f"got {tuple(src.shape)} and {tuple(ref.shape)}")
     lead, n = src.shape[:-2], src.shape[-2]
     if weights is not None and tuple(weights.shape) != tuple(src.shape[:-1]):
-        raise InputError(f"weighted_procrustes: weights must be (..., N) = {tuple(src.shape[:-1])}, got {tuple(weights.shape)}")
+        raise InputError(f"weighted_procrustes: weights must be (..., N) = {tuple(src.shape[:-1])}, "
+                         f"got {tuple(weights.shape)}")
     src = src.reshape(-1, n, 3)
     ref = ref.reshape(-1, n, 3)
     w = torch.ones_like(src[..., 0]) if weights is None else weights.reshape(-1, n).to(src.dtype)
@@ -92,7 +93,8 @@ def _per_batch(name: str, x: torch.Tensor, B: int, n: int | None = None) -> torc
     """(B or 1, n, 3) -> (B, n, 3)."""
     if x.dim() != 3 or x.shape[-1] != 3 or x.shape[0] not in (1, B) or (n is not None and x.shape[1] != n):
         want = f"({B} or 1, {n if n is not None else 'M'}, 3)"
-        raise InputError(f"{name} must be {want}, got {tuple(x.shape)}; check the logits and point sets belong together")
+        raise InputError(f"{name} must be {want}, got {tuple(x.shape)}; "
+                         "check the logits and point sets belong together")
     return x.expand(B, -1, -1)
 
 
@@ -196,7 +198,8 @@ def coarse_pose(logits: torch.Tensor, sparse_pm: torch.Tensor, sparse_po: torch.
         cdf, sample_idx = _inverse_cdf_sample(P, 3 * n1, generator=generator, uniforms=uniforms)
     else:
         if tuple(sample_idx.shape) != (B, 3 * n1):
-            raise InputError(f"coarse_pose: sample_idx must be (B, 3*n_proposal1) = {(B, 3 * n1)}, got {tuple(sample_idx.shape)}")
+            raise InputError(f"coarse_pose: sample_idx must be (B, 3*n_proposal1) = {(B, 3 * n1)}, "
+                             f"got {tuple(sample_idx.shape)}")
         cdf = _normalised_cdf(P)
     sample_idx = sample_idx.to(device=device, dtype=torch.int64)
     rows = torch.div(sample_idx, N2, rounding_mode="floor").clamp(max=N1 - 1)
