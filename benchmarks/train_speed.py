@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         if dev.type == "cuda":
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t)
-        print(f"step {i}: {times[-1]:.2f} s, loss {float(lo.loss):.3f}")
+        print(f"step {i}: {times[-1]:.2f} s, loss {float(lo.loss.detach()):.3f}")
     step_sps = args.batch / (sum(times[1:]) / max(1, len(times) - 1))
     mem = f" peak_mem={torch.cuda.max_memory_allocated() / 2**30:.1f}GiB" if dev.type == "cuda" else ""
     print(

@@ -3,6 +3,7 @@
 The vectors are `tests/data/vectors/pem_train_subset.pt` (a 3 MB part of the shared 14 MB file; the
 weights come from `pem_small.pt`, bit-identical per the README), so a bare clone runs these.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -53,13 +54,13 @@ def test_pose_noise_reproduces_the_stored_draws(train_vectors):
     torch.testing.assert_close(R, r["init_R"], atol=1e-6, rtol=0)
     torch.testing.assert_close(t, r["init_t"], atol=1e-6, rtol=0)
     err_deg = torch.rad2deg(torch.arccos(((r["gt_R"].transpose(1, 2) @ R).diagonal(dim1=1, dim2=2).sum(1) - 1) / 2))
-    assert 5 < float(err_deg.min()) and float(err_deg.max()) < 45       # README: about 19 and 15 degrees
+    assert 5 < float(err_deg.min()) and float(err_deg.max()) < 45  # README: about 19 and 15 degrees
 
 
 def test_pose_noise_generator_is_explicit_and_reproducible():
     gt_R, gt_t = torch.eye(3).expand(4, 3, 3), torch.tensor([[0.0, 0.0, 5.0]]).expand(4, 3)
     a = PoseNoise(torch.Generator().manual_seed(3))(gt_R, gt_t)
-    torch.manual_seed(123)                       # the global RNG plays no part
+    torch.manual_seed(123)  # the global RNG plays no part
     b = PoseNoise(torch.Generator().manual_seed(3))(gt_R, gt_t)
     c = PoseNoise(torch.Generator().manual_seed(4))(gt_R, gt_t)
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]) and not torch.equal(a[0], c[0])
@@ -67,8 +68,8 @@ def test_pose_noise_generator_is_explicit_and_reproducible():
     noise = PoseNoise(torch.Generator().manual_seed(0), std_rots=(60.0,))
     R, _ = noise(gt_R, gt_t)
     ang = noise.last_draws[1]
-    assert float(ang.abs().max()) > 45         # raw draws exceed the clamp ...
-    torch.testing.assert_close(R, noisy_pose(gt_R, gt_t, 60.0, ang, noise.last_draws[2])[0])   # ... which is applied
+    assert float(ang.abs().max()) > 45  # raw draws exceed the clamp ...
+    torch.testing.assert_close(R, noisy_pose(gt_R, gt_t, 60.0, ang, noise.last_draws[2])[0])  # ... which is applied
 
 
 def test_clamp_at_100_per_sample_before_the_mean(train_vectors):
@@ -142,8 +143,13 @@ def test_block_logits_end_with_the_inference_logits(step, train_vectors):
 
 def test_loss_runs_under_autocast_in_float32(step):
     out = step.out
-    half = type(out)(**{**out.__dict__, "coarse_logits": [a.detach().bfloat16() for a in out.coarse_logits],
-                        "fine_logits": [a.detach().bfloat16() for a in out.fine_logits]})
+    half = type(out)(
+        **{
+            **out.__dict__,
+            "coarse_logits": [a.detach().bfloat16() for a in out.coarse_logits],
+            "fine_logits": [a.detach().bfloat16() for a in out.fine_logits],
+        }
+    )
     lo = PemLoss()(half)
     assert lo.loss.dtype == torch.float32
     assert float(lo.loss) == pytest.approx(float(step.loss.loss), rel=2e-2)

@@ -1,4 +1,5 @@
 """The training loop: torchrun DDP (gloo) == one process, exact resume, config checks, a tiny run that learns."""
+
 from __future__ import annotations
 
 import csv
@@ -20,16 +21,32 @@ def synth_root(tmp_path_factory):
     pytest.importorskip("pybullet")
     from sam6d.data import procedural
     from sam6d.data.synth import SynthConfig, synthesize
+
     root = tmp_path_factory.mktemp("synth_train")
-    synthesize([procedural.toolbox(1)], root, SynthConfig(n_scenes=1, images_per_scene=4, n_distractors=2, width=320,
-                                                          height=240, split="train_pbr", seed=0), progress=False)
-    open_train_source(root).templates.prepare()          # rendered once, cached under root/train_templates
+    synthesize(
+        [procedural.toolbox(1)],
+        root,
+        SynthConfig(n_scenes=1, images_per_scene=4, n_distractors=2, width=320, height=240, split="train_pbr", seed=0),
+        progress=False,
+    )
+    open_train_source(root).templates.prepare()  # rendered once, cached under root/train_templates
     return root
 
 
 def _cfg(root, out, **kw) -> TrainConfig:
-    base = dict(data=str(root), out=str(out), model="tiny", batch_size=2, max_steps=4, warmup_iters=2, lr=1e-3,
-                num_workers=0, log_every=1, progress=False, ckpt_every=1000)
+    base = dict(
+        data=str(root),
+        out=str(out),
+        model="tiny",
+        batch_size=2,
+        max_steps=4,
+        warmup_iters=2,
+        lr=1e-3,
+        num_workers=0,
+        log_every=1,
+        progress=False,
+        ckpt_every=1000,
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -44,18 +61,47 @@ def test_step_sampler_splits_the_global_batch_the_same_for_any_world():
     r1 = list(StepBatchSampler(16, 4, world=2, rank=1, accum=1, start_step=1, max_steps=3))
     assert one == [r0[0], r1[0], r0[1], r1[1]]
     assert one[0] == [(0, 4), (0, 5)] and one[2] == [(0, 8), (0, 9)]
-    assert list(StepBatchSampler(8, 4, 1, 0, 1, 2, 3))[0] == [(1, 0), (1, 1), (1, 2), (1, 3)]   # next epoch
+    assert list(StepBatchSampler(8, 4, 1, 0, 1, 2, 3))[0] == [(1, 0), (1, 1), (1, 2), (1, 3)]  # next epoch
     with pytest.raises(InputError, match="not divisible"):
         StepBatchSampler(16, 4, world=3, rank=0, accum=1, start_step=0, max_steps=1)
 
 
 def test_ddp_two_gloo_processes_equal_one_process(synth_root, tmp_path):
     """torchrun, 2 ranks x micro-batch 2 (global 4) == 1 process, 2 accumulated micro-batches of 2, 3 steps."""
-    common = ["--data", str(synth_root), "--model", "tiny", "--batch-size", "4", "--steps", "3", "--warmup", "1",
-              "--lr", "1e-3", "--workers", "0", "--no-progress", "--set", "log_every=1"]
+    common = [
+        "--data",
+        str(synth_root),
+        "--model",
+        "tiny",
+        "--batch-size",
+        "4",
+        "--steps",
+        "3",
+        "--warmup",
+        "1",
+        "--lr",
+        "1e-3",
+        "--workers",
+        "0",
+        "--no-progress",
+        "--set",
+        "log_every=1",
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "sam6d.cli",
-           "train", "pem", "--out", str(tmp_path / "ddp"), *common]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node=2",
+        "-m",
+        "sam6d.cli",
+        "train",
+        "pem",
+        "--out",
+        str(tmp_path / "ddp"),
+        *common,
+    ]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert res.returncode == 0, res.stderr[-3000:]
     torch.set_num_threads(1)
@@ -63,10 +109,11 @@ def test_ddp_two_gloo_processes_equal_one_process(synth_root, tmp_path):
     a, b = _params(tmp_path / "ddp" / "checkpoint_step0000003.pth"), _params(single.checkpoint)
     init = train.__globals__["build_model"](_cfg(synth_root, tmp_path / "x", batch_size=4)).state_dict()
     moved = max(float((b[k].float() - init[k].float()).abs().max()) for k in b if b[k].is_floating_point())
-    worst = max(float((a[k].float() - b[k].float()).abs().max()) for k in b
-                if b[k].is_floating_point() and "running_" not in k)
-    assert moved > 1e-3                     # the 3 steps changed the weights ...
-    assert worst <= 1e-5                    # ... identically in both runs
+    worst = max(
+        float((a[k].float() - b[k].float()).abs().max()) for k in b if b[k].is_floating_point() and "running_" not in k
+    )
+    assert moved > 1e-3  # the 3 steps changed the weights ...
+    assert worst <= 1e-5  # ... identically in both runs
     with open(tmp_path / "ddp" / "log.csv") as f:
         ddp_loss = [float(r["loss"]) for r in csv.DictReader(f)]
     assert ddp_loss == pytest.approx([h["loss"] for h in single.history], rel=1e-5)
@@ -74,7 +121,7 @@ def test_ddp_two_gloo_processes_equal_one_process(synth_root, tmp_path):
 
 def test_resume_continues_exactly(synth_root, tmp_path):
     full = train(_cfg(synth_root, tmp_path / "full"))
-    part = train(_cfg(synth_root, tmp_path / "part", stop_after=2))          # "killed" after step 2
+    part = train(_cfg(synth_root, tmp_path / "part", stop_after=2))  # "killed" after step 2
     assert part.step == 2 and part.checkpoint.name == "checkpoint_step0000002.pth"
     rest = train(_cfg(synth_root, tmp_path / "part"), resume=tmp_path / "part")
     assert rest.step == 4
@@ -90,6 +137,7 @@ def test_resume_continues_exactly(synth_root, tmp_path):
 
 def test_checkpoint_loads_in_the_pose_backend(synth_root, tmp_path):
     from sam6d.pose.pem.checkpoint import load_pem_checkpoint
+
     r = train(_cfg(synth_root, tmp_path / "ck", max_steps=1))
     net = load_pem_checkpoint(r.checkpoint, config=pem_config(_cfg(synth_root, tmp_path)))
     ck = _params(r.checkpoint)
@@ -103,8 +151,14 @@ def test_config_file_and_bad_settings(tmp_path):
     cfg = TrainConfig.load(p, lr="3e-4")
     assert (cfg.batch_size, cfg.betas, cfg.model, cfg.lr) == (8, (0.9, 0.99), "small", 3e-4)
     d = TrainConfig()
-    assert (d.lr, d.betas, d.eps, d.batch_size, d.max_steps, d.warmup_iters) == (1e-4, (0.5, 0.999), 1e-6, 28,
-                                                                                  600_000, 1000)
+    assert (d.lr, d.betas, d.eps, d.batch_size, d.max_steps, d.warmup_iters) == (
+        1e-4,
+        (0.5, 0.999),
+        1e-6,
+        28,
+        600_000,
+        1000,
+    )
     with pytest.raises(InputError, match="unknown training settings"):
         TrainConfig.load(None, lr_typo=1)
     with pytest.raises(InputError, match="model preset"):
@@ -113,8 +167,18 @@ def test_config_file_and_bad_settings(tmp_path):
 
 def test_tiny_run_loss_falls_fast(synth_root, tmp_path):
     """The default suite's version of the smoke run: 8 steps on 2 images, the loss goes down."""
-    r = train(_cfg(synth_root, tmp_path / "fast", max_steps=8, warmup_iters=1, lr=2e-3, color_augment=False,
-                   samples_per_epoch=2, batch_size=2))
+    r = train(
+        _cfg(
+            synth_root,
+            tmp_path / "fast",
+            max_steps=8,
+            warmup_iters=1,
+            lr=2e-3,
+            color_augment=False,
+            samples_per_epoch=2,
+            batch_size=2,
+        )
+    )
     assert sum(h["loss"] for h in r.history[-2:]) < sum(h["loss"] for h in r.history[:2])
 
 
@@ -122,8 +186,18 @@ def test_tiny_run_loss_falls_fast(synth_root, tmp_path):
 def test_tiny_run_learns(synth_root, tmp_path):
     """Slow smoke run (~100 s on 2 busy cores): the loss falls and the fine accuracy rises within 16 steps."""
     torch.set_num_threads(2)
-    r = train(_cfg(synth_root, tmp_path / "learn", max_steps=16, warmup_iters=1, lr=2e-3, color_augment=False,
-                   samples_per_epoch=4, batch_size=4))
+    r = train(
+        _cfg(
+            synth_root,
+            tmp_path / "learn",
+            max_steps=16,
+            warmup_iters=1,
+            lr=2e-3,
+            color_augment=False,
+            samples_per_epoch=4,
+            batch_size=4,
+        )
+    )
     first = sum(h["loss"] for h in r.history[:3]) / 3
     last = sum(h["loss"] for h in r.history[-3:]) / 3
     assert last < 0.85 * first

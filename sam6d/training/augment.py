@@ -7,12 +7,12 @@ unmaintained; here the image operations are kornia's (`kornia.enhance`, `kornia.
 
 | official (imgaug)                                  | here                                                  |
 |----------------------------------------------------|-------------------------------------------------------|
-| Sometimes(0.5, CoarseDropout(p=0.2, size_percent=0.05)) | cells of 5 % of the side dropped with p 0.2 (nearest upsampled grid; imgaug's grid rounding differs) |
-| Sometimes(0.4, GaussianBlur((0, 3)))                | `kornia.filters.gaussian_blur2d`, sigma U(0,3), kernel 2·ceil(3σ)+1 (skipped below σ 0.1) |
+| Sometimes(0.5, CoarseDropout(p=0.2, size_percent=0.05)) | 5 % cells dropped with p 0.2 |
+| Sometimes(0.4, GaussianBlur((0, 3))) | `gaussian_blur2d`, σ U(0,3), kernel 2·ceil(3σ)+1, none below σ 0.1 |
 | Sometimes(0.3, EnhanceSharpness((0, 50)))           | `kornia.enhance.sharpness` (PIL's 3x3 smoothing blend) |
-| Sometimes(0.3, EnhanceContrast((0.2, 50)))          | `adjust_contrast_with_mean_subtraction` (PIL: blend with the mean grey) |
+| Sometimes(0.3, EnhanceContrast((0.2, 50))) | `adjust_contrast_with_mean_subtraction` (PIL: blend with the mean grey) |
 | Sometimes(0.5, EnhanceBrightness((0.1, 6)))         | x · f, clipped (PIL's brightness)                      |
-| Sometimes(0.3, EnhanceColor((0, 20)))               | `adjust_saturation_with_gray_subtraction` (PIL: blend with grey) |
+| Sometimes(0.3, EnhanceColor((0, 20))) | `adjust_saturation_with_gray_subtraction` (PIL: blend with grey) |
 | Sometimes(0.5, Add((-25, 25), per_channel=0.3))     | the same, in 0..255 units                              |
 | Sometimes(0.3, Invert(0.2, per_channel=True))       | each channel inverted with p 0.2                       |
 | Sometimes(0.5, Multiply((0.6, 1.4), per_channel=0.5)) and Sometimes(0.5, Multiply((0.6, 1.4))) | the same |
@@ -23,6 +23,7 @@ unmaintained; here the image operations are kornia's (`kornia.enhance`, `kornia.
 Every result is rounded back to uint8 after the chain (imgaug rounds after each augmenter, so the
 values differ by rounding). The crop is BGR; grey values use the RGB weights on the flipped channels.
 """
+
 from __future__ import annotations
 
 import math
@@ -79,8 +80,10 @@ def _ops(k) -> list[tuple[float, Callable[[torch.Tensor, torch.Generator], torch
         (0.3, lambda x, g: E.sharpness(x[None], float(_u(g, 0.0, 50.0)))[0]),
         (0.3, lambda x, g: E.adjust_contrast_with_mean_subtraction(x[None], float(_u(g, 0.2, 50.0)))[0]),
         (0.5, lambda x, g: x * float(_u(g, 0.1, 6.0))),
-        (0.3, lambda x, g: E.adjust_saturation_with_gray_subtraction(x.flip(0)[None], float(_u(g, 0.0, 20.0)))[0]
-         .flip(0)),
+        (
+            0.3,
+            lambda x, g: E.adjust_saturation_with_gray_subtraction(x.flip(0)[None], float(_u(g, 0.0, 20.0)))[0].flip(0),
+        ),
         (0.5, lambda x, g: x + _per_channel(g, 0.3, -25.0, 25.0) / 255.0),
         (0.3, lambda x, g: torch.where((torch.rand(3, 1, 1, generator=g) < 0.2), 1.0 - x, x)),
         (0.5, lambda x, g: x * _per_channel(g, 0.5, 0.6, 1.4)),

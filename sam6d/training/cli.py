@@ -7,6 +7,7 @@
 Run it under ``torchrun --nproc_per_node N`` for N processes (DDP). Settings: the config file
 first, then the named options, then ``--set`` (names of `TrainConfig`).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,8 +20,11 @@ def _add_train_parser(sub) -> None:
     """Adds ``train`` (with the ``pem`` target) to the ``sam6d`` subcommands."""
     t = sub.add_parser("train", help="train or fine-tune a network (the SAM-6D pose estimation model)")
     tsub = t.add_subparsers(dest="train_target", required=True)
-    s = tsub.add_parser("pem", help="train the PEM on BOP (e.g. `sam6d synth`) or MegaPose data; torchrun for DDP",
-                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s = tsub.add_parser(
+        "pem",
+        help="train the PEM on BOP (e.g. `sam6d synth`) or MegaPose data; torchrun for DDP",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     s.add_argument("--data", default=None, help="BOP folder (models/ + train_pbr/...) or MegaPose shard folder")
     s.add_argument("--split", default=None, help="BOP split folder (default: train_pbr, train or test)")
     s.add_argument("--out", default=None, help="run folder: checkpoints, log.csv (default runs/pem)")
@@ -46,10 +50,23 @@ def cmd_train(args) -> int:
     from ..errors import InputError
     from .config import TrainConfig
     from .trainer import train
-    named = {"data": args.data, "split": args.split, "out": args.out, "model": args.model, "init": args.init,
-             "batch_size": args.batch_size, "grad_accum": args.grad_accum, "max_steps": args.steps,
-             "warmup_iters": args.warmup, "lr": args.lr, "amp": args.amp, "num_workers": args.workers,
-             "device": args.device, "seed": args.seed}
+
+    named = {
+        "data": args.data,
+        "split": args.split,
+        "out": args.out,
+        "model": args.model,
+        "init": args.init,
+        "batch_size": args.batch_size,
+        "grad_accum": args.grad_accum,
+        "max_steps": args.steps,
+        "warmup_iters": args.warmup,
+        "lr": args.lr,
+        "amp": args.amp,
+        "num_workers": args.workers,
+        "device": args.device,
+        "seed": args.seed,
+    }
     if args.tensorboard:
         named["tensorboard"] = True
     if args.no_progress:

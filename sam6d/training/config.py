@@ -4,10 +4,11 @@
 names. `TrainConfig.load(path)` reads JSON or TOML (a `[train]` table or the top level);
 `resume_mismatch(a, b)` lists the settings that differ between a checkpoint and a new run.
 """
+
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -19,40 +20,67 @@ __all__ = ["TrainConfig", "MODEL_PRESETS", "pem_config", "sample_config", "resum
 # ViT of width 48, 32-d matching, 2+2 blocks); "tiny" is "small" on fewer points (tests, smoke runs).
 MODEL_PRESETS: dict[str, dict[str, Any]] = {
     "base": {},
-    "small": dict(vit_depth=4, vit_heads=3, vit_embed_dim=48, feat_dim=32, hidden_dim=32, out_dim=32,
-                  coarse_nblock=2, fine_nblock=2),
-    "tiny": dict(vit_depth=4, vit_heads=3, vit_embed_dim=48, feat_dim=32, hidden_dim=32, out_dim=32,
-                 coarse_nblock=2, fine_nblock=2, coarse_npoint=64, fine_npoint=256),
+    "small": dict(
+        vit_depth=4,
+        vit_heads=3,
+        vit_embed_dim=48,
+        feat_dim=32,
+        hidden_dim=32,
+        out_dim=32,
+        coarse_nblock=2,
+        fine_nblock=2,
+    ),
+    "tiny": dict(
+        vit_depth=4,
+        vit_heads=3,
+        vit_embed_dim=48,
+        feat_dim=32,
+        hidden_dim=32,
+        out_dim=32,
+        coarse_nblock=2,
+        fine_nblock=2,
+        coarse_npoint=64,
+        fine_npoint=256,
+    ),
 }
 _TINY_POINTS = {"n_sample_observed_point": 256, "n_sample_template_point": 500}
 
 # Settings that may change on --resume (they do not change the trajectory).
-_RESUME_FREE = {"out", "num_workers", "log_every", "ckpt_every", "stop_after", "tensorboard", "progress",
-                "device", "init"}
+_RESUME_FREE = {
+    "out",
+    "num_workers",
+    "log_every",
+    "ckpt_every",
+    "stop_after",
+    "tensorboard",
+    "progress",
+    "device",
+    "init",
+}
 
 
 @dataclass
 class TrainConfig:
     """Every training setting (units: metres, iterations = optimiser steps). Defaults: the paper's."""
 
-    data: str = ""                        # BOP folder (e.g. `sam6d synth` output) or MegaPose shard folder
-    split: str | None = None              # BOP split (default: train_pbr, train, test, first present)
+    data: str = ""  # BOP folder (e.g. `sam6d synth` output) or MegaPose shard folder
+    split: str | None = None  # BOP split (default: train_pbr, train, test, first present)
     out: str = "runs/pem"
-    model: str = "base"                   # MODEL_PRESETS key
-    init: str = ""                        # "", "mae:PATH" (MAE ViT-B) or "pem:PATH" (released PEM, fine-tuning)
+    model: str = "base"  # MODEL_PRESETS key
+    init: str = ""  # "", "mae:PATH" (MAE ViT-B) or "pem:PATH" (released PEM, fine-tuning)
     seed: int = 1
     # optimisation (spec §5)
-    batch_size: int = 28                  # global batch per optimiser step (all ranks x accumulation)
+    batch_size: int = 28  # global batch per optimiser step (all ranks x accumulation)
     grad_accum: int = 1
-    max_steps: int = 600_000              # schedule horizon and run length
+    max_steps: int = 600_000  # schedule horizon and run length
     lr: float = 1e-4
     betas: tuple[float, float] = (0.5, 0.999)
     eps: float = 1e-6
     weight_decay: float = 0.0
     warmup_iters: int = 1000
     warmup_factor: float = 0.001
-    grad_clip: float = 0.0                # 0 = none (official)
-    amp: str = "none"                     # none | bf16 | fp16 (GPU)
+    grad_clip: float = 0.0  # 0 = none (official)
+    amp: str = "none"  # none | bf16 | fp16 (GPU)
     # loss and pose noise (spec §4.3, §5)
     coarse_thresh: float = 0.15
     fine_thresh: float = 0.15
@@ -62,21 +90,21 @@ class TrainConfig:
     noise_std_trans: float = 0.2
     noise_max_trans: float = 0.8
     # data (spec §4.2)
-    samples_per_epoch: int = 0            # 0: one per image; official 1,120,000 (40,000 steps x 28)
+    samples_per_epoch: int = 0  # 0: one per image; official 1,120,000 (40,000 steps x 28)
     n_sample_observed_point: int = 2048
     n_sample_template_point: int = 5000
     color_augment: bool = True
     num_workers: int = 4
     # bookkeeping
     log_every: int = 10
-    ckpt_every: int = 40_000              # official: one checkpoint per epoch of 40,000 steps
-    stop_after: int = 0                   # stop (with a checkpoint) after this many steps of this run
+    ckpt_every: int = 40_000  # official: one checkpoint per epoch of 40,000 steps
+    stop_after: int = 0  # stop (with a checkpoint) after this many steps of this run
     tensorboard: bool = False
     progress: bool = True
-    device: str = ""                      # "" = cuda if available else cpu
+    device: str = ""  # "" = cuda if available else cpu
 
     @classmethod
-    def load(cls, path: str | Path | None = None, **overrides: Any) -> "TrainConfig":
+    def load(cls, path: str | Path | None = None, **overrides: Any) -> TrainConfig:
         raw: dict[str, Any] = {}
         if path:
             p = Path(path)
@@ -85,6 +113,7 @@ class TrainConfig:
             text = p.read_text()
             if p.suffix == ".toml":
                 import tomllib
+
                 raw = tomllib.loads(text)
             else:
                 raw = json.loads(text)
@@ -93,7 +122,7 @@ class TrainConfig:
         return cls.from_dict(raw)
 
     @classmethod
-    def from_dict(cls, raw: dict[str, Any]) -> "TrainConfig":
+    def from_dict(cls, raw: dict[str, Any]) -> TrainConfig:
         names = {f.name: f for f in fields(cls)}
         bad = sorted(set(raw) - set(names))
         if bad:
@@ -120,7 +149,7 @@ class TrainConfig:
             raise InputError(f"amp must be none, bf16 or fp16, got {self.amp!r}")
         if self.batch_size < 1 or self.grad_accum < 1 or self.max_steps < 1:
             raise InputError("batch_size, grad_accum and max_steps must be positive")
-        if self.init and not self.init.split(":", 1)[0] in ("mae", "pem"):
+        if self.init and self.init.split(":", 1)[0] not in ("mae", "pem"):
             raise InputError(f"init must be 'mae:PATH' or 'pem:PATH', got {self.init!r}")
 
     def to_dict(self) -> dict[str, Any]:
@@ -129,16 +158,17 @@ class TrainConfig:
 
 def pem_config(cfg: TrainConfig):
     from ..pose.pem.config import PemConfig
+
     return PemConfig(**MODEL_PRESETS[cfg.model])
 
 
 def sample_config(cfg: TrainConfig):
     from .samples import SampleConfig
+
     n_obs, n_tem = cfg.n_sample_observed_point, cfg.n_sample_template_point
     if cfg.model == "tiny" and (n_obs, n_tem) == (2048, 5000):
         n_obs, n_tem = _TINY_POINTS["n_sample_observed_point"], _TINY_POINTS["n_sample_template_point"]
-    return SampleConfig(n_sample_observed_point=n_obs, n_sample_template_point=n_tem,
-                        color_augment=cfg.color_augment)
+    return SampleConfig(n_sample_observed_point=n_obs, n_sample_template_point=n_tem, color_augment=cfg.color_augment)
 
 
 def resume_mismatch(saved: dict[str, Any], now: TrainConfig) -> list[str]:

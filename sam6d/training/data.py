@@ -19,9 +19,10 @@ resumes are exact). Unusable samples are replaced by another random image, up to
 times; every item reports how many it replaced (`n_replaced`) and why (`dataset.replaced` in the
 process that built it).
 """
+
 from __future__ import annotations
 
-import io
+import functools
 import json
 import os
 import tarfile
@@ -38,15 +39,23 @@ from torch.utils.data import Dataset
 from ..errors import InputError
 from .samples import SampleConfig, TemplateViews, TrainImage, TrainInstance, make_sample
 
-__all__ = ["BopTrainSource", "MegaPoseSource", "MegaPoseTemplates", "OnboardingTemplates", "TarShard",
-           "PemTrainDataset", "open_train_source", "item_seed"]
+__all__ = [
+    "BopTrainSource",
+    "MegaPoseSource",
+    "MegaPoseTemplates",
+    "OnboardingTemplates",
+    "TarShard",
+    "PemTrainDataset",
+    "open_train_source",
+    "item_seed",
+]
 
 _MEGAPOSE_EXTS = ("rgb.jpg", "depth.png", "camera.json", "gt.json", "gt_info.json", "mask_visib.json")
 
 
 def item_seed(seed: int, epoch: int, index: int) -> int:
     """A 63-bit seed from (seed, epoch, index) (splitmix64 mixing; no Python hash randomisation)."""
-    x = (int(seed) * 0x9E3779B97F4A7C15 + int(epoch) * 0xBF58476D1CE4E5B9 + int(index) * 0x94D049BB133111EB)
+    x = int(seed) * 0x9E3779B97F4A7C15 + int(epoch) * 0xBF58476D1CE4E5B9 + int(index) * 0x94D049BB133111EB
     x &= (1 << 64) - 1
     for shift, mul in ((30, 0xBF58476D1CE4E5B9), (27, 0x94D049BB133111EB)):
         x = ((x ^ (x >> shift)) * mul) & ((1 << 64) - 1)
@@ -75,8 +84,14 @@ class OnboardingTemplates:
     the calling process, before DataLoader workers start) and cached in `cache_dir` as npz.
     """
 
-    def __init__(self, models: dict[int, Any], cache_dir: str | Path | None = None, image_size: int = 512,
-                 focal: float = 711.1, renderer: str = "auto"):
+    def __init__(
+        self,
+        models: dict[int, Any],
+        cache_dir: str | Path | None = None,
+        image_size: int = 512,
+        focal: float = 711.1,
+        renderer: str = "auto",
+    ):
         self.models = dict(models)
         self.cache_dir = Path(cache_dir) if cache_dir else None
         self.image_size, self.focal, self.renderer = int(image_size), float(focal), renderer
@@ -88,23 +103,31 @@ class OnboardingTemplates:
     def render(self, model) -> TemplateViews:
         from ..geometry.transforms import look_at_rotation
         from ..render import make_renderer, render_views
+
         centre = np.asarray(model.center, np.float64)
         r = float(np.linalg.norm(np.asarray(model.vertices) - centre, axis=1).max())
         Rs, ts = [], []
         for d in (np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 1.0])):
             cam = centre + 2.0 * r * d
-            R_c2o = look_at_rotation(centre - cam)                 # camera axes in the object frame
+            R_c2o = look_at_rotation(centre - cam)  # camera axes in the object frame
             R = R_c2o.T
             Rs.append(R)
             ts.append(-R @ cam)
         s = self.image_size
         K = np.array([[self.focal, 0, (s - 1) / 2], [0, self.focal, (s - 1) / 2], [0, 0, 1]])
-        out = render_views(make_renderer(self.renderer), model, np.stack(Rs).astype(np.float32),
-                           np.stack(ts).astype(np.float32), K, s, s)
+        out = render_views(
+            make_renderer(self.renderer),
+            model,
+            np.stack(Rs).astype(np.float32),
+            np.stack(ts).astype(np.float32),
+            K,
+            s,
+            s,
+        )
         return TemplateViews(rgb=out.rgb, mask=out.mask, xyz=out.xyz.astype(np.float32))
 
     def prepare(self, obj_ids=None) -> None:
-        for oid in (self.models if obj_ids is None else obj_ids):
+        for oid in self.models if obj_ids is None else obj_ids:
             self.get(int(oid))
 
     def get(self, obj_id: int) -> TemplateViews | None:
@@ -132,8 +155,14 @@ class MegaPoseTemplates:
     """MegaPose template folders: `<templates>/<gso_id>/` or `<synset>/<source>/`, files
     rgb_{k}.png, mask_{k}.png (255 = object), xyz_{k}.npy (×0.1 -> m, official factor)."""
 
-    def __init__(self, folder: str | Path, object_table: str | Path | list, views: tuple[int, ...] = (0, 1),
-                 xyz_scale: float = 0.1, cache_size: int = 256):
+    def __init__(
+        self,
+        folder: str | Path,
+        object_table: str | Path | list,
+        views: tuple[int, ...] = (0, 1),
+        xyz_scale: float = 0.1,
+        cache_size: int = 256,
+    ):
         self.folder = Path(folder)
         table = object_table if isinstance(object_table, list) else json.loads(Path(object_table).read_text())
         self.dirs: dict[int, Path] = {}
@@ -171,9 +200,11 @@ class MegaPoseTemplates:
 class BopTrainSource:
     """Images of a BOP split that have ground truth; templates rendered from models/ (see module doc)."""
 
-    def __init__(self, root: str | Path, split: str = "train_pbr", templates=None,
-                 template_cache: str | Path | None = None):
+    def __init__(
+        self, root: str | Path, split: str = "train_pbr", templates=None, template_cache: str | Path | None = None
+    ):
         from ..io.bop_dataset import BopDataset
+
         self.ds = BopDataset(root, split)
         self.items: list[tuple[int, int]] = []
         self._infos: dict[int, dict] = {}
@@ -182,12 +213,15 @@ class BopTrainSource:
                 if self.ds.image(sid, iid).gt:
                     self.items.append((sid, iid))
         if not self.items:
-            raise InputError(f"no image with ground truth under '{self.ds.split_dir}'; a BOP training split "
-                             "needs <scene>/scene_gt.json entries")
+            raise InputError(
+                f"no image with ground truth under '{self.ds.split_dir}'; a BOP training split "
+                "needs <scene>/scene_gt.json entries"
+            )
         if templates is None:
             cache = template_cache if template_cache is not None else self.ds.root / "train_templates"
-            templates = OnboardingTemplates({oid: (lambda oid=oid: self.ds.object_model(oid)) for oid in self.ds.models},
-                                            cache_dir=cache)
+            templates = OnboardingTemplates(
+                {oid: (lambda oid=oid: self.ds.object_model(oid)) for oid in self.ds.models}, cache_dir=cache
+            )
         self.templates = templates
 
     def __len__(self) -> int:
@@ -207,8 +241,16 @@ class BopTrainSource:
         for g in im.gt:
             info = infos[g.gt_index] if g.gt_index < len(infos) else {}
             n_valid = int(info.get("px_count_valid", info.get("px_count_visib", g.px_count_visib or 0)))
-            inst.append(TrainInstance(obj_id=g.obj_id, R=g.R, t=g.t, visib_fract=float(g.visib_fract or 0.0),
-                                      px_count_valid=n_valid, mask_visib=lambda gi=g.gt_index: im.mask_visib(gi)))
+            inst.append(
+                TrainInstance(
+                    obj_id=g.obj_id,
+                    R=g.R,
+                    t=g.t,
+                    visib_fract=float(g.visib_fract or 0.0),
+                    px_count_valid=n_valid,
+                    mask_visib=functools.partial(im.mask_visib, g.gt_index),
+                )
+            )
         return TrainImage(key=f"{sid:06d}/{iid:06d}", K=im.K, rgb=im.rgb, depth=im.depth, instances=inst)
 
 
@@ -223,13 +265,13 @@ class TarShard:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self._index: dict[str, tuple[int, int]] | None = None
-        self._fh = None
+        self._fh: Any = None
         self._pid = -1
 
     def index(self) -> dict[str, tuple[int, int]]:
         if self._index is None:
             idx = {}
-            with tarfile.open(self.path, "r:") as tf:          # uncompressed: headers only, seeking
+            with tarfile.open(self.path, "r:") as tf:  # uncompressed: headers only, seeking
                 for m in tf:
                     if m.isfile():
                         idx[m.name.split("/")[-1]] = (m.offset_data, m.size)
@@ -254,8 +296,10 @@ class MegaPoseSource:
         self.root = Path(root)
         k2s = self.root / "key_to_shard.json"
         if not k2s.is_file():
-            raise InputError(f"'{self.root}' is not a MegaPose shard folder: expected key_to_shard.json and "
-                             "shard-XXXXXX.tar (or shard-XXXXXX/) beside it")
+            raise InputError(
+                f"'{self.root}' is not a MegaPose shard folder: expected key_to_shard.json and "
+                "shard-XXXXXX.tar (or shard-XXXXXX/) beside it"
+            )
         table = json.loads(k2s.read_text())
         self.key_to_shard = {str(k): int(v) for k, v in table.items()}
         self.keys = sorted(self.key_to_shard) if keys is None else list(keys)
@@ -270,8 +314,10 @@ class MegaPoseSource:
                 if templates is not None:
                     break
         if templates is None:
-            raise InputError(f"no templates for '{self.root}': expected ../templates/ and gso_models.json or "
-                             "shapenet_models.json next to the shard folder (or pass templates=)")
+            raise InputError(
+                f"no templates for '{self.root}': expected ../templates/ and gso_models.json or "
+                "shapenet_models.json next to the shard folder (or pass templates=)"
+            )
         self.templates = templates
 
     def __len__(self) -> int:
@@ -297,6 +343,7 @@ class MegaPoseSource:
 
     def image(self, i: int) -> TrainImage:
         from ..io.rle import rle_to_mask
+
         key = self.keys[i]
         cam = json.loads(self.read(key, "camera.json"))
         gts = json.loads(self.read(key, "gt.json"))
@@ -311,14 +358,24 @@ class MegaPoseSource:
             rle = masks.get(str(k))
             return None if rle is None else rle_to_mask(rle)
 
-        inst = [TrainInstance(obj_id=int(g["obj_id"]), R=np.asarray(g["cam_R_m2c"], np.float64).reshape(3, 3),
-                              t=np.asarray(g["cam_t_m2c"], np.float64) / 1000.0,
-                              visib_fract=float(infos[k].get("visib_fract", 0.0)),
-                              px_count_valid=int(infos[k].get("px_count_valid", 0)),
-                              mask_visib=lambda k=k: mask(k)) for k, g in enumerate(gts)]
-        return TrainImage(key=key, K=K, rgb=lambda: _rgb(self.read(key, "rgb.jpg")),
-                          depth=lambda: _decode(self.read(key, "depth.png")).astype(np.float32) * scale / 1000.0,
-                          instances=inst)
+        inst = [
+            TrainInstance(
+                obj_id=int(g["obj_id"]),
+                R=np.asarray(g["cam_R_m2c"], np.float64).reshape(3, 3),
+                t=np.asarray(g["cam_t_m2c"], np.float64) / 1000.0,
+                visib_fract=float(infos[k].get("visib_fract", 0.0)),
+                px_count_valid=int(infos[k].get("px_count_valid", 0)),
+                mask_visib=functools.partial(mask, k),
+            )
+            for k, g in enumerate(gts)
+        ]
+        return TrainImage(
+            key=key,
+            K=K,
+            rgb=lambda: _rgb(self.read(key, "rgb.jpg")),
+            depth=lambda: _decode(self.read(key, "depth.png")).astype(np.float32) * scale / 1000.0,
+            instances=inst,
+        )
 
 
 def open_train_source(path: str | Path, split: str | None = None, **kw):
@@ -332,9 +389,11 @@ def open_train_source(path: str | Path, split: str | None = None, **kw):
         splits = [split] if split else [s for s in ("train_pbr", "train", "test") if (p / s).is_dir()]
         if splits:
             return BopTrainSource(p, splits[0], **kw)
-    raise InputError(f"'{p}' is neither a BOP dataset (models/models_info.json and a split folder such as "
-                     "train_pbr/<scene>/scene_gt.json, e.g. `sam6d synth --out DIR`) nor MegaPose shards "
-                     "(key_to_shard.json with shard-XXXXXX.tar)")
+    raise InputError(
+        f"'{p}' is neither a BOP dataset (models/models_info.json and a split folder such as "
+        "train_pbr/<scene>/scene_gt.json, e.g. `sam6d synth --out DIR`) nor MegaPose shards "
+        "(key_to_shard.json with shard-XXXXXX.tar)"
+    )
 
 
 # --------------------------------------------------------------------------- dataset
@@ -350,8 +409,9 @@ class PemTrainDataset(Dataset):
     images); default one per image, in a per-epoch permutation.
     """
 
-    def __init__(self, source, cfg: SampleConfig = SampleConfig(), seed: int = 0, length: int | None = None,
-                 max_tries: int = 50):
+    def __init__(
+        self, source, cfg: SampleConfig = SampleConfig(), seed: int = 0, length: int | None = None, max_tries: int = 50
+    ):
         if len(source) == 0:
             raise InputError("the training source has no images")
         self.source, self.cfg, self.seed = source, cfg, int(seed)
@@ -370,9 +430,11 @@ class PemTrainDataset(Dataset):
         n = len(self.source)
         epoch = self.epoch.value if epoch is None else int(epoch)
         cached = getattr(self, "_order", None)
-        if cached is None or cached[0] != epoch:           # one draw per epoch (and per worker)
+        if cached is None or cached[0] != epoch:  # one draw per epoch (and per worker)
             g = torch.Generator().manual_seed(item_seed(self.seed, epoch, -1))
-            order = torch.randperm(n, generator=g) if self.length <= n else torch.randint(n, (self.length,), generator=g)
+            order = (
+                torch.randperm(n, generator=g) if self.length <= n else torch.randint(n, (self.length,), generator=g)
+            )
             self._order = cached = (epoch, order)
         return int(cached[1][index])
 
@@ -388,5 +450,7 @@ class PemTrainDataset(Dataset):
                 return sample
             self.replaced[reason] += 1
             img = int(torch.randint(len(self.source), (1,), generator=g))
-        raise InputError(f"{self.max_tries} samples in a row were unusable ({dict(self.replaced)}); check the "
-                         "dataset (visible masks, depth, templates)")
+        raise InputError(
+            f"{self.max_tries} samples in a row were unusable ({dict(self.replaced)}); check the "
+            "dataset (visible masks, depth, templates)"
+        )

@@ -10,6 +10,7 @@
   step. Returns a `StepResult`.
 * `compare_train_step(d, res)`: every check with the README tolerances -> list of `Check`.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -65,13 +66,23 @@ def make_subset(full: dict[str, Any]) -> dict[str, Any]:
         li[s]["blocks"] = [{k: blk[k] for k in ("ce1", "ce2")} for blk in src["blocks"]]
     f = full["features"]
     return {
-        "format_version": 1, "source": FULL_FILE, "config": full["config"], "inputs": inputs,
-        "state_dict_from": "pem_small.pt", "state_dict_abs_sum_f64": _state_checksum(full["state_dict"]),
-        "rng": full["rng"], "features": {k: f[k] for k in ("radius", "tem_fps_idx", "fps_idx_m", "fps_idx_o")},
-        "end_points": full["end_points"], "loss": full["loss"], "loss_internals": li,
-        "grads": full["grads"], "grad_none": full["grad_none"],
-        "grad_global_norm_f32": full["grad_global_norm_f32"], "grad_global_norm_f64": full["grad_global_norm_f64"],
-        "bn_buffers_after_forward": full["bn_buffers_after_forward"], "optimizer": full["optimizer"],
+        "format_version": 1,
+        "source": FULL_FILE,
+        "config": full["config"],
+        "inputs": inputs,
+        "state_dict_from": "pem_small.pt",
+        "state_dict_abs_sum_f64": _state_checksum(full["state_dict"]),
+        "rng": full["rng"],
+        "features": {k: f[k] for k in ("radius", "tem_fps_idx", "fps_idx_m", "fps_idx_o")},
+        "end_points": full["end_points"],
+        "loss": full["loss"],
+        "loss_internals": li,
+        "grads": full["grads"],
+        "grad_none": full["grad_none"],
+        "grad_global_norm_f32": full["grad_global_norm_f32"],
+        "grad_global_norm_f64": full["grad_global_norm_f64"],
+        "bn_buffers_after_forward": full["bn_buffers_after_forward"],
+        "optimizer": full["optimizer"],
         "loss_clamp_case": full["loss_clamp_case"],
     }
 
@@ -108,8 +119,8 @@ class StepResult:
     """One training iteration: the net after the step, the loss output, gradients and learning rates."""
 
     net: torch.nn.Module
-    out: Any                      # model.TrainOutput
-    loss: Any                     # loss.LossOutput
+    out: Any  # model.TrainOutput
+    loss: Any  # loss.LossOutput
     grads: dict[str, torch.Tensor | None]
     grad_norm: float
     bn_after_forward: dict[str, torch.Tensor]
@@ -128,6 +139,7 @@ class Check:
 
 def _build(d: dict[str, Any]):
     from ..pose.pem.model import PemConfig, build_pem
+
     net = build_pem(PemConfig.from_official(d["config"]))
     net.load_state_dict(d["state_dict"], strict=True)
     return net
@@ -137,18 +149,23 @@ def run_train_step(d: dict[str, Any]) -> StepResult:
     """The official iteration (vectors README §6.1) on the stored batch, stored initial pose injected."""
     from .loss import PemLoss
     from .schedule import WarmupCosineLR, build_optimizer
+
     net = _build(d).train()
     before = {k: p.detach().clone() for k, p in net.named_parameters()}
     oc, sc = d["config"]["optimizer"], d["config"]["lr_scheduler"]
-    opt = build_optimizer(net.parameters(), lr=oc["lr"], betas=tuple(oc["betas"]), eps=oc["eps"],
-                          weight_decay=oc["weight_decay"])
-    sched = WarmupCosineLR(opt, max_iters=sc["max_iters"], warmup_iters=sc["warmup_iters"],
-                           warmup_factor=sc["warmup_factor"])
+    opt = build_optimizer(
+        net.parameters(), lr=oc["lr"], betas=tuple(oc["betas"]), eps=oc["eps"], weight_decay=oc["weight_decay"]
+    )
+    sched = WarmupCosineLR(
+        opt, max_iters=sc["max_iters"], warmup_iters=sc["warmup_iters"], warmup_factor=sc["warmup_factor"]
+    )
     lr_used = opt.param_groups[0]["lr"]
     opt.zero_grad()
     out = net.train_forward(d["inputs"], (d["rng"]["init_R"], d["rng"]["init_t"]), return_details=True)
-    lo = PemLoss(d["config"]["model"]["coarse_point_matching"]["loss_dis_thres"],
-                 d["config"]["model"]["fine_point_matching"]["loss_dis_thres"])(out)
+    lo = PemLoss(
+        d["config"]["model"]["coarse_point_matching"]["loss_dis_thres"],
+        d["config"]["model"]["fine_point_matching"]["loss_dis_thres"],
+    )(out)
     bn = {k: v.detach().clone() for k, v in net.named_buffers() if "normlayer.bn" in k}
     lo.loss.backward()
     grads = {k: (None if p.grad is None else p.grad.detach().clone()) for k, p in net.named_parameters()}
@@ -165,6 +182,7 @@ def _ulp(x: torch.Tensor) -> torch.Tensor:
 def compare_train_step(d: dict[str, Any], res: StepResult) -> list[Check]:
     """Every comparison of `res` with the stored iteration, README §6.7 tolerances."""
     from .noise import noisy_pose
+
     checks: list[Check] = []
 
     def close(name: str, got, want, atol: float = 0.0, rtol: float = 0.0) -> None:
@@ -184,48 +202,77 @@ def compare_train_step(d: dict[str, Any], res: StepResult) -> list[Check]:
 
     # schedule and noise
     from .schedule import warmup_cosine_factor
+
     sc = d["config"]["lr_scheduler"]
     lrs = d["optimizer"]["lr_schedule"]["lr_at_iteration"]
-    got = [d["config"]["optimizer"]["lr"] * warmup_cosine_factor(int(k), sc["max_iters"], sc["warmup_iters"],
-                                                                 sc["warmup_factor"]) for k in lrs]
+    got = [
+        d["config"]["optimizer"]["lr"]
+        * warmup_cosine_factor(int(k), sc["max_iters"], sc["warmup_iters"], sc["warmup_factor"])
+        for k in lrs
+    ]
     close(f"lr schedule ({len(lrs)} iterations)", got, list(lrs.values()), atol=1e-12)
-    close("lr used at iteration 0 / after one step", [res.lr_used, res.lr_next],
-          [d["optimizer"]["lr_used_iter0"], d["optimizer"]["lr_after_one_scheduler_step"]], atol=1e-12)
+    close(
+        "lr used at iteration 0 / after one step",
+        [res.lr_used, res.lr_next],
+        [d["optimizer"]["lr_used_iter0"], d["optimizer"]["lr_after_one_scheduler_step"]],
+        atol=1e-12,
+    )
     r = d["rng"]
     R, t = noisy_pose(r["gt_R"], r["gt_t_norm"], r["std_rot"], r["angles_deg_raw"], r["trans_noise_raw"])
     close("pose noise from the stored draws: init_R", R, r["init_R"], atol=1e-6)
     close("pose noise from the stored draws: init_t", t, r["init_t"], atol=1e-6)
     out, det = res.out, res.out.details
-    close("gt_R / gt_t normalised", torch.cat([out.gt_R.flatten(1), out.gt_t], 1),
-          torch.cat([r["gt_R"].flatten(1), r["gt_t_norm"]], 1), atol=1e-6)
+    close(
+        "gt_R / gt_t normalised",
+        torch.cat([out.gt_R.flatten(1), out.gt_t], 1),
+        torch.cat([r["gt_R"].flatten(1), r["gt_t_norm"]], 1),
+        atol=1e-6,
+    )
     # features
     f = d["features"]
     close("radius", det["radius"], f["radius"], atol=1e-7)
     for k in ("tem_fps_idx", "fps_idx_m", "fps_idx_o"):
         equal(k, det[k], f[k])
-    if "dense_fm" in f:                               # full file only
+    if "dense_fm" in f:  # full file only
         close("dense_fm", det["dense_fm"], f["dense_fm"], atol=1e-5, rtol=1e-5)
         close("dense_fo", det["dense_fo"], f["dense_fo"], atol=1e-5, rtol=1e-5)
-        close("dense_pm_norm / dense_po_norm", torch.cat([out.dense_pm, out.dense_po]),
-              torch.cat([f["dense_pm_norm"], f["dense_po_norm"]]), atol=1e-6)
+        close(
+            "dense_pm_norm / dense_po_norm",
+            torch.cat([out.dense_pm, out.dense_po]),
+            torch.cat([f["dense_pm_norm"], f["dense_po_norm"]]),
+            atol=1e-6,
+        )
         close("fine_pe_out_m", det["fine_pe_out_m"], f["fine_pe_out_m"], atol=1e-5, rtol=1e-5)
-        close("fine_pe_out_o first 256", det["fine_pe_out_o"][:, :256], f["fine_pe_out_o_first256"],
-              atol=1e-5, rtol=1e-5)
+        close(
+            "fine_pe_out_o first 256", det["fine_pe_out_o"][:, :256], f["fine_pe_out_o_first256"], atol=1e-5, rtol=1e-5
+        )
     # labels and per-point CE
     li = d["loss_internals"]
     for s, logits in (("coarse", out.coarse_logits), ("fine", out.fine_logits)):
         lab = res.loss.labels[s]
-        equal(f"{s} label1 / label2", torch.cat([lab.label1, lab.label2], 1),
-              torch.cat([li[s]["label1"], li[s]["label2"]], 1))
-        close(f"{s} dis1 / dis2", torch.cat([lab.dis1, lab.dis2], 1), torch.cat([li[s]["dis1"], li[s]["dis2"]], 1),
-              atol=1e-5)
+        equal(
+            f"{s} label1 / label2",
+            torch.cat([lab.label1, lab.label2], 1),
+            torch.cat([li[s]["label1"], li[s]["label2"]], 1),
+        )
+        close(
+            f"{s} dis1 / dis2",
+            torch.cat([lab.dis1, lab.dis2], 1),
+            torch.cat([li[s]["dis1"], li[s]["dis2"]], 1),
+            atol=1e-5,
+        )
         import torch.nn.functional as F
+
         for b, (a, blk) in enumerate(zip(logits, li[s]["blocks"])):
             a = a.detach().float()
             ce1 = F.cross_entropy(a.transpose(1, 2)[:, :, 1:], lab.label1, reduction="none")
             ce2 = F.cross_entropy(a[:, :, 1:], lab.label2, reduction="none")
-            close(f"{s} block {b} per-point CE", torch.cat([ce1, ce2], 1), torch.cat([blk["ce1"], blk["ce2"]], 1),
-                  atol=1e-4)
+            close(
+                f"{s} block {b} per-point CE",
+                torch.cat([ce1, ce2], 1),
+                torch.cat([blk["ce1"], blk["ce2"]], 1),
+                atol=1e-4,
+            )
             if "A" in blk:
                 close(f"{s} block {b} similarity A", a, blk["A"], atol=1e-4)
             if "A_sub" in blk:
@@ -238,11 +285,14 @@ def compare_train_step(d: dict[str, Any], res: StepResult) -> list[Check]:
         close(f"loss term {k}", got[k], ld[k], rtol=1e-5)
         close(f"loss term {k} per sample", res.loss.terms[k], d["end_points"][k], rtol=1e-5)
     close("loss (total)", float(res.loss.loss.detach()), float(d["loss"]["loss"]), rtol=1e-5)
-    close("total per sample (unclamped)", res.loss.terms["total_unclamped"], d["loss"]["total_per_sample_unclamped"],
-          rtol=1e-5)
+    close(
+        "total per sample (unclamped)",
+        res.loss.terms["total_unclamped"],
+        d["loss"]["total_per_sample_unclamped"],
+        rtol=1e-5,
+    )
     for k in ("coarse_acc", "coarse_fg_num", "coarse_dis", "fine_acc", "fine_fg_num", "fine_dis"):
-        close(f"metric {k}", res.loss.terms[k], d["end_points"][k], atol=2e-3 if k == "fine_acc" else 0.0,
-              rtol=1e-5)
+        close(f"metric {k}", res.loss.terms[k], d["end_points"][k], atol=2e-3 if k == "fine_acc" else 0.0, rtol=1e-5)
     # gradients
     glob = d["grad_global_norm_f64"]
     n_ok, worst, worst_name = 0, 0.0, ""
@@ -256,17 +306,30 @@ def compare_train_step(d: dict[str, Any], res: StepResult) -> list[Check]:
         n_ok += ratio <= 1.0
         if ratio > worst:
             worst, worst_name = ratio, k
-    checks.append(Check(f"gradients ({n_ok}/{len(ref)} params)", n_ok == len(ref), worst,
-                        f"max|g-g_ref| / (1e-4 max(max|g_ref|, 1e-4 |g|_global)), worst {worst_name}"))
+    checks.append(
+        Check(
+            f"gradients ({n_ok}/{len(ref)} params)",
+            n_ok == len(ref),
+            worst,
+            f"max|g-g_ref| / (1e-4 max(max|g_ref|, 1e-4 |g|_global)), worst {worst_name}",
+        )
+    )
     none = sorted(k for k, g in res.grads.items() if g is None)
-    checks.append(Check("parameters without gradient", none == sorted(d["grad_none"]), float(len(none)),
-                        "exact: " + ", ".join(none)))
+    checks.append(
+        Check(
+            "parameters without gradient", none == sorted(d["grad_none"]), float(len(none)), "exact: " + ", ".join(none)
+        )
+    )
     close("global gradient norm", res.grad_norm, d["grad_global_norm_f32"], rtol=1e-5)
     # BatchNorm running statistics after the forward
     bn_ref = d["bn_buffers_after_forward"]
-    close("PE BatchNorm buffers after the forward", torch.cat([res.bn_after_forward[k].double().flatten()
-                                                               for k in bn_ref]),
-          torch.cat([v.double().flatten() for v in bn_ref.values()]), atol=1e-6, rtol=1e-6)
+    close(
+        "PE BatchNorm buffers after the forward",
+        torch.cat([res.bn_after_forward[k].double().flatten() for k in bn_ref]),
+        torch.cat([v.double().flatten() for v in bn_ref.values()]),
+        atol=1e-6,
+        rtol=1e-6,
+    )
     # one Adam step
     params = dict(res.net.named_parameters())
     after = d["optimizer"]["params_after_step"]
@@ -275,14 +338,22 @@ def compare_train_step(d: dict[str, Any], res: StepResult) -> list[Check]:
         got_p = params[k].detach().double()
         diff = (got_p - want.double()).abs()
         crit = _ulp(want) + 5e-3 * lr
-        checks.append(Check(f"after Adam step: {k}", bool((diff <= 1e-6).all() and (diff <= crit).all()),
-                            float(diff.max()), "atol 1e-6 and 1 ulp + 5e-3 lr"))
+        checks.append(
+            Check(
+                f"after Adam step: {k}",
+                bool((diff <= 1e-6).all() and (diff <= crit).all()),
+                float(diff.max()),
+                "atol 1e-6 and 1 ulp + 5e-3 lr",
+            )
+        )
     variant = d["optimizer"].get("params_after_step_lr1e-4_variant", {})
-    if variant:   # a fresh Adam step at lr 1e-4 from the same gradients (not the official trajectory)
+    if variant:  # a fresh Adam step at lr 1e-4 from the same gradients (not the official trajectory)
         worst_v, n_v = 0.0, 0
         for k, want in variant.items():
             p = torch.nn.Parameter(res.params_before[k].clone())
-            p.grad = res.grads[k].clone()
+            g = res.grads[k]
+            assert g is not None
+            p.grad = g.clone()
             oc = d["config"]["optimizer"]
             torch.optim.Adam([p], lr=1e-4, betas=tuple(oc["betas"]), eps=oc["eps"]).step()
             # entries with |g| < 1e-5 sit on the eps slope (update up to lr·|Δg|/eps): README pitfall 6
@@ -291,17 +362,28 @@ def compare_train_step(d: dict[str, Any], res: StepResult) -> list[Check]:
             ok = bool((diff <= (_ulp(want)[~steep] + 5e-3 * 1e-4)).all())
             n_v += ok
             worst_v = max(worst_v, float(diff.max()) if diff.numel() else 0.0)
-        checks.append(Check(f"lr 1e-4 Adam variant ({n_v}/{len(variant)} params)", n_v == len(variant), worst_v,
-                            "1 ulp + 5e-3 lr, entries with |g_ref| >= 1e-5"))
+        checks.append(
+            Check(
+                f"lr 1e-4 Adam variant ({n_v}/{len(variant)} params)",
+                n_v == len(variant),
+                worst_v,
+                "1 ulp + 5e-3 lr, entries with |g_ref| >= 1e-5",
+            )
+        )
     # the clamp case
     from .loss import clamp_total
+
     cc = d["loss_clamp_case"]
     terms = {k: v.clone().requires_grad_(True) for k, v in cc["end_points"].items() if "_loss" in k}
     loss = clamp_total(list(terms.values()))
     loss.backward()
     close("clamp case: loss", float(loss.detach()), float(cc["out"]["loss"]), rtol=1e-6)
-    close("clamp case: gradients", torch.stack([terms[k].grad for k in terms]),
-          torch.stack([cc[f"grad_{k}"] for k in terms]), atol=1e-7)
+    close(
+        "clamp case: gradients",
+        torch.stack([terms[k].grad for k in terms]),
+        torch.stack([cc[f"grad_{k}"] for k in terms]),
+        atol=1e-7,
+    )
     return checks
 
 

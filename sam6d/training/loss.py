@@ -18,6 +18,7 @@ distance of the predicted foreground correspondences, normalised units).
 
 All loss math runs in float32, also under autocast.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -44,11 +45,13 @@ class StageLabels:
 
 
 @torch.no_grad()
-def correspondence_labels(p1: torch.Tensor, p2: torch.Tensor, gt_R: torch.Tensor, gt_t: torch.Tensor,
-                          thresh: float = 0.15) -> StageLabels:
+def correspondence_labels(
+    p1: torch.Tensor, p2: torch.Tensor, gt_R: torch.Tensor, gt_t: torch.Tensor, thresh: float = 0.15
+) -> StageLabels:
     """CE targets of one stage: p1 (B,N1,3) observed (camera frame), p2 (B,N2,3) template (object
     frame), gt_R (B,3,3), gt_t (B,3), all normalised; thresh in normalised units (inclusive)."""
     from ..pose.pem.ops import pairwise_sq_distance
+
     p1, p2 = p1.float(), p2.float()
     gt_pts = (p1 - gt_t.float().unsqueeze(1)) @ gt_R.float()
     d = torch.sqrt(pairwise_sq_distance(gt_pts, p2))
@@ -59,8 +62,7 @@ def correspondence_labels(p1: torch.Tensor, p2: torch.Tensor, gt_R: torch.Tensor
     return StageLabels(gt_pts, dis1, dis2, label1, label2)
 
 
-def stage_loss(logits: list[torch.Tensor], labels: StageLabels, p2: torch.Tensor, name: str
-               ) -> dict[str, torch.Tensor]:
+def stage_loss(logits: list[torch.Tensor], labels: StageLabels, p2: torch.Tensor, name: str) -> dict[str, torch.Tensor]:
     """Per-sample terms of one stage: {name}_loss{b} (B,) for every block, {name}_acc, _fg_num, _dis (B,)."""
     out: dict[str, torch.Tensor] = {}
     for b, a in enumerate(logits):
@@ -69,7 +71,7 @@ def stage_loss(logits: list[torch.Tensor], labels: StageLabels, p2: torch.Tensor
         l2 = F.cross_entropy(a[:, :, 1:], labels.label2, reduction="none").mean(1)
         out[f"{name}_loss{b}"] = 0.5 * (l1 + l2)
     with torch.no_grad():
-        pred = logits[-1][:, 1:, :].float().argmax(dim=2)                    # (B,N1), 0 = bg
+        pred = logits[-1][:, 1:, :].float().argmax(dim=2)  # (B,N1), 0 = bg
         out[f"{name}_acc"] = (pred == labels.label1).float().mean(1)
         fg = (pred > 0).float()
         out[f"{name}_fg_num"] = fg.sum(1)
@@ -115,12 +117,12 @@ class PemLoss:
     fine_thresh: float = 0.15
     clamp: float = 100.0
 
-    def __call__(self, out: "TrainOutput") -> LossOutput:
+    def __call__(self, out: TrainOutput) -> LossOutput:
         coarse = correspondence_labels(out.sparse_pm, out.sparse_po, out.gt_R, out.gt_t, self.coarse_thresh)
         fine = correspondence_labels(out.dense_pm, out.dense_po, out.gt_R, out.gt_t, self.fine_thresh)
         terms = stage_loss(out.coarse_logits, coarse, out.sparse_po, "coarse")
         terms.update(stage_loss(out.fine_logits, fine, out.dense_po, "fine"))
         loss_terms = [v for k, v in terms.items() if "_loss" in k]
         loss = clamp_total(loss_terms, self.clamp)
-        terms["total_unclamped"] = torch.stack(loss_terms).detach().sum(0)              # (B,)
+        terms["total_unclamped"] = torch.stack(loss_terms).detach().sum(0)  # (B,)
         return LossOutput(loss=loss, terms=terms, labels={"coarse": coarse, "fine": fine})

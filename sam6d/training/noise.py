@@ -10,6 +10,7 @@ Unlike the official code (numpy global RNG for the std, torch global RNG for the
 not reproducible), every draw comes from one explicit `torch.Generator`, in the order: std index,
 angles (B,3), translation (B,3).
 """
+
 from __future__ import annotations
 
 import math
@@ -31,9 +32,15 @@ def rotation_zxy(angles_deg: torch.Tensor) -> torch.Tensor:
     return rz @ rx @ ry
 
 
-def noisy_pose(gt_R: torch.Tensor, gt_t: torch.Tensor, std_rot: float, angles_raw: torch.Tensor,
-               trans_raw: torch.Tensor, max_rot: float = 45.0, max_trans: float = 0.8
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+def noisy_pose(
+    gt_R: torch.Tensor,
+    gt_t: torch.Tensor,
+    std_rot: float,
+    angles_raw: torch.Tensor,
+    trans_raw: torch.Tensor,
+    max_rot: float = 45.0,
+    max_trans: float = 0.8,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The official perturbation from given draws (parity with stored draws).
 
     gt_R (B,3,3), gt_t (B,3) normalised; angles_raw (B,3) degrees and trans_raw (B,3) normalised,
@@ -70,5 +77,6 @@ class PoseNoise:
         angles = torch.randn(b, 3, generator=g, device=dev) * std_rot
         trans = torch.randn(b, 3, generator=g, device=dev) * torch.tensor(self.std_trans, device=dev)
         self.last_draws = (std_rot, angles, trans)
-        return noisy_pose(gt_R, gt_t, std_rot, angles.to(gt_R.device), trans.to(gt_R.device),
-                          self.max_rot, self.max_trans)
+        return noisy_pose(
+            gt_R, gt_t, std_rot, angles.to(gt_R.device), trans.to(gt_R.device), self.max_rot, self.max_trans
+        )

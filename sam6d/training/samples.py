@@ -17,9 +17,12 @@
 
 All random draws come from `generator` (the official code uses the numpy global RNG). Units: m.
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -27,8 +30,20 @@ import torch
 
 __all__ = ["SampleConfig", "TrainImage", "TrainInstance", "TemplateViews", "make_sample", "SAMPLE_KEYS"]
 
-SAMPLE_KEYS = ("pts", "rgb", "rgb_choose", "translation_label", "rotation_label", "tem1_rgb", "tem1_choose",
-               "tem1_pts", "tem2_rgb", "tem2_choose", "tem2_pts", "K")
+SAMPLE_KEYS = (
+    "pts",
+    "rgb",
+    "rgb_choose",
+    "translation_label",
+    "rotation_label",
+    "tem1_rgb",
+    "tem1_choose",
+    "tem1_pts",
+    "tem2_rgb",
+    "tem2_choose",
+    "tem2_pts",
+    "K",
+)
 
 
 @dataclass(frozen=True)
@@ -42,8 +57,8 @@ class SampleConfig:
     min_px_count_visib: int = 512
     min_points: int = 32
     outlier_factor: float = 1.2
-    shift_range: float = 0.01          # m, translation augmentation U(±shift_range)
-    point_noise: float = 0.001         # m, per-point Gaussian noise
+    shift_range: float = 0.01  # m, translation augmentation U(±shift_range)
+    point_noise: float = 0.001  # m, per-point Gaussian noise
     dilate_mask_prob: float = 0.5
     dilate_iterations: int = 4
     color_aug_prob: float = 0.8
@@ -62,7 +77,7 @@ class TrainInstance:
     t: np.ndarray
     visib_fract: float
     px_count_valid: int
-    mask_visib: object            # callable () -> (H,W) bool or None
+    mask_visib: Callable[[], np.ndarray | None]
 
 
 @dataclass
@@ -71,8 +86,8 @@ class TrainImage:
 
     key: str
     K: np.ndarray
-    rgb: object
-    depth: object
+    rgb: Callable[[], np.ndarray]
+    depth: Callable[[], np.ndarray]
     instances: list[TrainInstance] = field(default_factory=list)
 
 
@@ -87,19 +102,23 @@ class TemplateViews:
 
 def _bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     from ..pose.pem.preprocess import square_bbox
+
     return square_bbox(mask)
 
 
 def _sample(n: int, k: int, g: torch.Generator) -> np.ndarray:
     from ..pose.pem.preprocess import sample_indices
+
     return sample_indices(n, k, g)
 
 
 def _finish_rgb(crop_bgr: np.ndarray, mask: np.ndarray, cfg: SampleConfig, g: torch.Generator) -> torch.Tensor:
     """BGR uint8 crop (h,w,3), crop mask (h,w) -> (3,S,S) normalised tensor (official order)."""
     from ..pose.pem.preprocess import _normalise
+
     if cfg.color_augment and float(torch.rand(1, generator=g)) < cfg.color_aug_prob:
         from .augment import color_augment
+
         crop_bgr = color_augment(crop_bgr, g)
     if cfg.rgb_mask_flag:
         crop_bgr = crop_bgr * (mask[:, :, None] > 0).astype(np.uint8)
@@ -109,6 +128,7 @@ def _finish_rgb(crop_bgr: np.ndarray, mask: np.ndarray, cfg: SampleConfig, g: to
 
 def _template(t: TemplateViews, view: int, cfg: SampleConfig, g: torch.Generator):
     from ..pose.pem.preprocess import resize_choose
+
     mask = np.asarray(t.mask[view]).astype(bool)
     if not mask.any():
         return None
@@ -130,8 +150,9 @@ def _rotation_xyz(angles: np.ndarray) -> np.ndarray:
     return rx @ ry @ rz
 
 
-def make_sample(image: TrainImage, templates: dict[int, TemplateViews] | object, cfg: SampleConfig,
-                generator: torch.Generator) -> tuple[dict[str, torch.Tensor] | None, str | None]:
+def make_sample(
+    image: TrainImage, templates: Any, cfg: SampleConfig, generator: torch.Generator
+) -> tuple[dict[str, torch.Tensor] | None, str | None]:
     """The official sample of one random valid instance of `image`, or (None, reason) when unusable.
 
     `templates` maps obj_id -> TemplateViews (a dict or anything with `get(obj_id)`). Reasons:
@@ -140,9 +161,13 @@ def make_sample(image: TrainImage, templates: dict[int, TemplateViews] | object,
     """
     from ..geometry.camera import backproject
     from ..pose.pem.preprocess import resize_choose
+
     g = generator
-    valid = [i for i in image.instances
-             if i.px_count_valid >= cfg.min_px_count_visib and i.visib_fract >= cfg.min_visib_fract]
+    valid = [
+        i
+        for i in image.instances
+        if i.px_count_valid >= cfg.min_px_count_visib and i.visib_fract >= cfg.min_visib_fract
+    ]
     if not valid:
         return None, "no valid instance"
     inst = valid[int(torch.randint(len(valid), (1,), generator=g))]
@@ -187,9 +212,15 @@ def make_sample(image: TrainImage, templates: dict[int, TemplateViews] | object,
     shift = (torch.rand(3, generator=g, dtype=torch.float64).numpy() * 2 - 1) * cfg.shift_range
     t = t + shift
     pts = pts + shift[None] + torch.randn(pts.shape, generator=g, dtype=torch.float64).numpy() * cfg.point_noise
-    f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))   # noqa: E731
-    out = {"pts": f32(pts), "rgb": rgb, "rgb_choose": torch.from_numpy(resize_choose(choose, bbox, cfg.img_size)),
-           "translation_label": f32(t), "rotation_label": f32(R), "K": f32(image.K)}
+    f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
+    out = {
+        "pts": f32(pts),
+        "rgb": rgb,
+        "rgb_choose": torch.from_numpy(resize_choose(choose, bbox, cfg.img_size)),
+        "translation_label": f32(t),
+        "rotation_label": f32(R),
+        "K": f32(image.K),
+    }
     for k, (trgb, tchoose, txyz) in zip((1, 2), tems):
         out[f"tem{k}_rgb"], out[f"tem{k}_choose"], out[f"tem{k}_pts"] = trgb, tchoose, f32(txyz @ rand_R)
     return out, None

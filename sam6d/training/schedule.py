@@ -10,6 +10,7 @@ The cosine runs from iteration 0 (it does not restart after the warm-up), so ite
 1e-7 and the warm-up ends at 9.99993e-5. ``k`` is the optimiser step, not the micro-batch: with
 gradient accumulation the schedule advances once per accumulated step.
 """
+
 from __future__ import annotations
 
 import math
@@ -21,8 +22,9 @@ from torch.optim.lr_scheduler import LRScheduler
 __all__ = ["warmup_cosine_factor", "WarmupCosineLR", "build_optimizer"]
 
 
-def warmup_cosine_factor(k: int, max_iters: int = 600_000, warmup_iters: int = 1000, warmup_factor: float = 0.001,
-                         cycle_factor: float = 1.0) -> float:
+def warmup_cosine_factor(
+    k: int, max_iters: int = 600_000, warmup_iters: int = 1000, warmup_factor: float = 0.001, cycle_factor: float = 1.0
+) -> float:
     """lr(k) / base_lr of the official schedule (python float, the official operation order)."""
     if k >= warmup_iters:
         wf = 1.0
@@ -39,8 +41,15 @@ class WarmupCosineLR(LRScheduler):
     continues on the same curve.
     """
 
-    def __init__(self, optimizer: torch.optim.Optimizer, max_iters: int = 600_000, warmup_iters: int = 1000,
-                 warmup_factor: float = 0.001, cycle_factor: float = 1.0, last_epoch: int = -1):
+    def __init__(
+        self,
+        optimizer: torch.optim.Optimizer,
+        max_iters: int = 600_000,
+        warmup_iters: int = 1000,
+        warmup_factor: float = 0.001,
+        cycle_factor: float = 1.0,
+        last_epoch: int = -1,
+    ):
         self.max_iters = int(max_iters)
         self.warmup_iters = int(warmup_iters)
         self.warmup_factor = float(warmup_factor)
@@ -50,18 +59,28 @@ class WarmupCosineLR(LRScheduler):
     def factor(self, k: int) -> float:
         return warmup_cosine_factor(k, self.max_iters, self.warmup_iters, self.warmup_factor, self.cycle_factor)
 
-    def get_lr(self) -> list[float]:
+    def get_lr(self) -> list[float]:  # type: ignore[override]
         f = self.factor(self.last_epoch)
-        return [base * f for base in self.base_lrs]
+        return [float(base) * f for base in self.base_lrs]
 
     def lr_at(self, k: int) -> list[float]:
         """The learning rates that iteration k uses, without stepping."""
         f = self.factor(k)
-        return [base * f for base in self.base_lrs]
+        return [float(base) * f for base in self.base_lrs]
 
 
-def build_optimizer(params: Iterable[torch.nn.Parameter], lr: float = 1e-4, betas: tuple[float, float] = (0.5, 0.999),
-                    eps: float = 1e-6, weight_decay: float = 0.0) -> torch.optim.Adam:
+def build_optimizer(
+    params: Iterable[torch.nn.Parameter],
+    lr: float = 1e-4,
+    betas: tuple[float, float] = (0.5, 0.999),
+    eps: float = 1e-6,
+    weight_decay: float = 0.0,
+) -> torch.optim.Adam:
     """The official Adam: one group of every parameter that requires grad."""
-    return torch.optim.Adam([p for p in params if p.requires_grad], lr=lr, betas=tuple(betas), eps=eps,
-                            weight_decay=weight_decay)
+    return torch.optim.Adam(
+        [p for p in params if p.requires_grad],
+        lr=lr,
+        betas=(float(betas[0]), float(betas[1])),
+        eps=eps,
+        weight_decay=weight_decay,
+    )

@@ -19,6 +19,7 @@
 * **Logs**: `log.csv` (one row per `log_every` steps: loss, every term, accuracies, lr, replaced
   samples, samples/s), a tqdm bar, TensorBoard when asked and installed.
 """
+
 from __future__ import annotations
 
 import csv
@@ -46,22 +47,38 @@ from .schedule import WarmupCosineLR, build_optimizer
 __all__ = ["StepBatchSampler", "TrainResult", "train", "latest_checkpoint", "build_model"]
 
 CKPT_FORMAT = "sam6d-pem-train-1"
-_LOG_KEYS = ("loss", "coarse_loss0", "coarse_loss1", "coarse_loss2", "fine_loss0", "fine_loss1", "fine_loss2",
-             "coarse_acc", "fine_acc", "coarse_fg_num", "fine_fg_num", "coarse_dis", "fine_dis")
+_LOG_KEYS = (
+    "loss",
+    "coarse_loss0",
+    "coarse_loss1",
+    "coarse_loss2",
+    "fine_loss0",
+    "fine_loss1",
+    "fine_loss2",
+    "coarse_acc",
+    "fine_acc",
+    "coarse_fg_num",
+    "fine_fg_num",
+    "coarse_dis",
+    "fine_dis",
+)
 
 
 class StepBatchSampler(Sampler):
     """Micro-batches of (epoch, index) for this rank, step by step from `start_step` (see module doc)."""
 
-    def __init__(self, n_items: int, batch_size: int, world: int, rank: int, accum: int, start_step: int,
-                 max_steps: int):
+    def __init__(
+        self, n_items: int, batch_size: int, world: int, rank: int, accum: int, start_step: int, max_steps: int
+    ):
         if batch_size % (world * accum):
             raise InputError(f"batch_size {batch_size} is not divisible by ranks x grad_accum = {world * accum}")
         self.micro = batch_size // (world * accum)
         self.steps_per_epoch = n_items // batch_size
         if self.steps_per_epoch < 1:
-            raise InputError(f"the dataset has {n_items} items per epoch, fewer than one batch of {batch_size}; "
-                             "lower batch_size or raise samples_per_epoch")
+            raise InputError(
+                f"the dataset has {n_items} items per epoch, fewer than one batch of {batch_size}; "
+                "lower batch_size or raise samples_per_epoch"
+            )
         self.B, self.world, self.rank, self.accum = batch_size, world, rank, accum
         self.start, self.stop = int(start_step), int(max_steps)
 
@@ -85,7 +102,7 @@ class _TrainStep(nn.Module):
         self.net, self.loss = net, loss
 
     def forward(self, batch: dict[str, torch.Tensor], noise: PoseNoise):
-        lo = self.loss(self.net.train_forward(batch, noise))
+        lo = self.loss(self.net.train_forward(batch, noise))  # type: ignore[operator]
         return lo.loss, lo
 
 
@@ -116,25 +133,31 @@ def latest_checkpoint(path: str | Path) -> Path:
 def build_model(cfg: TrainConfig) -> nn.Module:
     """The PEM of `cfg.model`, seeded init (cfg.seed), then `cfg.init` weights; the unused ViT head frozen."""
     from ..pose.pem.model import build_pem
+
     torch.manual_seed(cfg.seed)
     net = build_pem(pem_config(cfg))
     if cfg.init:
         kind, path = cfg.init.split(":", 1)
         from ..pose.pem import checkpoint as ck
+
         if kind == "mae":
             ck.load_mae_weights(net.feature_extraction, path)
         else:
             ck.load_pem_checkpoint(path, model=net)
     for p in net.feature_extraction.rgb_net.vit.head.parameters():
-        p.requires_grad_(False)               # never used: no gradient (the official Adam skips it too)
+        p.requires_grad_(False)  # never used: no gradient (the official Adam skips it too)
     return net
 
 
 def _rng_state() -> dict[str, Any]:
-    name, keys, pos, has_gauss, cached = np.random.get_state()
+    state: Any = np.random.get_state()
+    name, keys, pos, has_gauss, cached = state
     # plain tensors / numbers only, so the checkpoint loads with torch.load(weights_only=True)
-    s = {"torch": torch.get_rng_state(), "numpy": (name, torch.from_numpy(keys.astype(np.int64)), int(pos),
-                                                   int(has_gauss), float(cached)), "python": random.getstate()}
+    s = {
+        "torch": torch.get_rng_state(),
+        "numpy": (name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(cached)),
+        "python": random.getstate(),
+    }
     if torch.cuda.is_available():
         s["cuda"] = torch.cuda.get_rng_state_all()
     return s
@@ -174,6 +197,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> Tr
     Run under `torchrun --nproc_per_node N` for N processes (NCCL on GPU, gloo on CPU).
     """
     import torch.distributed as dist
+
     world, rank, local = _dist()
     if cfg.device:
         device = torch.device(cfg.device)
@@ -205,8 +229,9 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> Tr
     net.to(device).train()
     step_mod: nn.Module = _TrainStep(net, PemLoss(cfg.coarse_thresh, cfg.fine_thresh, cfg.loss_clamp))
     if world > 1:
-        step_mod = nn.parallel.DistributedDataParallel(step_mod, device_ids=[device.index] if device.type == "cuda"
-                                                       else None)
+        step_mod = nn.parallel.DistributedDataParallel(
+            step_mod, device_ids=[device.index] if device.type == "cuda" else None
+        )
     opt = build_optimizer(net.parameters(), cfg.lr, cfg.betas, cfg.eps, cfg.weight_decay)
     sched = WarmupCosineLR(opt, cfg.max_steps, cfg.warmup_iters, cfg.warmup_factor)
     amp = cfg.amp if device.type == "cuda" else "none"
@@ -221,7 +246,9 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> Tr
     # data
     if source is None:
         if not cfg.data:
-            raise InputError("no training data: set data (a BOP folder such as `sam6d synth` output, or MegaPose shards)")
+            raise InputError(
+                "no training data: set data (a BOP folder such as `sam6d synth` output, or MegaPose shards)"
+            )
         source = open_train_source(cfg.data, cfg.split)
     if hasattr(source.templates, "prepare"):
         if rank == 0:
@@ -232,8 +259,13 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> Tr
     dataset = PemTrainDataset(source, sample_config(cfg), seed=cfg.seed, length=cfg.samples_per_epoch or None)
     stop = cfg.max_steps if not cfg.stop_after else min(cfg.max_steps, start + cfg.stop_after)
     sampler = StepBatchSampler(len(dataset), cfg.batch_size, world, rank, cfg.grad_accum, start, stop)
-    loader = DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.num_workers,
-                        pin_memory=device.type == "cuda", worker_init_fn=_worker_init if cfg.num_workers else None)
+    loader = DataLoader(
+        dataset,
+        batch_sampler=sampler,
+        num_workers=cfg.num_workers,
+        pin_memory=device.type == "cuda",
+        worker_init_fn=_worker_init if cfg.num_workers else None,
+    )
 
     # logs
     log_path = out / "log.csv"
@@ -241,27 +273,33 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> Tr
     writer = tb = None
     if rank == 0:
         rows = []
-        if start and log_path.exists():        # drop rows past the checkpoint (a run killed after it)
+        if start and log_path.exists():  # drop rows past the checkpoint (a run killed after it)
             with open(log_path, newline="") as f:
                 rows = [r for r in csv.DictReader(f) if int(r["step"]) < start]
         f_log = open(log_path, "w", newline="")
-        writer = csv.DictWriter(f_log, fieldnames=["step", "epoch", "lr", *_LOG_KEYS, "n_replaced",
-                                                   "samples_per_s"], extrasaction="ignore")
+        writer = csv.DictWriter(
+            f_log, fieldnames=["step", "epoch", "lr", *_LOG_KEYS, "n_replaced", "samples_per_s"], extrasaction="ignore"
+        )
         writer.writeheader()
         writer.writerows(rows)
         if cfg.tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
+
                 tb = SummaryWriter(str(out / "tensorboard"))
             except ImportError:
                 print("sam6d train: tensorboard is not installed; logging to log.csv only")
     bar = None
     if rank == 0 and cfg.progress:
         from tqdm import tqdm
+
         bar = tqdm(total=stop - start, initial=0, desc="train pem", unit="step", dynamic_ncols=True)
 
-    autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16 if amp == "bf16" else torch.float16)) \
-        if amp != "none" else nullcontext
+    autocast = (
+        (lambda: torch.autocast("cuda", dtype=torch.bfloat16 if amp == "bf16" else torch.float16))
+        if amp != "none"
+        else nullcontext
+    )
     it = iter(loader)
     last_ckpt = None
     t_last, n_last = time.perf_counter(), 0
@@ -272,10 +310,15 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> Tr
             batch = _to(next(it), device)
             n_rep = float(batch.pop("n_replaced").sum())
             j = a * world + rank
-            noise = PoseNoise(torch.Generator().manual_seed(item_seed(cfg.seed, step, j)), cfg.noise_std_rots,
-                              cfg.noise_max_rot, (cfg.noise_std_trans,) * 3, cfg.noise_max_trans)
+            noise = PoseNoise(
+                torch.Generator().manual_seed(item_seed(cfg.seed, step, j)),
+                cfg.noise_std_rots,
+                cfg.noise_max_rot,
+                (cfg.noise_std_trans,) * 3,
+                cfg.noise_max_trans,
+            )
             sync = a == cfg.grad_accum - 1 or world == 1
-            ctx = step_mod.no_sync() if (world > 1 and not sync) else nullcontext()
+            ctx = step_mod.no_sync() if (world > 1 and not sync) else nullcontext()  # type: ignore[operator]
             with ctx:
                 with autocast():
                     loss, lo = step_mod(batch, noise)
@@ -294,9 +337,13 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> Tr
             dist.all_reduce(sums)
         means = sums[:-1] / (cfg.grad_accum * world)
         n_last += cfg.batch_size
-        row = {"step": step, "epoch": step // sampler.steps_per_epoch, "lr": lr,
-               **{k: float(v) for k, v in zip(_LOG_KEYS, means) if not math.isnan(float(v))},
-               "n_replaced": int(sums[-1])}
+        row = {
+            "step": step,
+            "epoch": step // sampler.steps_per_epoch,
+            "lr": lr,
+            **{k: float(v) for k, v in zip(_LOG_KEYS, means) if not math.isnan(float(v))},
+            "n_replaced": int(sums[-1]),
+        }
         history.append(row)
         done = step + 1
         if rank == 0:
@@ -307,6 +354,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> Tr
                 now = time.perf_counter()
                 row["samples_per_s"] = n_last / max(now - t_last, 1e-9)
                 t_last, n_last = now, 0
+                assert writer is not None
                 writer.writerow(row)
                 f_log.flush()
                 if tb is not None:
@@ -315,10 +363,19 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> Tr
                             tb.add_scalar(f"train/{k}", v, step)
         if done % cfg.ckpt_every == 0 or done == stop:
             if rank == 0:
-                last_ckpt = _save(out / f"checkpoint_step{done:07d}.pth", {
-                    "format": CKPT_FORMAT, "model": net.state_dict(), "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(), "scaler": scaler.state_dict(), "step": done,
-                    "config": cfg.to_dict(), "rng": _rng_state()})
+                last_ckpt = _save(
+                    out / f"checkpoint_step{done:07d}.pth",
+                    {
+                        "format": CKPT_FORMAT,
+                        "model": net.state_dict(),
+                        "optimizer": opt.state_dict(),
+                        "scheduler": sched.state_dict(),
+                        "scaler": scaler.state_dict(),
+                        "step": done,
+                        "config": cfg.to_dict(),
+                        "rng": _rng_state(),
+                    },
+                )
             if world > 1:
                 dist.barrier()
     if rank == 0:
