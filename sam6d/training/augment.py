@@ -1,4 +1,5 @@
-"""Colour augmentation of the PEM training crops (official gdrnpp-style imgaug pipeline, spec §4.2).
+"""Colour augmentation of the PEM training crops
+(Official: the gdrnpp-style imgaug pipeline of PEM/provider/training_dataset.py).
 
 The official code runs 13 imgaug augmenters in random order, each inside `Sometimes(p)`. imgaug is
 unmaintained; here the image operations are kornia's (`kornia.enhance`, `kornia.filters`,

@@ -1,4 +1,5 @@
-"""Training settings with the paper's defaults (spec §5; `PEM/config/base.yaml`), from a JSON/TOML file.
+"""Training settings with the paper's defaults
+(Official: `PEM/config/base.yaml`, `PEM/train.py`), from a JSON/TOML file.
 
 `TrainConfig` is flat so that a file, the CLI (`--set key=value`) and a checkpoint all use the same
 names. `TrainConfig.load(path)` reads JSON or TOML (a `[train]` table or the top level);
@@ -69,7 +70,7 @@ class TrainConfig:
     model: str = "base"  # MODEL_PRESETS key
     init: str = ""  # "", "mae:PATH" (MAE ViT-B) or "pem:PATH" (released PEM, fine-tuning)
     seed: int = 1
-    # optimisation (spec §5)
+    # optimisation (Official: PEM/config/base.yaml optimizer / lr_scheduler)
     batch_size: int = 28  # global batch per optimiser step (all ranks x accumulation)
     grad_accum: int = 1
     max_steps: int = 600_000  # schedule horizon and run length
@@ -81,7 +82,7 @@ class TrainConfig:
     warmup_factor: float = 0.001
     grad_clip: float = 0.0  # 0 = none (official)
     amp: str = "none"  # none | bf16 | fp16 (GPU)
-    # loss and pose noise (spec §4.3, §5)
+    # loss and pose noise (Official: PEM/utils/loss_utils.py, PEM/utils/model_utils.py:aug_pose_noise)
     coarse_thresh: float = 0.15
     fine_thresh: float = 0.15
     loss_clamp: float = 100.0
@@ -89,7 +90,7 @@ class TrainConfig:
     noise_max_rot: float = 45.0
     noise_std_trans: float = 0.2
     noise_max_trans: float = 0.8
-    # data (spec §4.2)
+    # data (Official: PEM/provider/training_dataset.py)
     samples_per_epoch: int = 0  # 0: one per image; official 1,120,000 (40,000 steps x 28)
     n_sample_observed_point: int = 2048
     n_sample_template_point: int = 5000

@@ -1,4 +1,5 @@
-"""PEM training data: image sources, template providers and the `PemTrainDataset` (spec §4.2).
+"""PEM training data: image sources, template providers and the `PemTrainDataset`
+(Official: PEM/provider/training_dataset.py).
 
 Sources (each `len(source)` images, `source.image(i) -> samples.TrainImage`, `source.templates`):
 

@@ -1,4 +1,4 @@
-"""The PEM training loss (official `utils/loss_utils.py`, spec §5, vectors README §6.5).
+"""The PEM training loss (Official: PEM/utils/loss_utils.py).
 
 For each stage (coarse: the FPS-196 sparse sets; fine: the dense sets) and each block b with
 similarity logits A_b (B, 1+N1, 1+N2) (row/column 0 = background token):

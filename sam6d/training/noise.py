@@ -1,4 +1,4 @@
-"""Initial-pose noise for training the fine stage (official `aug_pose_noise`, spec §4.3).
+"""Initial-pose noise for training the fine stage (Official: PEM/utils/model_utils.py:aug_pose_noise).
 
 The fine stage is trained from a perturbed ground-truth pose, not from the coarse prediction. Per
 batch one rotation standard deviation is drawn from `std_rots` (degrees); each sample gets three

@@ -1,4 +1,4 @@
-"""One PEM training sample from one image (official `training_dataset.read_data`, spec §4.2).
+"""One PEM training sample from one image (Official: PEM/provider/training_dataset.py:Dataset.read_data).
 
 `make_sample(image, templates, cfg, generator)` -> (sample dict, None) or (None, reason). Steps:
 

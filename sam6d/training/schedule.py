@@ -1,4 +1,5 @@
-"""Optimiser and learning-rate schedule of the PEM training (spec §5, vectors README §6.2).
+"""Optimiser and learning-rate schedule of the PEM training
+(Official: gorilla build_optimizer + WarmupCosineLR as PEM/train.py uses them).
 
 Adam over every trainable parameter (lr 1e-4, betas (0.5, 0.999), eps 1e-6, no weight decay) and
 gorilla's `WarmupCosineLR`, stepped once per iteration after `optimizer.step()`:

@@ -13,9 +13,10 @@ Entry points
 * `model.estimate(pts, rgb, rgb_choose, model_pts, obj, *, generator, uniforms, return_details)`
   -> dict pred_R (B,3,3), pred_t (B,3) m, pred_pose_score (B,), init_R, init_t (normalised), valid (B,).
 * `model(batch)`: the official input dict {pts, rgb, rgb_choose, model, dense_po, dense_fo}.
-* `model.train_forward(batch, init_pose)` -> `TrainOutput`: the official train-mode forward (spec §4.3,
-  vectors README §6.5): templates re-encoded from `tem{k}_*`, the similarity after every coarse and
-  fine block, the fine stage run from a noisy GT pose (`init_pose`, see `sam6d.training.noise`).
+* `model.train_forward(batch, init_pose)` -> `TrainOutput`: the official train-mode forward
+  (Official: PEM/model/pose_estimation_model.py:Net.forward in training mode): templates re-encoded
+  from `tem{k}_*`, the similarity after every coarse and fine block, the fine stage run from a noisy
+  GT pose (`init_pose`, see `sam6d.training.noise`).
   The loss lives in `sam6d.training.loss`. Inference is unchanged.
 
 Stage hooks (used by the parity tests and `benchmarks/parity.py`)
@@ -33,7 +34,7 @@ from __future__ import annotations
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -56,6 +57,9 @@ def feature_similarity(f1: torch.Tensor, f2: torch.Tensor, temp: float) -> torch
 
 class _ConvBNReLU(nn.Sequential):
     """pointnet2 SharedMLP layer: 1x1 Conv2d without bias, BatchNorm2d (`normlayer.bn`), ReLU."""
+
+    conv: nn.Conv2d
+    normlayer: nn.Sequential
 
     def __init__(self, cin: int, cout: int):
         super().__init__(OrderedDict(conv=nn.Conv2d(cin, cout, 1, bias=False),
@@ -100,7 +104,8 @@ class PositionalEncoding(nn.Module):
     @staticmethod
     def _folded(layer: _ConvBNReLU) -> tuple[torch.Tensor, torch.Tensor]:
         """Eval-mode conv + BatchNorm as one affine map: (W·s, β - μ·s) with s = γ / sqrt(σ² + eps)."""
-        bn = layer.normlayer.bn
+        bn = cast(nn.BatchNorm2d, layer.normlayer.bn)
+        assert bn.running_var is not None and bn.running_mean is not None      # eval-mode statistics
         s = bn.weight / torch.sqrt(bn.running_var + bn.eps)
         return layer.conv.weight.flatten(1) * s[:, None], bn.bias - bn.running_mean * s
 
@@ -119,14 +124,14 @@ class PositionalEncoding(nn.Module):
             # max_n relu(W x_n + b) = relu(max_n(W x_n) + b) exactly (rounding is monotonic)
             w, b = layers[-1]
             feats.append(torch.relu_(torch.matmul(x, w.t()).amax(dim=2) + b))           # (B,M,128)
-        conv = self.mlp3.conv
+        conv = cast(nn.Conv1d, self.mlp3.conv)
         return F.linear(torch.cat(feats, dim=-1), conv.weight.squeeze(-1), conv.bias)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         b, n, _ = points.shape
         if self.training:       # BatchNorm batch statistics need every point at once
             return self._encode(points, points)
-        folded = [[self._folded(layer) for layer in mlp] for mlp in (self.mlp1, self.mlp2)]
+        folded = [[self._folded(cast(_ConvBNReLU, layer)) for layer in mlp] for mlp in (self.mlp1, self.mlp2)]
         step = max(1, _PE_CHUNK_ELEMS // (b * max(ns for _, ns in self.scales) * 128))
         return torch.cat([self._encode_eval(points, points[:, s:s + step], folded) for s in range(0, n, step)], dim=1)
 
