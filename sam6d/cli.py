@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from .training.cli import _add_train_parser, cmd_train   # light: argparse only until run
+from .training.cli import _add_train_parser, cmd_train  # light: argparse only until run
 
 
 def stage_options(s) -> None:
@@ -17,7 +17,8 @@ def stage_options(s) -> None:
     from .stages import REGISTRIES
     for stage, reg in REGISTRIES.items():
         s.add_argument(f"--{stage}", default=None, metavar="NAME",
-                       help=f"override the preset's {reg.kind}: {reg.describe()}" + ("; none" if stage == "refiner" else ""))
+                       help=f"override the preset's {reg.kind}: {reg.describe()}"
+                       + ("; none" if stage == "refiner" else ""))
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="any pipeline setting, e.g. --set pose.keep_per_object=4 --set detection_threshold=0.5 "
                         "--set ism.nms_iou=0.25 (repeatable; see docs/ARCHITECTURE.md)")
@@ -52,7 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("run", help="find and pose objects in one RGB-D image")
     s.add_argument("--rgb", type=Path, required=True)
     s.add_argument("--depth", type=Path, required=True, help="16-bit png (BOP units, see --depth-scale) or .npy metres")
-    s.add_argument("--camera", type=Path, required=True, help='camera.json {"cam_K": [...], "depth_scale": s} or BOP scene_camera.json')
+    s.add_argument("--camera", type=Path, required=True,
+                   help='camera.json {"cam_K": [...], "depth_scale": s} or BOP scene_camera.json')
     s.add_argument("--image-id", type=int, default=None, help="entry of a BOP scene_camera.json")
     s.add_argument("--depth-scale", type=float, default=None, help="override the camera file's depth_scale")
     s.add_argument("--mesh", action="append", required=True, metavar="PATH[:ID]",
@@ -231,11 +233,11 @@ def _contact_sheet(rgb, cols: int = 7, size: int = 128):
 def cmd_run(args) -> int:
     import numpy as np
 
+    from .checks import check_mesh_units
     from .errors import InputError
     from .io.observation import load_observation
     from .io.result_set import staged_output
     from .io.results import RUN_FILES, write_run_outputs
-    from .checks import check_mesh_units
     from .io.validate import check_depth_scale
     out = args.out
     with staged_output(out, RUN_FILES) as stage:     # checks that --out is writable before any work
@@ -378,7 +380,8 @@ def cmd_eval(args) -> int:
     ds = BopDataset(args.dataset, args.split, args.split_type)
     paths = run_dataset(ds, args.out, preset=args.preset, objects=args.objects, method=args.method,
                         scenes=args.scenes, workers=args.workers, score=not args.no_score,
-                        metrics=tuple(args.metrics), overrides={"device": check_device(args.device)} if args.device else None,
+                        metrics=tuple(args.metrics),
+                        overrides={"device": check_device(args.device)} if args.device else None,
                         vsd_convention=args.vsd_convention, settings=_settings(args) or None)
     print(f"{paths['n_images']} images ({paths['n_run']} run now, {paths['seconds']:.1f}s) -> {paths['csv']}, "
           f"{paths['detections']}")
@@ -442,8 +445,9 @@ def cmd_weights(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .errors import Sam6dError
     import warnings
+
+    from .errors import Sam6dError
     args = _parser().parse_args(argv)
     shown: set[str] = set()
 
@@ -455,7 +459,9 @@ def main(argv: list[str] | None = None) -> int:
     previous = warnings.showwarning
     warnings.showwarning = one_line
     try:
-        return {"onboard": cmd_onboard, "run": cmd_run, "demo": cmd_demo, "synth": cmd_synth, "eval": cmd_eval, "score": cmd_score, "weights": cmd_weights, "backends": cmd_backends, "train": cmd_train}[args.command](args)
+        return {"onboard": cmd_onboard, "run": cmd_run, "demo": cmd_demo, "synth": cmd_synth, "eval": cmd_eval,
+                "score": cmd_score, "weights": cmd_weights, "backends": cmd_backends,
+                "train": cmd_train}[args.command](args)
     except Sam6dError as exc:
         print(f"sam6d {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -132,7 +132,8 @@ def apply_settings(config: PipelineConfig, settings: dict[str, Any] | list[str])
                 raise InputError(f"setting '{key}': no {head} is configured; set {head}=NAME first")
             else:
                 spec = current.with_options(**{rest: value})
-            config = replace(config, **{head: check_stage_options(head, spec) if spec is not None else None})
+            stage: Any = check_stage_options(head, spec) if spec is not None else None   # any stage field
+            config = replace(config, **{head: stage})
         elif rest:
             config = replace(config, **{head: apply_options(current, {rest: value}, f"setting '{head}'")})
         else:

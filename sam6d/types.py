@@ -16,10 +16,14 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import InputError, MeshError
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = [
     "ObjectModel", "Observation", "ObjectTemplates", "Descriptors", "Proposals", "Detections",
@@ -75,6 +79,7 @@ class ObjectModel:
         if (self.uv is None) != (self.texture is None):
             raise MeshError(f"mesh '{self.label}': uv and texture must be given together")
         if self.uv is not None:
+            assert self.texture is not None     # checked just above: given together
             self.uv = np.ascontiguousarray(self.uv, dtype=np.float32)
             self.texture = np.ascontiguousarray(self.texture[..., :3], dtype=np.uint8)
         from .geometry.mesh_ops import mesh_diameter, sample_surface
@@ -85,10 +90,10 @@ class ObjectModel:
 
     @classmethod
     def from_mesh(cls, path: str | Path, units: str = "mm", object_id: int = 1,
-                  label: str | None = None, **kwargs) -> "ObjectModel":
+                  label: str | None = None, **kwargs) -> ObjectModel:
         """Load .ply/.obj/.stl/.glb (via trimesh). ``units`` is the file's unit: "mm" or "m"."""
-        from .io.mesh import load_mesh
         from .checks import check_mesh_units
+        from .io.mesh import load_mesh
         model = load_mesh(path, units=units, object_id=object_id, label=label, **kwargs)
         check_mesh_units(model, warn=True)          # a 0.2 mm object is a mesh in metres read as mm
         return model
@@ -134,7 +139,7 @@ class Observation:
     @classmethod
     def from_files(cls, rgb: str | Path, depth: str | Path, camera: str | Path | None = None,
                    K: np.ndarray | None = None, depth_scale: float | None = None,
-                   scene_id: int = 0, image_id: int = 0) -> "Observation":
+                   scene_id: int = 0, image_id: int = 0) -> Observation:
         """Read rgb (png/jpg), depth (16-bit png in BOP units, or .npy/.exr metres) and a camera file."""
         from .io.observation import load_observation
         return load_observation(rgb, depth, camera=camera, K=K, depth_scale=depth_scale,
@@ -157,14 +162,14 @@ class Descriptors:
     patch_valid (N, P) bool. Tensors are torch on the descriptor's device.
     """
 
-    global_: "object"
-    patches: "object"
-    patch_valid: "object"
+    global_: torch.Tensor
+    patches: torch.Tensor
+    patch_valid: torch.Tensor
 
     def __len__(self) -> int:
         return int(self.global_.shape[0])
 
-    def to(self, device) -> "Descriptors":
+    def to(self, device) -> Descriptors:
         return Descriptors(self.global_.to(device), self.patches.to(device), self.patch_valid.to(device))
 
 
@@ -211,10 +216,10 @@ class Proposals:
         return int(self.masks.shape[0])
 
     @classmethod
-    def empty(cls, height: int, width: int) -> "Proposals":
+    def empty(cls, height: int, width: int) -> Proposals:
         return cls(np.zeros((0, height, width), bool), np.zeros((0, 4), np.float32), np.zeros(0, np.float32))
 
-    def select(self, idx) -> "Proposals":
+    def select(self, idx) -> Proposals:
         idx = np.asarray(idx, dtype=np.int64)
         return Proposals(self.masks[idx], self.boxes[idx], self.scores[idx])
 
@@ -243,13 +248,13 @@ class Detections:
         return int(self.scores.shape[0])
 
     @classmethod
-    def empty(cls, height: int, width: int) -> "Detections":
+    def empty(cls, height: int, width: int) -> Detections:
         z = np.zeros(0, np.float32)
         zi = np.zeros(0, np.int64)
         return cls(zi, np.zeros((0, height, width), bool), np.zeros((0, 4), np.float32), z, z, z, z, z, zi, zi)
 
     @classmethod
-    def from_poses(cls, poses: "PoseEstimates") -> "Detections":
+    def from_poses(cls, poses: PoseEstimates) -> Detections:
         """Detections of posed instances: their masks and boxes, score = pose score, no ISM parts."""
         from .geometry.boxes import mask_boxes
         n = len(poses)
@@ -259,7 +264,7 @@ class Detections:
                    semantic=zeros, appearance=zeros.copy(), geometric=zeros.copy(), visible_ratio=zeros.copy(),
                    best_template=np.full(n, -1, np.int64), proposal_index=np.full(n, -1, np.int64))
 
-    def select(self, idx) -> "Detections":
+    def select(self, idx) -> Detections:
         idx = np.asarray(idx, dtype=np.int64)
         return Detections(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
 
@@ -282,7 +287,7 @@ class GroundTruth:
 
     @classmethod
     def from_masks(cls, obj_id: int, R: np.ndarray, t: np.ndarray, mask: np.ndarray, mask_visib: np.ndarray,
-                   gt_index: int = 0) -> "GroundTruth":
+                   gt_index: int = 0) -> GroundTruth:
         """An instance with its masks; the visibility statistics are computed from them (BOP's way)."""
         from .geometry.boxes import mask_bbox_xywh
         n_all, n_vis = int(mask.sum()), int(mask_visib.sum())
@@ -305,7 +310,7 @@ class PoseEstimates:
     masks: np.ndarray
 
     @classmethod
-    def from_rows(cls, rows: list[tuple], detections: "Detections") -> "PoseEstimates":
+    def from_rows(cls, rows: list[tuple], detections: Detections) -> PoseEstimates:
         """From (detection index, R (3,3), t (3,) m, pose score) rows of a pose stage, in index order.
 
         ``scores`` = pose score x the detection's score; empty rows give an empty result.
@@ -326,11 +331,11 @@ class PoseEstimates:
         return int(self.scores.shape[0])
 
     @classmethod
-    def empty(cls, height: int, width: int) -> "PoseEstimates":
+    def empty(cls, height: int, width: int) -> PoseEstimates:
         return cls(np.zeros(0, np.int64), np.zeros((0, 3, 3), np.float32), np.zeros((0, 3), np.float32),
                    np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64),
                    np.zeros((0, height, width), bool))
 
-    def select(self, idx) -> "PoseEstimates":
+    def select(self, idx) -> PoseEstimates:
         idx = np.asarray(idx, dtype=np.int64)
         return PoseEstimates(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))

@@ -28,6 +28,7 @@ import urllib.request
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 from .errors import InputError
 
@@ -217,7 +218,8 @@ def _check(entry: WeightsFile, path: Path, expected_size: int | None = None) -> 
     sha, md5 = _digests(path, entry.md5_prefix is not None)
     if entry.sha256 is not None and sha != entry.sha256.lower():
         return WeightsStatus(entry.name, path, "checksum mismatch", f"expected sha256 {entry.sha256}, got {sha}")
-    if entry.md5_prefix is not None and not md5.startswith(entry.md5_prefix.lower()):
+    # md5 is computed whenever md5_prefix is set
+    if entry.md5_prefix is not None and not cast(str, md5).startswith(entry.md5_prefix.lower()):
         return WeightsStatus(entry.name, path, "checksum mismatch",
                              f"expected md5 starting {entry.md5_prefix}, got {md5}")
     what = "sha256" if entry.sha256 is not None else f"md5 prefix {entry.md5_prefix} (partial check)"
@@ -254,6 +256,7 @@ def _transfer(entry: WeightsFile, part: Path, opener: Callable, progress: bool) 
         have = 0
     if entry.size is not None and have == entry.size:
         return entry.size                                    # complete .part from an earlier run
+    assert entry.url is not None        # download() refuses entries without a url before getting here
     req = urllib.request.Request(entry.url, headers={"User-Agent": "sam6d-weights"})
     if have:
         req.add_header("Range", f"bytes={have}-")
@@ -367,7 +370,7 @@ def download(names: Iterable[str] | str, directory: str | Path | None = None, *,
 
 
 # ------------------------------------------------------------------------------------------- listing
-def _human(n: int | None) -> str:
+def _human(n: float | None) -> str:
     if n is None:
         return "not published"
     for unit in ("B", "KiB", "MiB", "GiB"):

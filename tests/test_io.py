@@ -12,8 +12,8 @@ import trimesh
 from PIL import Image
 from pycocotools import mask as mask_utils
 
-from sam6d.errors import InputError, MeshError
 from sam6d import checks
+from sam6d.errors import InputError, MeshError
 from sam6d.io import atomic, bop, camera, images, mesh, observation, rle
 from sam6d.types import Detections, ObjectModel, Observation, PoseEstimates
 

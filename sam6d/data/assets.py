@@ -10,6 +10,7 @@ recolour a mesh (T-LESS-like uniform plastic, YCB-V-like dark surfaces). Determi
 from __future__ import annotations
 
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -173,7 +174,7 @@ def mesh_distractor(rng: np.random.Generator, object_id: int, names: tuple[str, 
     no texture (``untextured``: always one uniform colour, for low-texture scenes)."""
     name = str(names[int(rng.integers(len(names)))])
     size = float(rng.uniform(*size_m))
-    albedo = tuple(int(c) for c in rng.integers(30, 235, 3))
+    albedo = cast(tuple[int, int, int], tuple(int(c) for c in rng.integers(30, 235, 3)))
     if name == "blob":
         m = blob(int(rng.integers(1000)), object_id, size, albedo)
     else:

@@ -34,6 +34,7 @@ class SynthImage:
 
 def gt_info(inst: GroundTruth, depth: np.ndarray) -> dict:
     """scene_gt_info.json record: pixel counts, visible fraction and boxes of one instance."""
+    assert inst.mask is not None and inst.mask_visib is not None    # synthesised instances carry their masks
     n_all = int(inst.mask.sum())
     n_vis = int(inst.mask_visib.sum())
     return {"bbox_obj": mask_bbox_xywh(inst.mask), "bbox_visib": mask_bbox_xywh(inst.mask_visib),
@@ -77,6 +78,7 @@ def write_scene(out_dir: str | Path, scene_id: int, images: list[SynthImage], de
                        for g in img.instances]
         infos[str(i)] = [gt_info(g, stored) for g in img.instances]
         for k, g in enumerate(img.instances):
+            assert g.mask is not None and g.mask_visib is not None
             atomic_save_png(scene / "mask" / f"{i:06d}_{k:06d}.png", g.mask.astype(np.uint8) * 255)
             atomic_save_png(scene / "mask_visib" / f"{i:06d}_{k:06d}.png", g.mask_visib.astype(np.uint8) * 255)
     write_scene_camera(scene / "scene_camera.json", cams)

@@ -3,7 +3,7 @@ models onto the plane z = 0, optionally into a ring-shaped bin first, and lets t
 Poses are world poses (m, z up); all randomness comes from the caller's generator."""
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
@@ -98,6 +98,7 @@ def _corralled_drop(p, hulls: list, xy: np.ndarray, quats: np.ndarray, spread: n
     the bin by half and settle (so the heap slumps gently), take it away and settle, then drop the
     others (wider clutter) on their spots."""
     R_c = config.corral_radius_m
+    assert R_c is not None              # called only with a corral
     inner = spread <= R_c + 1e-12
     bodies: list[int | None] = [None] * len(hulls)
     placed: list[tuple[np.ndarray, float]] = []
@@ -125,7 +126,7 @@ def _corralled_drop(p, hulls: list, xy: np.ndarray, quats: np.ndarray, spread: n
         placed.append((c, hulls[k][3]))
     if (~inner).any():
         steps += _settle(p, [b for b in bodies if b is not None], config, kw, config.max_steps)
-    return bodies, steps
+    return cast(list[int], bodies), steps      # every body created: the inner ones, then the others
 
 
 def simulate_pile(models: list[ObjectModel], rng: np.random.Generator, config: SynthConfig,

@@ -5,6 +5,8 @@ colours, and painted with a position-dependent pattern so that no two views look
 """
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 import trimesh
 
@@ -73,7 +75,7 @@ def bracket(object_id: int = 3) -> ObjectModel:
     """An L-shaped bracket 10 x 7 x 7 cm; green and white stripes, purple end caps."""
     a = _box([0.10, 0.05, 0.02], [0.0, 0.0, -0.025])
     b = _box([0.02, 0.05, 0.07], [0.04, 0.0, 0.01])
-    mesh = trimesh.util.concatenate([a, b])
+    mesh = cast(trimesh.Trimesh, trimesh.util.concatenate([a, b]))      # stub: Geometry
 
     def color(c, n):
         stripe = (np.floor((c[:, 0] + c[:, 2]) / 0.015).astype(int) % 2) == 0
@@ -107,7 +109,7 @@ def table(size: float = 1.2, seed: int = 0, texture_px: int = 512) -> ObjectMode
     uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)
     y, x = np.mgrid[0:texture_px, 0:texture_px] / texture_px
     grain = np.sin((x * 40 + 3 * np.sin(y * 7)) * np.pi) * 0.5 + 0.5
-    noise = rng.random((texture_px // 8, texture_px // 8))
+    noise: np.ndarray = rng.random((texture_px // 8, texture_px // 8))
     noise = np.kron(noise, np.ones((8, 8)))
     tone = 0.55 + 0.25 * grain + 0.2 * noise
     tex = np.stack([170 * tone, 125 * tone, 80 * tone], -1).clip(0, 255).astype(np.uint8)

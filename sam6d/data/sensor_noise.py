@@ -24,6 +24,7 @@ RGB (uint8): lens blur, vignetting, colour cast, shot + read noise. Deterministi
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -169,7 +170,7 @@ def _smooth_uniform(rng: np.random.Generator, shape: tuple[int, int], sigma_px: 
     from scipy.special import ndtr
     g = rng.normal(size=shape).astype(np.float32)
     if sigma_px > 0:
-        g = cv2.GaussianBlur(g, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+        g = cast(np.ndarray, cv2.GaussianBlur(g, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT))
         g /= max(float(g.std()), 1e-6)
     return ndtr(g.astype(np.float64))
 
@@ -178,7 +179,7 @@ def _correlated_normal(rng: np.random.Generator, shape: tuple[int, int], sigma_p
     import cv2
     g = rng.normal(size=shape).astype(np.float32)
     if sigma_px > 0:
-        g = cv2.GaussianBlur(g, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+        g = cast(np.ndarray, cv2.GaussianBlur(g, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT))
         g /= max(float(g.std()), 1e-6)
     return g.astype(np.float64)
 
@@ -248,7 +249,7 @@ def apply_rgb_noise(rgb: np.ndarray, rng: np.random.Generator, cfg: SensorNoiseC
     """Sensor RGB (H, W, 3) float32 (0-255, not clipped) from a rendered one: blur, vignetting,
     colour cast, shot + read noise."""
     import cv2
-    img = rgb.astype(np.float32)
+    img: np.ndarray = rgb.astype(np.float32)
     H, W = img.shape[:2]
     if cfg.blur_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), cfg.blur_sigma_px, borderType=cv2.BORDER_REFLECT)

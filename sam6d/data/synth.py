@@ -111,6 +111,7 @@ def _plane(rng: np.random.Generator, size: float = 2.0, texture_px: int = 256) -
     tile = float(rng.uniform(0.2, 0.6))              # metres per texture repeat
     if kind == 0:
         tex = procedural.table(size, seed=int(rng.integers(1 << 30)), texture_px=texture_px).texture
+        assert tex is not None          # the table is textured
         tex = np.clip(tex * rng.uniform(0.6, 1.3, 3), 0, 255).astype(np.uint8)
     elif kind == 1:
         cell = int(rng.choice([16, 32, 64, 128]))
@@ -157,6 +158,7 @@ def _wall(rng: np.random.Generator, config: SynthConfig, width: float = 3.0, hei
                         texture=wall(rng), n_points=64)
     az = np.radians(np.mean(config.azimuth_deg))
     R = rotation_about_axis([0, 0, 1], az + np.pi / 2)       # wall plane x -> perpendicular to the view
+    assert config.wall_distance_m is not None       # called only when a wall is asked for
     t = -config.wall_distance_m * np.array([np.cos(az), np.sin(az), 0.0])
     return model, R, t
 

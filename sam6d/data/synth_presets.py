@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import cast
 
 from ..errors import InputError
 from ..types import ObjectModel
@@ -54,7 +55,7 @@ def _part_plate(object_id: int, colour: tuple[int, int, int]) -> ObjectModel:
     boss.apply_translation([-0.02, 0.012, 0.02])
     block = trimesh.creation.box(extents=[0.018, 0.06, 0.03])
     block.apply_translation([0.036, 0.0, 0.0225])
-    mesh = trimesh.util.concatenate([plate, boss, block])
+    mesh = cast("trimesh.Trimesh", trimesh.util.concatenate([plate, boss, block]))      # stub: Geometry
     return assets.as_target(ObjectModel(mesh.vertices, mesh.faces, object_id=object_id, label="part_plate",
                                         n_points=16), colour=colour, variation=0.0)
 
@@ -67,7 +68,7 @@ def _part_cylinder(object_id: int, colour: tuple[int, int, int]) -> ObjectModel:
     collar.apply_translation([0, 0, 0.025])
     tab = trimesh.creation.box(extents=[0.03, 0.01, 0.03])
     tab.apply_translation([0.035, 0.0, -0.02])
-    mesh = trimesh.util.concatenate([body, collar, tab])
+    mesh = cast("trimesh.Trimesh", trimesh.util.concatenate([body, collar, tab]))      # stub: Geometry
     return assets.as_target(ObjectModel(mesh.vertices, mesh.faces, object_id=object_id, label="part_cylinder",
                                         n_points=16), colour=colour, variation=0.0)
 

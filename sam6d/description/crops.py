@@ -93,7 +93,9 @@ def crop_resize_pad_masked(images: torch.Tensor, masks: torch.Tensor, boxes, siz
     Returns crops (N, C, size, size) and mask crops (N, size, size), each exactly what
     ``crop_resize_pad`` gives for it alone.
     """
-    return _crops(images, masks, boxes, size, mode)
+    crops, mask_crops = _crops(images, masks, boxes, size, mode)
+    assert mask_crops is not None       # masks were given
+    return crops, mask_crops
 
 
 def _crops(images: torch.Tensor, masks: torch.Tensor | None, boxes, size: int,

@@ -34,6 +34,7 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -258,12 +259,13 @@ class Dinov2Descriptor(Descriptor):
             from ..weights import file_key, resolve_weights
             path = resolve_weights(self.name, config.weights, config.weights_dir)
             state_dict = load_official_state_dict(path)
-            self._weights_key = file_key(path)
+            self._weights_key: str | None = file_key(path)
             source = f"'{path}'"
         else:
             self._weights_key = None          # content hash of the loaded model, on first use
             source = "the given state_dict"
-        self.model = build_dinov2(config.arch, state_dict, config.img_size, source).to(self.device)
+        # a timm VisionTransformer (timm is imported lazily, so not named in the types here)
+        self.model: Any = build_dinov2(config.arch, state_dict, config.img_size, source).to(self.device)
         self.dim = ARCHS[config.arch].embed_dim
         self.n_patches = (config.img_size // PATCH) ** 2
         self._mean = torch.tensor(IMAGENET_MEAN, device=self.device).view(1, 3, 1, 1)

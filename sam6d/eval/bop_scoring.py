@@ -102,6 +102,7 @@ def score_image(dataset, scene_id: int, im_id: int, targets: dict[int, int], est
             rec["mspd"] = np.array([greedy_match(err, th, counted) for th in MSPD_THRESHOLDS])
         if "vsd" in metrics:
             if dist_test is None:
+                assert depth is not None        # read above whenever "vsd" is asked for
                 dist_test = image_distance(depth, img.K)
                 if renderer is None:
                     from ..render import make_renderer

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+from typing import Any
 
 from ..errors import InputError
 from ..geometry.boxes import mask_bbox_xywh
@@ -33,14 +34,15 @@ def _det_rle(seg: dict) -> dict:
 
 
 def _gt_annotations(dataset, ann_type: str) -> tuple[list[dict], list[dict]]:
-    images, anns = [], []
+    images: list[dict] = []
+    anns: list[dict] = []
     for scene_id, im_id in dataset.target_images():
         img = dataset.image(scene_id, im_id)
         iid = coco_image_id(scene_id, im_id)
         images.append({"id": iid, "width": img.width, "height": img.height})
         for g in img.gt:
             crowd = int(g.visib_fract is not None and g.visib_fract < VISIB_MIN)
-            ann = {"id": len(anns) + 1, "image_id": iid, "category_id": int(g.obj_id), "iscrowd": crowd}
+            ann: dict[str, Any] = {"id": len(anns) + 1, "image_id": iid, "category_id": int(g.obj_id), "iscrowd": crowd}
             mask = img.mask_visib(g.gt_index) if ann_type == "segm" else None
             if ann_type == "segm":
                 if mask is None:
@@ -84,7 +86,7 @@ def score_coco(dataset, detections: list[dict], ann_type: str = "segm") -> dict:
             raise InputError(f"detection {i} lacks {e}; records need scene_id, image_id, category_id, score") from e
         if iid not in ids:
             continue
-        r = {"image_id": iid, "category_id": int(d["category_id"]), "score": float(d["score"])}
+        r: dict[str, Any] = {"image_id": iid, "category_id": int(d["category_id"]), "score": float(d["score"])}
         if ann_type == "segm":
             if "segmentation" not in d:
                 raise InputError(f"detection {i} has no 'segmentation'; segm mAP needs RLE masks")

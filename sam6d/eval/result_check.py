@@ -33,6 +33,7 @@ def check_result_rows(rows: list[dict], object_ids=None, target_images=None, whe
     R = np.stack([np.asarray(r["R"], np.float64).reshape(3, 3) for r in rows])
     t_mm = np.stack([np.asarray(r["t"], np.float64).reshape(3) for r in rows]) * 1000.0
     score = np.array([float(r["score"]) for r in rows])
+    bad: np.ndarray | list[int]
     bad = np.nonzero(~(np.isfinite(R).all((1, 2)) & np.isfinite(t_mm).all(1) & np.isfinite(score)))[0]
     if len(bad):
         raise InputError(f"{where}: {_lines(bad)} have NaN or infinite values in R, t or score; fix or drop them")

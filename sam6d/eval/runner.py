@@ -13,6 +13,7 @@ import json
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -346,7 +347,7 @@ def score_and_report(dataset: BopDataset | str | Path, csv: str | Path, detectio
     bop = score_bop19(ds, rows, metrics=tuple(metrics), progress=progress, vsd_convention=vsd_convention)
     scores = {"bop19": bop, "coco": _coco(ds, Path(detections) if detections else None),
               "scoring_seconds": time.perf_counter() - t0}
-    paths = {"scores": atomic_write_json(out / "scores.json", scores, indent=1),
+    paths: dict[str, Any] = {"scores": atomic_write_json(out / "scores.json", scores, indent=1),
              "report": atomic_write_text(out / "report.md", _report_md(ds, scores, csv)), "plots": []}
     for m, c in (bop.get("curves") or {}).items():
         if c and "thresholds" in c and "recall" in c:

@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 
-def look_at_rotation(view_dir: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
+def look_at_rotation(view_dir: ArrayLike, up: ArrayLike | None = None) -> np.ndarray:
     """Camera->world rotation (3, 3) whose OpenCV z axis points along ``view_dir``."""
     z = np.asarray(view_dir, np.float64)
     z = z / np.linalg.norm(z)
@@ -17,7 +18,7 @@ def look_at_rotation(view_dir: np.ndarray, up: np.ndarray | None = None) -> np.n
     return np.stack([x, y, z], 1)
 
 
-def rotation_about_axis(axis: np.ndarray, angle: float) -> np.ndarray:
+def rotation_about_axis(axis: ArrayLike, angle: float) -> np.ndarray:
     """Rodrigues rotation (3, 3) by ``angle`` radians about ``axis``."""
     a = np.asarray(axis, np.float64)
     a = a / np.linalg.norm(a)

@@ -56,7 +56,8 @@ def clean_stale_tmp(folder: str | Path, max_age_s: float = STALE_TMP_S) -> list[
     """Remove the ``.NAME.*.tmp`` files that killed atomic writes left in ``folder`` (older than
     ``max_age_s``, so a write in progress in another process is left alone); returns those removed."""
     import time
-    folder, now, removed = Path(folder), time.time(), []
+    removed: list[Path] = []
+    folder, now = Path(folder), time.time()
     if not folder.is_dir():
         return removed
     for p in folder.glob(".*.tmp"):
@@ -129,5 +130,6 @@ def atomic_save_png(path: str | Path, image: np.ndarray) -> Path:
 def atomic_save_npz(path: str | Path, compressed: bool = True, **arrays: np.ndarray) -> Path:
     """``np.savez(_compressed)`` to ``path`` atomically (the name is used as given)."""
     buf = io.BytesIO()
-    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
+    # numpy's stub: mypy cannot tell that no key of **arrays is savez's allow_pickle: bool
+    (np.savez_compressed if compressed else np.savez)(buf, **arrays)  # type: ignore[arg-type]
     return atomic_write_bytes(path, buf.getvalue())

@@ -176,8 +176,8 @@ class BopDataset:
         models_dir = self.root / "models"
         info_path = models_dir / "models_info.json"
         raw = _load_json(info_path, "models_info.json")
-        eval_dir = self.root / "models_eval"
-        eval_dir = eval_dir if eval_dir.is_dir() else None
+        eval_path = self.root / "models_eval"
+        eval_dir = eval_path if eval_path.is_dir() else None
         try:
             self.models: dict[int, BopModelInfo] = {
                 int(k): _parse_info(int(k), v, models_dir, eval_dir, str(info_path)) for k, v in raw.items()}
@@ -235,7 +235,9 @@ class BopDataset:
         if rgb_path is None and depth_path is None:
             raise InputError(f"scene {scene_id} image {im_id} has neither rgb/{stem}.png (or gray/, .jpg, "
                              f".tif) nor depth/{stem}.png under '{d}'")
-        width, height = _image_size(rgb_path or depth_path)
+        image_path = rgb_path or depth_path
+        assert image_path is not None       # one of them exists (checked just above)
+        width, height = _image_size(image_path)
         gt_list = gts.get(key, [])
         info_list = infos.get(key) if infos is not None else None
         if info_list is not None and len(info_list) != len(gt_list):

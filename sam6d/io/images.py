@@ -117,7 +117,7 @@ def _check_scale(depth_scale: float) -> float:
 def _read_exr(path: Path) -> np.ndarray:
     """Single-channel float depth from an OpenEXR file (metres)."""
     try:
-        import OpenEXR  # type: ignore
+        import OpenEXR
     except ImportError as e:
         raise InputError(f"cannot read EXR depth '{path}': no EXR reader is installed; {_EXR_HINT}") from e
     _readable(path, "depth")
@@ -130,7 +130,7 @@ def _read_exr(path: Path) -> np.ndarray:
             if arr.ndim == 3:               # packed "RGB"/"RGBA" channel
                 arr = arr[:, :, 0]
             return arr.astype(np.float32)
-    import Imath  # type: ignore            # legacy OpenEXR bindings
+    import Imath  # legacy OpenEXR bindings
     f = OpenEXR.InputFile(str(path))
     header = f.header()
     win = header["dataWindow"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import re
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -215,8 +216,9 @@ def save_mesh_ply(path: str | Path, model: ObjectModel, units: str = "mm", ascii
     divisor = units_divisor(units)
     colors = model.vertex_colors
     if colors is None and model.texture is not None:
+        assert model.uv is not None         # ObjectModel keeps uv and texture together
         colors = _bake_texture(model.uv, model.texture)
     mesh = trimesh.Trimesh(vertices=model.vertices.astype(np.float64) * divisor, faces=model.faces,
                            vertex_colors=colors, process=False)
     data = mesh.export(file_type="ply", encoding="ascii" if ascii else "binary")
-    return atomic_write_bytes(path, data if isinstance(data, bytes) else data.encode())
+    return atomic_write_bytes(path, data if isinstance(data, bytes) else cast(str, data).encode())  # ply: no dict

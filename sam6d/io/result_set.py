@@ -61,7 +61,7 @@ def _pid_alive(pid: int) -> bool:
 def clean_stale_staging(out: str | Path) -> list[Path]:
     """Remove the staging folders that killed runs on ``out`` left beside it; returns those removed."""
     out = Path(out).absolute()
-    removed = []
+    removed: list[Path] = []
     if not out.parent.is_dir():
         return removed
     for p in out.parent.glob(f".{out.name}{_TAG}*.tmp"):

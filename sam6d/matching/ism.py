@@ -201,14 +201,14 @@ def nms_per_object(boxes: torch.Tensor, scores: torch.Tensor, object_ids: torch.
                    iou: float = 0.25, masks: torch.Tensor | None = None) -> torch.Tensor:
     """Greedy NMS within each object id. boxes (N, 4) xyxy, scores (N,), object_ids (N,);
     masks (N, H, W) bool switches to mask IoU. Returns kept indices (K,) int64, descending score."""
-    keep = []
+    kept: list[torch.Tensor] = []
     for oid in torch.unique(object_ids):
         idx = torch.nonzero(object_ids == oid).flatten()
         ious = pairwise_mask_iou(masks[idx]) if masks is not None else pairwise_box_iou(boxes[idx])
-        keep.append(idx[_greedy_nms(ious, scores[idx], iou)])
-    if not keep:
+        kept.append(idx[_greedy_nms(ious, scores[idx], iou)])
+    if not kept:
         return torch.zeros(0, dtype=torch.long, device=scores.device)
-    keep = torch.cat(keep)
+    keep = torch.cat(kept)
     return keep[torch.sort(scores[keep], descending=True, stable=True).indices]
 
 
@@ -314,13 +314,13 @@ def score_proposals(observation: Observation, proposals: Proposals, query: Descr
         keep = keep[torch.sort(scores[keep], descending=True, stable=True).indices]
     if config.max_per_object is not None:
         counts: dict[int, int] = {}
-        sel = []
+        chosen: list[int] = []
         for k in keep.tolist():
             c = counts.get(int(obj_ids[k]), 0)
             if c < config.max_per_object:
-                sel.append(k)
+                chosen.append(k)
             counts[int(obj_ids[k])] = c + 1
-        keep = torch.as_tensor(sel, dtype=torch.long, device=dev)
+        keep = torch.as_tensor(chosen, dtype=torch.long, device=dev)
     if len(keep) == 0:
         return Detections.empty(H, W)
     f32 = lambda x: x[keep].float().cpu().numpy()  # noqa: E731

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..types import Descriptors, ObjectModel, ObjectTemplates
 from ..geometry.boxes import mask_boxes
+from ..types import Descriptors, ObjectModel, ObjectTemplates
 from .viewpoints import object_poses
 
 log = logging.getLogger(__name__)

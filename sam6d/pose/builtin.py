@@ -173,8 +173,8 @@ class BuiltinPoseEstimator(PoseEstimator):
         R, t = torch.stack([h[0] for h in hyps]), torch.stack([h[1] for h in hyps])     # (A, Hs, ...)
         live = list(range(len(active)))              # rows of R/t still in the pyramid -> samples index
         for stage in cfg.stages:
-            o, c = zip(*(_subset(*samples[k], stage.points) for k in live))
-            o, c = torch.stack(o), torch.stack(c)                                          # (A, n, 3)
+            o_parts, c_parts = zip(*(_subset(*samples[k], stage.points) for k in live))
+            o, c = torch.stack(o_parts), torch.stack(c_parts)                              # (A, n, 3)
             A, Hs = R.shape[:2]
             o_h = o[:, None].expand(A, Hs, -1, 3).reshape(A * Hs, -1, 3)
             c_h = c[:, None].expand(A, Hs, -1, 3).reshape(A * Hs, -1, 3)

@@ -49,10 +49,10 @@ def interpret_scene(cands: list, templates: dict[int, ObjectTemplates], frame: F
     if not rows:
         return PoseEstimates.empty(H, W)
     rows.sort(key=lambda row: -row[3])
-    conf = np.array([row[3] for row in rows], np.float32)
+    confidences = np.array([row[3] for row in rows], np.float32)
     return PoseEstimates(object_ids=np.array([row[0] for row in rows], np.int64),
                          R=np.stack([row[1] for row in rows]).astype(np.float32),
                          t=np.stack([row[2] for row in rows]).astype(np.float32),
-                         scores=conf, pose_scores=conf.copy(),
+                         scores=confidences, pose_scores=confidences.copy(),
                          detection_index=np.array([row[4] for row in rows], np.int64),
                          masks=np.stack([row[5] for row in rows]))

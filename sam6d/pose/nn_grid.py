@@ -40,14 +40,15 @@ class ModelPointGrid:
                    torch.from_numpy(colors.astype(np.float32)), torch.from_numpy(idx),
                    torch.from_numpy(lo.astype(np.float32)), cell)
 
-    def to_arrays(self) -> dict[str, np.ndarray]:
+    def to_arrays(self) -> dict[str, np.ndarray | np.generic]:
         return {"points": self.points.numpy(), "normals": self.normals.numpy(), "colors": self.colors.numpy(),
                 "index": self.index.numpy(), "origin": self.origin.numpy(), "cell": np.float32(self.cell)}
 
     @classmethod
     def from_arrays(cls, a: dict[str, np.ndarray]) -> ModelPointGrid:
-        return cls(*(torch.from_numpy(np.asarray(a[k])) for k in ("points", "normals", "colors", "index", "origin")),
-                   float(a["cell"]))
+        points, normals, colors, index, origin = (torch.from_numpy(np.asarray(a[k]))
+                                                  for k in ("points", "normals", "colors", "index", "origin"))
+        return cls(points, normals, colors, index, origin, float(a["cell"]))
 
     def to(self, device: str | torch.device) -> ModelPointGrid:
         """The grid with all its tensors on ``device`` (this grid itself when they already are)."""

@@ -54,7 +54,7 @@ class PpfConfig:
 def point_frames(normals: np.ndarray) -> np.ndarray:
     """Unit normals (N, 3) -> rotations (N, 3, 3) with rows (n, u, v): ``G @ n = (1, 0, 0)``."""
     n = np.asarray(normals, np.float32)
-    helper = np.where(np.abs(n[:, 2:3]) < 0.9, np.float32([0, 0, 1]), np.float32([0, 1, 0]))
+    helper = np.where(np.abs(n[:, 2:3]) < 0.9, np.array([0, 0, 1], np.float32), np.array([0, 1, 0], np.float32))
     u = np.cross(n, helper)
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     return np.stack([n, u, np.cross(n, u)], 1).astype(np.float32)
@@ -165,7 +165,7 @@ class PpfModel:
         return cls(pts, nrm, float(diameter), float(step), math.radians(config.angle_step_deg),
                    config.alpha_bins, keys.astype(np.int32), offsets, entry_s.astype(np.int32))
 
-    def to_arrays(self) -> dict[str, np.ndarray]:
+    def to_arrays(self) -> dict[str, np.ndarray | np.generic]:
         """Everything as numpy arrays (for an ``np.savez`` cache)."""
         return {"points": self.points, "normals": self.normals, "diameter": np.float64(self.diameter),
                 "step": np.float64(self.step), "angle_step": np.float64(self.angle_step),
@@ -183,7 +183,7 @@ class PpfModel:
 
 def _quantise(feats: np.ndarray, model: PpfModel) -> tuple[np.ndarray, np.ndarray]:
     """Features (N, 4) -> keys (N,) int64 and fractional positions in their bins (N, 4) in [0, 1)."""
-    scale = np.float32([1 / model.step] + [1 / model.angle_step] * 3)
+    scale = np.array([1 / model.step] + [1 / model.angle_step] * 3, np.float32)
     x = feats * scale
     b = np.floor(x)
     frac = x - b
@@ -299,7 +299,9 @@ def _cluster(R: np.ndarray, t: np.ndarray, votes: np.ndarray, config: PpfConfig,
     cos_half = math.cos(math.radians(config.cluster_rot_deg) / 2)
     thr2 = (config.cluster_trans * diameter) ** 2
     free = np.ones(len(R), bool)
-    out_R, out_t, out_s = [], [], []
+    out_R: list[np.ndarray] = []
+    out_t: list[np.ndarray] = []
+    out_s: list[float] = []
     while free.any() and len(out_s) < 4 * config.max_hypotheses:
         s = int(np.argmax(free))
         cand = np.flatnonzero(free)

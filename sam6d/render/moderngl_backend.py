@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -59,8 +60,8 @@ class ModernGLRenderer:
     name = "moderngl"
 
     def __init__(self, max_cached_models: int = 32, max_cached_framebuffers: int = 4):
-        self._ctx = None
-        self._prog = None
+        self._ctx: Any = None       # moderngl.Context and Program, created on first use
+        self._prog: Any = None
         self._fbos: OrderedDict[tuple[int, int], tuple] = OrderedDict()
         self._meshes: OrderedDict[str, tuple] = OrderedDict()
         self._max_cached = max_cached_models
@@ -137,6 +138,8 @@ class ModernGLRenderer:
         xyz = np.empty((V, height, width, 3), np.float32)
         depth = np.empty((V, height, width), np.float32)
         inst = np.empty((V, height, width), np.float32)
+        targets: tuple[tuple[np.ndarray, int, str], ...] = ((rgb, 3, "f1"), (xyz, 3, "f4"), (depth, 1, "f4"),
+                                                            (inst, 1, "f4"))
         with ctx:  # make this context current (several renderers may coexist)
             meshes = [self._mesh(a) for a in arrays]
             fbo, prog = self._fbo(width, height), self._prog
@@ -159,8 +162,7 @@ class ModernGLRenderer:
                     prog["use_tex"].value = tex is not None
                     (tex or self._white).use(0)
                     vao.render(moderngl.TRIANGLES, vertices=n)
-                for k, (arr, comp, dt) in enumerate(((rgb, 3, "f1"), (xyz, 3, "f4"), (depth, 1, "f4"),
-                                                     (inst, 1, "f4"))):
+                for k, (arr, comp, dt) in enumerate(targets):
                     fbo.read_into(arr[v], components=comp, attachment=k, dtype=dt)
         instance = inst.astype(np.int32)
         instance -= 1

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -130,7 +131,7 @@ def check_sam_state_dict(expected: dict, state_dict, model_type: str, source: st
     if report.ok:
         return
     hint = ""
-    w = state_dict.get("image_encoder.patch_embed.proj.weight")
+    w: Any = state_dict.get("image_encoder.patch_embed.proj.weight")
     other = _EMBED_TO_TYPE.get(int(w.shape[0])) if hasattr(w, "shape") and w.ndim == 4 else None
     if other is not None and other != model_type:
         hint = f"; the file looks like a SAM {other} checkpoint: use model_type={other!r}"

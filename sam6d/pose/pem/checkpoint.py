@@ -117,6 +117,7 @@ def load_pem_checkpoint(path_or_state: str | os.PathLike | Mapping[str, Any],
             config = PemConfig.from_official(config)
         with torch.device("meta"):  # skip the random init of 108M parameters
             model = build_pem(config)
+    assert model is not None
     report = check_state_dict(model, state)
     if not report.ok:
         raise InputError(f"{source} does not match the PEM model: {report.summary()}. Use the released "
@@ -173,7 +174,7 @@ def load_mae_weights(encoder: nn.Module, path: Any) -> StateDictReport:
     """
     obj, source = _resolve(path, "MAE checkpoint", f"download it from {MAE_URL}")
     state = official_state_dict(obj)
-    vit = _find_vit(encoder)
+    vit: Any = _find_vit(encoder)      # a timm VisionTransformer
     own = vit.state_dict()
     for key in ("head.weight", "head.bias"):
         if key in state and key in own and tuple(state[key].shape) != tuple(own[key].shape):

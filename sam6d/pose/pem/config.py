@@ -2,6 +2,7 @@
 in the code of PEM/model/ and PEM/utils/model_utils.py)."""
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -48,7 +49,7 @@ class PemConfig:
     official_sparse_offset: bool = True
 
     @classmethod
-    def from_official(cls, cfg: dict[str, Any], **overrides: Any) -> PemConfig:
+    def from_official(cls, cfg: Mapping[str, Any], **overrides: Any) -> PemConfig:
         """From the official `config` layout: {'model': base.yaml:model, 'vit_overrides': {...}} or the model dict."""
         m = cfg.get("model", cfg)
         vo = cfg.get("vit_overrides", {}) or {}

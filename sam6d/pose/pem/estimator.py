@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -17,6 +18,9 @@ from ...errors import InputError
 from ...precision import autocast, check_precision, torch_dtype
 from ...stages import PoseEstimator, StageContext, register_pose_estimator
 from ...types import Detections, ObjectTemplates, Observation, PoseEstimates
+
+if TYPE_CHECKING:
+    from .model import PoseEstimationModel
 
 EXTRA_KEY = "pem"
 _MAX_PREPARED = 8        # objects whose network-side template tensors stay in memory
@@ -49,7 +53,7 @@ class PemPoseEstimator(PoseEstimator):
     name = "sam6d"
 
     def __init__(self, config: PemEstimatorConfig = PemEstimatorConfig(), device: str | torch.device = "cpu",
-                 model: torch.nn.Module | None = None):
+                 model: PoseEstimationModel | None = None):
         check_precision(config.precision, "precision")
         if config.chunk_size < 1:
             raise InputError(f"chunk_size must be >= 1, got {config.chunk_size}")
@@ -91,7 +95,8 @@ class PemPoseEstimator(PoseEstimator):
             dense_po, dense_fo = self.model.feature_extraction.object_features(
                 rgb.to(self.device), pts.to(self.device), choose.to(self.device),
                 npoint=self.config.n_object_points)
-        ex = {"dense_po": dense_po[0].float().cpu().numpy(), "dense_fo": dense_fo[0].float().cpu().numpy()}
+        ex: dict[str, Any] = {"dense_po": dense_po[0].float().cpu().numpy(),
+                              "dense_fo": dense_fo[0].float().cpu().numpy()}
         ex["key"] = _object_key(templates, ex)
         templates.extras[EXTRA_KEY] = ex
 
@@ -161,7 +166,7 @@ def cast_matmul_weights(model: torch.nn.Module, dtype: torch.dtype) -> torch.nn.
 
 
 @torch.inference_mode()
-def run_chunked(model: torch.nn.Module, batch: dict[str, torch.Tensor], model_pts: torch.Tensor, prepared,
+def run_chunked(model: PoseEstimationModel, batch: dict[str, torch.Tensor], model_pts: torch.Tensor, prepared,
                 chunk_size: int, generator: torch.Generator | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The network on ``chunk_size`` instances at a time: R (B,3,3), t (B,3) m, pose score (B,) as numpy.

@@ -12,6 +12,7 @@ Pixel indices (`choose`) are flat `row * 224 + col` indices into the crop.
 from __future__ import annotations
 
 from functools import partial
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -25,7 +26,8 @@ _SHUFFLE = 4  # each patch token becomes a 4x4 block of feature pixels (14x14 ->
 _DENSE_CELL_FRACTION = 0.5
 
 
-def _vision_transformer(**kwargs) -> nn.Module:
+def _vision_transformer(**kwargs) -> Any:
+    """A timm `VisionTransformer` (typed Any: timm is the optional `pem` extra, imported here only)."""
     try:
         from timm.models.vision_transformer import VisionTransformer
     except ImportError as exc:  # timm is the optional `pem` extra

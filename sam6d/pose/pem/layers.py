@@ -48,6 +48,8 @@ def _merge_heads(x: torch.Tensor) -> torch.Tensor:
 class SinusoidalPositionalEmbedding(nn.Module):
     """Scalar -> d_model features, interleaved [sin(x w0), cos(x w0), sin(x w1), ...], w_f = 10000^(-2f/d)."""
 
+    div_term: torch.Tensor      # buffer
+
     def __init__(self, d_model: int):
         super().__init__()
         if d_model % 2:
@@ -131,6 +133,7 @@ class GeometricStructureEmbedding(nn.Module):
             if out is None:
                 out = rows.new_empty(b, n, n, rows.shape[-1])
             out[:, r0:r0 + step] = rows
+        assert out is not None      # n >= 2: the loop ran
         return out
 
     @staticmethod
@@ -194,7 +197,7 @@ class RPEMultiHeadAttention(MultiHeadAttention):
         scores = torch.matmul(embed_qk, qw)                                      # (B,N,M,h)
         return scores.permute(0, 3, 1, 2) + qb
 
-    def forward(self, input_q: torch.Tensor, input_k: torch.Tensor, input_v: torch.Tensor,
+    def forward(self, input_q: torch.Tensor, input_k: torch.Tensor, input_v: torch.Tensor,  # type: ignore[override]
                 embed_qk: torch.Tensor) -> torch.Tensor:
         h = self.num_heads
         q = _split_heads(self.proj_q(input_q), h)

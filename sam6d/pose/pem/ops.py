@@ -132,6 +132,7 @@ def ball_query_multi(centres: torch.Tensor, xyz: torch.Tensor, specs: list[tuple
         for k, p in enumerate(planes):
             diff = c[:, :, k : k + 1] - p[:, None, :]
             d = diff * diff if d is None else d + diff * diff
+        assert d is not None        # points are (B, N, 3): three planes
         for out, thr, (_, ns) in zip(outs, thrs, specs):
             out[:, s : s + cm] = _first_hits((d < thr).view(B * cm, N), int(ns)).view(B, cm, -1)
     return outs

@@ -257,18 +257,21 @@ def fine_pose(logits: torch.Tensor, p1: torch.Tensor, p2: torch.Tensor, model_pt
     p2 = _per_batch("p2", p2, B, N2)
     model = _per_batch("model_pts", model_pts, B)
     dtype = logits.dtype
-    label1, label2, corr, weights = [], [], [], []
+    label1s: list[torch.Tensor] = []
+    label2s: list[torch.Tensor] = []
+    corrs: list[torch.Tensor] = []
+    weight_list: list[torch.Tensor] = []
     for b in range(B):
         S = soft_assignment(logits[b : b + 1])
         l1, l2 = _foreground(S)
         M = S[:, 1:, 1:] * (l1 > 0).to(dtype).unsqueeze(2) * (l2 > 0).to(dtype).unsqueeze(1)
         w = M.sum(2)                                                     # (1, N1)
-        corr.append((M @ p2[b : b + 1]) / (w.unsqueeze(2) + 1e-6))
-        weights.append(w)
-        label1.append(l1)
-        label2.append(l2)
-    label1, label2 = torch.cat(label1), torch.cat(label2)
-    corr, weights = torch.cat(corr), torch.cat(weights)
+        corrs.append((M @ p2[b : b + 1]) / (w.unsqueeze(2) + 1e-6))
+        weight_list.append(w)
+        label1s.append(l1)
+        label2s.append(l2)
+    label1, label2 = torch.cat(label1s), torch.cat(label2s)
+    corr, weights = torch.cat(corrs), torch.cat(weight_list)
     R, t = weighted_procrustes(corr, p1, weights, weight_thresh=0.0, eps=1e-5)
 
     fg = (label1 > 0).to(dtype)
