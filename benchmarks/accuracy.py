@@ -11,6 +11,7 @@ OUT/data/<preset> (reused when complete for the same size and seed), evaluated b
 written to OUT/results.json and OUT/results.md. Seconds per image are the pipeline's own (reading +
 all stages, onboarding excluded) as stored in the BOP19 CSV.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,9 +24,22 @@ import time
 from pathlib import Path
 
 DEFAULT_PRESETS = ("lmo-like", "tless-like", "ycbv-like")
-SEED = {"lmo-like": 11, "tless-like": 12, "ycbv-like": 13, "dense-pile": 14}   # fixed per preset
-SIMD = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl", "avx512_vnni",
-        "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
+SEED = {"lmo-like": 11, "tless-like": 12, "ycbv-like": 13, "dense-pile": 14}  # fixed per preset
+SIMD = (
+    "sse4_2",
+    "avx",
+    "avx2",
+    "fma",
+    "f16c",
+    "avx512f",
+    "avx512bw",
+    "avx512vl",
+    "avx512_vnni",
+    "avx512_bf16",
+    "amx_tile",
+    "amx_bf16",
+    "amx_int8",
+)
 
 
 def cpu_info() -> dict:
@@ -41,16 +55,22 @@ def cpu_info() -> dict:
                 break
     except OSError:
         pass
-    return {"model": model, "simd_flags": [f for f in SIMD if f in flags], "n_flags": len(flags),
-            "cpu_count": os.cpu_count()}
+    return {
+        "model": model,
+        "simd_flags": [f for f in SIMD if f in flags],
+        "n_flags": len(flags),
+        "cpu_count": os.cpu_count(),
+    }
 
 
 def _make_scenes(preset: str, root: str, scene_ids: list[int], n_scenes: int, images: int, seed: int) -> int:
     """Process-pool entry: synthesize ``scene_ids`` of a preset into ``root``."""
     import torch
+
     torch.set_num_threads(1)
     from sam6d.data.synth import synthesize
     from sam6d.data.synth_presets import preset_objects, synth_preset
+
     cfg = synth_preset(preset, n_scenes=n_scenes, images_per_scene=images, seed=seed, scene_ids=tuple(scene_ids))
     synthesize(preset_objects(preset), root, cfg, progress=False)
     return len(scene_ids)
@@ -65,34 +85,42 @@ def ensure_dataset(preset: str, root: Path, n_scenes: int, images: int, workers:
 
     from sam6d.data.bop_writer import write_targets
     from sam6d.data.synth_presets import synth_preset
+
     cfg = repr(synth_preset(preset, n_scenes=n_scenes, images_per_scene=images, seed=SEED.get(preset, 0)))
-    stamp = {"preset": preset, "scenes": n_scenes, "images": images, "seed": SEED.get(preset, 0), "version": 1,
-             "config_sha1": hashlib.sha1(cfg.encode()).hexdigest()}
+    stamp = {
+        "preset": preset,
+        "scenes": n_scenes,
+        "images": images,
+        "seed": SEED.get(preset, 0),
+        "version": 1,
+        "config_sha1": hashlib.sha1(cfg.encode()).hexdigest(),
+    }
     marker = root / "complete.json"
     if marker.is_file() and json.loads(marker.read_text()) == stamp:
         return root, False
     if root.exists():
         shutil.rmtree(root)
     t0 = time.perf_counter()
-    chunks = [list(range(n_scenes))[k::max(1, workers)] for k in range(max(1, workers))]
+    chunks = [list(range(n_scenes))[k :: max(1, workers)] for k in range(max(1, workers))]
     chunks = [c for c in chunks if c]
     if len(chunks) == 1:
         _make_scenes(preset, str(root), chunks[0], n_scenes, images, stamp["seed"])
     else:
         with ProcessPoolExecutor(len(chunks), mp_context=get_context("spawn")) as pool:
-            for f in [pool.submit(_make_scenes, preset, str(root), c, n_scenes, images, stamp["seed"])
-                      for c in chunks]:
+            for f in [pool.submit(_make_scenes, preset, str(root), c, n_scenes, images, stamp["seed"]) for c in chunks]:
                 f.result()
-    write_targets(root)       # every scene on disk, whichever worker wrote it
+    write_targets(root)  # every scene on disk, whichever worker wrote it
     marker.write_text(json.dumps(stamp))
-    print(f"  {preset}: {n_scenes} scenes x {images} images made in {time.perf_counter() - t0:.0f}s -> {root}",
-          flush=True)
+    print(
+        f"  {preset}: {n_scenes} scenes x {images} images made in {time.perf_counter() - t0:.0f}s -> {root}", flush=True
+    )
     return root, True
 
 
 def dataset_stats(root: Path) -> dict:
     """Instances, their visible fractions and valid-depth share, and apparent sizes, over the set."""
     import numpy as np
+
     vis, valid, size = [], [], []
     for info_path in sorted((root / "test").glob("*/scene_gt_info.json")):
         for recs in json.loads(info_path.read_text()).values():
@@ -104,23 +132,34 @@ def dataset_stats(root: Path) -> dict:
                 size.append(max(r["bbox_obj"][2:]))
     vis, valid, size = map(np.asarray, (vis, valid, size))
     targets = json.loads((root / "test_targets_bop19.json").read_text())
-    return {"instances_in_view": int(len(vis)), "targets": int(sum(t["inst_count"] for t in targets)),
-            "visib_0.1_0.6": float(((vis >= 0.1) & (vis < 0.6)).mean()) if len(vis) else 0.0,
-            "median_visib": float(np.median(vis)) if len(vis) else 0.0,
-            "median_valid_depth": float(np.median(valid)) if len(valid) else 0.0,
-            "under_60px": float((size < 60).mean()) if len(size) else 0.0}
+    return {
+        "instances_in_view": int(len(vis)),
+        "targets": int(sum(t["inst_count"] for t in targets)),
+        "visib_0.1_0.6": float(((vis >= 0.1) & (vis < 0.6)).mean()) if len(vis) else 0.0,
+        "median_visib": float(np.median(vis)) if len(vis) else 0.0,
+        "median_valid_depth": float(np.median(valid)) if len(valid) else 0.0,
+        "under_60px": float((size < 60).mean()) if len(size) else 0.0,
+    }
 
 
 def evaluate(root: Path, out: Path, pipeline: str, workers: int, device: str | None) -> dict:
     """Run + score one pipeline preset on one dataset; the row of the table."""
     from sam6d.eval.runner import run_dataset
-    paths = run_dataset(root, out, preset=pipeline, workers=workers, progress=False,
-                        overrides={"device": device} if device else None)
+
+    paths = run_dataset(
+        root, out, preset=pipeline, workers=workers, progress=False, overrides={"device": device} if device else None
+    )
     bop, coco = paths["summary"]["bop19"], paths["summary"].get("coco") or {}
-    return {"AR": bop.get("bop19_average_recall"), "AR_VSD": bop.get("bop19_average_recall_vsd"),
-            "AR_MSSD": bop.get("bop19_average_recall_mssd"), "AR_MSPD": bop.get("bop19_average_recall_mspd"),
-            "mask_mAP": (coco.get("segm") or {}).get("mAP"), "s_per_image": bop.get("bop19_average_time_per_image"),
-            "n_images": paths["n_images"], "run_s": paths["seconds"]}
+    return {
+        "AR": bop.get("bop19_average_recall"),
+        "AR_VSD": bop.get("bop19_average_recall_vsd"),
+        "AR_MSSD": bop.get("bop19_average_recall_mssd"),
+        "AR_MSPD": bop.get("bop19_average_recall_mspd"),
+        "mask_mAP": (coco.get("segm") or {}).get("mAP"),
+        "s_per_image": bop.get("bop19_average_time_per_image"),
+        "n_images": paths["n_images"],
+        "run_s": paths["seconds"],
+    }
 
 
 def _f(v, nd: int = 3) -> str:
@@ -132,8 +171,10 @@ def table(rows: list[dict]) -> str:
     head = "| dataset | pipeline | AR | AR_VSD | AR_MSSD | AR_MSPD | mask mAP | s/image | images |"
     lines = [head, "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['dataset']} | {r['pipeline']} | {_f(r['AR'])} | {_f(r['AR_VSD'])} | {_f(r['AR_MSSD'])} | "
-                     f"{_f(r['AR_MSPD'])} | {_f(r['mask_mAP'])} | {_f(r['s_per_image'], 1)} | {r['n_images']} |")
+        lines.append(
+            f"| {r['dataset']} | {r['pipeline']} | {_f(r['AR'])} | {_f(r['AR_VSD'])} | {_f(r['AR_MSSD'])} | "
+            f"{_f(r['AR_MSPD'])} | {_f(r['mask_mAP'])} | {_f(r['s_per_image'], 1)} | {r['n_images']} |"
+        )
     return "\n".join(lines)
 
 
@@ -152,15 +193,20 @@ def main(argv: list[str] | None = None) -> int:
 
     from sam6d.config import PRESETS
     from sam6d.data.synth_presets import SYNTH_PRESETS
+
     bad = [p for p in args.pipelines if p not in PRESETS] + [p for p in args.presets if p not in SYNTH_PRESETS]
     if bad:
-        print(f"unknown preset(s) {bad}; pipelines: {sorted(PRESETS)}; datasets: {list(SYNTH_PRESETS)}",
-              file=sys.stderr)
+        print(
+            f"unknown preset(s) {bad}; pipelines: {sorted(PRESETS)}; datasets: {list(SYNTH_PRESETS)}", file=sys.stderr
+        )
         return 2
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(1, args.workers)))
     cpu = cpu_info()
-    print(f"CPU: {cpu['model']} ({cpu['cpu_count']} logical cores), SIMD flags: {' '.join(cpu['simd_flags'])}; "
-          f"torch {torch.__version__}, {torch.get_num_threads()} threads", flush=True)
+    print(
+        f"CPU: {cpu['model']} ({cpu['cpu_count']} logical cores), SIMD flags: {' '.join(cpu['simd_flags'])}; "
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads",
+        flush=True,
+    )
     t_all = time.perf_counter()
     rows, stats = [], {}
     for ds_name in args.presets:
@@ -170,21 +216,30 @@ def main(argv: list[str] | None = None) -> int:
         for pipe in args.pipelines:
             ev = args.out / "eval" / ds_name / pipe
             if made and ev.exists():
-                shutil.rmtree(ev)          # results of an older version of this dataset
+                shutil.rmtree(ev)  # results of an older version of this dataset
             t0 = time.perf_counter()
             row = {"dataset": ds_name, "pipeline": pipe, **evaluate(root, ev, pipe, args.workers, args.device)}
             rows.append(row)
             print(f"  {ds_name} x {pipe}: AR {_f(row['AR'])} ({time.perf_counter() - t0:.0f}s)", flush=True)
     md = table(rows)
     print("\n" + md)
-    res = {"cpu": cpu, "torch": torch.__version__, "threads": torch.get_num_threads(), "scenes": args.scenes,
-           "images_per_scene": args.images, "seeds": {p: SEED.get(p, 0) for p in args.presets},
-           "dataset_stats": stats, "rows": rows, "total_s": time.perf_counter() - t_all}
+    res = {
+        "cpu": cpu,
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "scenes": args.scenes,
+        "images_per_scene": args.images,
+        "seeds": {p: SEED.get(p, 0) for p in args.presets},
+        "dataset_stats": stats,
+        "rows": rows,
+        "total_s": time.perf_counter() - t_all,
+    }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(res, indent=1))
     (args.out / "results.md").write_text(
         f"# Accuracy on hard synthetic sets\n\nCPU: {cpu['model']}, {cpu['cpu_count']} cores, SIMD "
-        f"{' '.join(cpu['simd_flags'])}; {args.scenes} scenes x {args.images} images per set.\n\n{md}\n")
+        f"{' '.join(cpu['simd_flags'])}; {args.scenes} scenes x {args.images} images per set.\n\n{md}\n"
+    )
     print(f"\n{time.perf_counter() - t_all:.0f}s in all -> {args.out}/results.json, results.md")
     return 0
 

@@ -5,6 +5,7 @@ discrete symmetry, three procedural meshes) x 5 noisy estimates per object.
 
     .venv/bin/python benchmarks/bop_scoring_speed.py [--images 20] [--estimates 5]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,6 +47,7 @@ class _MemoryDataset:
 
     def targets(self):
         from sam6d.io.bop_dataset import BopTarget
+
         return [BopTarget(s, i, g.obj_id, 1) for (s, i), im in sorted(self._images.items()) for g in im.gt]
 
     def target_images(self):
@@ -57,7 +59,8 @@ def _objects():
 
     from sam6d.data import procedural
     from sam6d.types import ObjectModel
-    objs = {o.object_id: o for o in procedural.demo_objects()}          # ids 1, 2, 3
+
+    objs = {o.object_id: o for o in procedural.demo_objects()}  # ids 1, 2, 3
     cyl = trimesh.creation.cylinder(radius=0.035, height=0.1, sections=96).subdivide().subdivide()
     objs[4] = ObjectModel(cyl.vertices, cyl.faces, object_id=4)
     box = trimesh.creation.box((0.12, 0.07, 0.04)).subdivide().subdivide().subdivide()
@@ -70,6 +73,7 @@ def build(n_images: int, n_est: int, seed: int = 0):
     from sam6d.io.bop_dataset import BopModelInfo
     from sam6d.render import make_renderer
     from sam6d.types import GroundTruth
+
     rng = np.random.default_rng(seed)
     objs = _objects()
     flip = np.eye(4)
@@ -92,15 +96,25 @@ def build(n_images: int, n_est: int, seed: int = 0):
             t = np.array([*xy[k] + rng.normal(0, 0.01, 2), 0.7 + rng.normal(0, 0.02)])
             gts.append(GroundTruth(o, R, t, k, 1.0))
         models = [objs[g.obj_id] for g in gts]
-        out = renderer.render(models, np.stack([g.R for g in gts])[None], np.stack([g.t for g in gts])[None],
-                              K, 640, 480)
+        out = renderer.render(
+            models, np.stack([g.R for g in gts])[None], np.stack([g.t for g in gts])[None], K, 640, 480
+        )
         depth = out.depth[0] + (out.depth[0] > 0) * rng.normal(0, 0.001, out.depth[0].shape).astype(np.float32)
         images.append(_Image(0, im, K, 640, 480, gts, depth.astype(np.float32)))
         for g in gts:
             for e in range(n_est):
                 noise = rotation_about_axis(rng.normal(size=3), rng.normal(0, 0.05 * e + 1e-3))
-                rows.append({"scene_id": 0, "im_id": im, "obj_id": g.obj_id, "score": float(rng.uniform()),
-                             "R": noise @ g.R, "t": g.t + rng.normal(0, 0.003 * e + 1e-4, 3), "time": 1.0})
+                rows.append(
+                    {
+                        "scene_id": 0,
+                        "im_id": im,
+                        "obj_id": g.obj_id,
+                        "score": float(rng.uniform()),
+                        "R": noise @ g.R,
+                        "t": g.t + rng.normal(0, 0.003 * e + 1e-4, 3),
+                        "time": 1.0,
+                    }
+                )
     return _MemoryDataset(objs, infos, images), rows, renderer
 
 
@@ -110,19 +124,25 @@ def main() -> None:
     ap.add_argument("--estimates", type=int, default=5)
     args = ap.parse_args()
     import torch
+
     torch.set_num_threads(2)
     from sam6d.eval.bop_scoring import score_bop19
+
     ds, rows, renderer = build(args.images, args.estimates)
     n_vert = {o: len(m.vertices) for o, m in ds._objects.items()}
     print(f"{args.images} images x 5 objects x {args.estimates} estimates, 640x480; vertices {n_vert}")
-    score_bop19(ds, rows[: 5 * args.estimates], metrics=("mssd", "mspd", "vsd"), renderer=renderer,
-                progress=False)                                           # warm-up (caches, GL context)
+    score_bop19(
+        ds, rows[: 5 * args.estimates], metrics=("mssd", "mspd", "vsd"), renderer=renderer, progress=False
+    )  # warm-up (caches, GL context)
     for metrics in (("mssd", "mspd"), ("vsd", "mssd", "mspd")):
         t0 = time.perf_counter()
         s = score_bop19(ds, rows, metrics=metrics, renderer=renderer, progress=False)
         dt = (time.perf_counter() - t0) / args.images
-        print(f"{'+'.join(metrics):>14}: {dt:.3f} s/image  (AR {s['bop19_average_recall']:.3f}; "
-              + ", ".join(f"{m} {s[f'bop19_average_recall_{m}']:.3f}" for m in metrics) + ")")
+        print(
+            f"{'+'.join(metrics):>14}: {dt:.3f} s/image  (AR {s['bop19_average_recall']:.3f}; "
+            + ", ".join(f"{m} {s[f'bop19_average_recall_{m}']:.3f}" for m in metrics)
+            + ")"
+        )
 
 
 if __name__ == "__main__":

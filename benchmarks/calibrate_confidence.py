@@ -10,6 +10,7 @@ even scenes of each dataset and prints the reliability table of the *accepted* p
 cube) and counts the images where it gets a pose above the threshold. ``--write`` stores the fitted
 model in ``sam6d/pose/confidence_default.json`` (the package default).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def cpu_line() -> str:
     """CPU model and its SIMD flags, as benchmarks/accuracy.py reports them."""
     from accuracy import cpu_info
+
     info = cpu_info()
     return f"{info['model']} ({' '.join(info['simd_flags'])}), {info['cpu_count']} cores"
 
@@ -33,9 +35,15 @@ def absent_cube(object_id: int = 999):
     import trimesh
 
     from sam6d.types import ObjectModel
+
     box = trimesh.creation.box((0.05, 0.05, 0.05))
-    return ObjectModel(np.asarray(box.vertices, np.float32), np.asarray(box.faces), object_id=object_id,
-                       label="absent-cube", vertex_colors=np.full((len(box.vertices), 3), 160, np.uint8))
+    return ObjectModel(
+        np.asarray(box.vertices, np.float32),
+        np.asarray(box.faces),
+        object_id=object_id,
+        label="absent-cube",
+        vertex_colors=np.full((len(box.vertices), 3), 160, np.uint8),
+    )
 
 
 def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent: bool) -> dict:
@@ -45,6 +53,7 @@ def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent:
     from sam6d.eval.symmetry import symmetry_transforms
     from sam6d.io.bop_dataset import BopDataset
     from sam6d.pose.confidence import FEATURES
+
     ds = BopDataset(dataset_dir)
     model = SAM6D.from_preset(preset)
     images = ds.target_images()[:max_images]
@@ -57,10 +66,12 @@ def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent:
         m = ds.object_model(o)
         pts = m.vertices[np.random.default_rng(0).choice(len(m.vertices), min(len(m.vertices), 1000), replace=False)]
         sps[o] = SymmetricPoints(pts, symmetry_transforms(ds.models[o]))
-    rows: dict[str, list] = {k: [] for k in (*FEATURES, "correct", "accepted", "confidence", "scene", "object",
-                                             "source", "absent_hit")}
+    rows: dict[str, list] = {
+        k: [] for k in (*FEATURES, "correct", "accepted", "confidence", "scene", "object", "source", "absent_hit")
+    }
     times = []
     from tqdm import tqdm
+
     for sid, iid in tqdm(images, desc=dataset_dir.name, unit="img"):
         img = ds.image(sid, iid)
         obs = img.observation()
@@ -70,15 +81,17 @@ def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent:
         times.append(time.perf_counter() - t0)
         stage = model.pose_estimator
         poses = res.poses
-        rows["absent_hit"].append(bool(np.any((poses.object_ids == 999) &
-                                              (poses.scores >= model.config.pose_threshold))))
+        rows["absent_hit"].append(
+            bool(np.any((poses.object_ids == 999) & (poses.scores >= model.config.pose_threshold)))
+        )
         for c in stage.last_candidates:
             if c.object_id not in sps:
                 continue
             gts = [g for g in img.gt if g.obj_id == c.object_id]
             if gts:
-                err = mssd_matrix(c.R, c.t, np.stack([g.R for g in gts]), np.stack([g.t for g in gts]),
-                                  sps[c.object_id])
+                err = mssd_matrix(
+                    c.R, c.t, np.stack([g.R for g in gts]), np.stack([g.t for g in gts]), sps[c.object_id]
+                )
                 ok = err.min(1) < 0.1 * ds.models[c.object_id].diameter
             else:
                 ok = np.zeros(len(c.R), bool)
@@ -106,6 +119,7 @@ def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent:
 
 def main() -> None:
     from sam6d.pose.confidence import FEATURES, feature_matrix, fit_confidence, reliability_table
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--datasets", nargs="+", type=Path, required=True)
     ap.add_argument("--preset", default="builtin-scene")
@@ -113,9 +127,12 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "calibration")
     ap.add_argument("--write", action="store_true", help="store the fit as the package default")
     ap.add_argument("--no-absent", action="store_true")
-    ap.add_argument("--platt", action="store_true",
-                    help="keep the current default's ranking and only rescale its logit (a, b) on the accepted "
-                         "poses: run this after a first fit, so the accepted poses are the ones it selects")
+    ap.add_argument(
+        "--platt",
+        action="store_true",
+        help="keep the current default's ranking and only rescale its logit (a, b) on the accepted "
+        "poses: run this after a first fit, so the accepted poses are the ones it selects",
+    )
     args = ap.parse_args()
     print(f"cpu: {cpu_line()}")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -123,22 +140,29 @@ def main() -> None:
     for d in args.datasets:
         t0 = time.perf_counter()
         r = collect(d, args.preset, args.max_images, not args.no_absent)
-        print(f"{d.name}: {len(r['correct'])} hypotheses, {int(r['correct'].sum())} correct, "
-              f"{r['seconds_per_image']:.2f} s/image, absent object posed in {int(r['absent_hit'].sum())}"
-              f"/{len(r['absent_hit'])} images ({time.perf_counter() - t0:.0f} s)")
+        print(
+            f"{d.name}: {len(r['correct'])} hypotheses, {int(r['correct'].sum())} correct, "
+            f"{r['seconds_per_image']:.2f} s/image, absent object posed in {int(r['absent_hit'].sum())}"
+            f"/{len(r['absent_hit'])} images ({time.perf_counter() - t0:.0f} s)"
+        )
         data.append(r)
-    cat = {k: np.concatenate([r[k] for r in data])
-           for k in (*FEATURES, "correct", "accepted", "confidence", "scene", "source")}
+    cat = {
+        k: np.concatenate([r[k] for r in data])
+        for k in (*FEATURES, "correct", "accepted", "confidence", "scene", "source")
+    }
     for src in np.unique(cat["source"]):
         s = cat["source"] == src
-        print(f"source {src}: {int(s.sum())} hypotheses, {int(cat['correct'][s].sum())} correct, "
-              f"{int((cat['accepted'] & s).sum())} accepted of which "
-              f"{int((cat['accepted'] & s & cat['correct']).sum())} correct")
+        print(
+            f"source {src}: {int(s.sum())} hypotheses, {int(cat['correct'][s].sum())} correct, "
+            f"{int((cat['accepted'] & s).sum())} accepted of which "
+            f"{int((cat['accepted'] & s & cat['correct']).sum())} correct"
+        )
     X = feature_matrix(cat, FEATURES)
     y = cat["correct"].astype(float)
     train = cat["scene"] % 2 == 0
     if args.platt:
         from sam6d.pose.confidence import DEFAULT_CONFIDENCE, ConfidenceModel
+
         c = np.clip(cat["confidence"].astype(np.float64), 1e-6, 1 - 1e-6)
         logit = np.log(c / (1 - c))[:, None]
         sel = train & cat["accepted"]
@@ -146,23 +170,37 @@ def main() -> None:
         a = ab.weights[0] / ab.scale[0]
         b = ab.bias - a * ab.mean[0]
         d = DEFAULT_CONFIDENCE
-        model = ConfidenceModel(tuple(a * w for w in d.weights), a * d.bias + b, d.mean, d.scale, d.features,
-                                d.source + f"; logit rescaled x{a:.3f} {b:+.3f} on {int(sel.sum())} accepted poses "
-                                f"of {', '.join(x.name for x in args.datasets)} (even scenes)")
+        model = ConfidenceModel(
+            tuple(a * w for w in d.weights),
+            a * d.bias + b,
+            d.mean,
+            d.scale,
+            d.features,
+            d.source + f"; logit rescaled x{a:.3f} {b:+.3f} on {int(sel.sum())} accepted poses "
+            f"of {', '.join(x.name for x in args.datasets)} (even scenes)",
+        )
         p = 1 / (1 + np.exp(-(a * logit[:, 0] + b)))
     else:
-        model = fit_confidence(X[train], y[train], FEATURES, source=f"fit on {int(train.sum())} hypotheses of "
-                               f"{', '.join(d.name for d in args.datasets)} (even scenes)")
+        model = fit_confidence(
+            X[train],
+            y[train],
+            FEATURES,
+            source=f"fit on {int(train.sum())} hypotheses of {', '.join(d.name for d in args.datasets)} (even scenes)",
+        )
         p = model(cat)
     test = ~train
-    for name, sel in (("held-out accepted", test & cat["accepted"]), ("held-out all", test),
-                      ("all accepted (current default)", cat["accepted"])):
+    for name, sel in (
+        ("held-out accepted", test & cat["accepted"]),
+        ("held-out all", test),
+        ("all accepted (current default)", cat["accepted"]),
+    ):
         conf = p[sel] if "current" not in name else cat["confidence"][sel]
         print(f"\nreliability, {name} ({int(sel.sum())} poses): bin  n  confidence  accuracy  gap")
         for row in reliability_table(conf, cat["correct"][sel]):
             flag = "" if row["n"] < 20 or row["gap"] <= 0.1 else "  <-- gap > 0.1"
-            print(f"  {row['bin']}  {row['n']:5d}  {row['confidence']:.3f}  {row['accuracy']:.3f}  "
-                  f"{row['gap']:.3f}{flag}")
+            print(
+                f"  {row['bin']}  {row['n']:5d}  {row['confidence']:.3f}  {row['accuracy']:.3f}  {row['gap']:.3f}{flag}"
+            )
     np.savez(args.out / "hypotheses.npz", **cat)
     (args.out / "confidence.json").write_text(json.dumps(model.to_dict(), indent=1))
     print("\nfitted:", json.dumps(model.to_dict()))

@@ -5,6 +5,7 @@
 Targets (issue 2, 2 CPU cores): onboarding one object (42 views at 512x512 + descriptors) <= 3 s;
 built-in pipeline <= 1.0 s per 640x480 image with one object, <= 2.0 s with three.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,14 +45,16 @@ def main() -> None:
         model.pose_estimator.prepare(tpl)
         t3 = time.perf_counter()
         templates.append(tpl)
-        print(f"onboard {obj.label:8s} ({len(obj.faces)} faces): render {t1 - t0:.2f}s  describe {t2 - t1:.2f}s  "
-              f"pose-prep {t3 - t2:.2f}s  total {t3 - t0:.2f}s")
+        print(
+            f"onboard {obj.label:8s} ({len(obj.faces)} faces): render {t1 - t0:.2f}s  describe {t2 - t1:.2f}s  "
+            f"pose-prep {t3 - t2:.2f}s  total {t3 - t0:.2f}s"
+        )
 
     for n_obj in (1, len(templates)):
         totals, stages = [], {}
         for img in images:
             obs = Observation(img.rgb, img.depth, img.K)
-            model.run(obs, templates[:n_obj])               # warm-up (first call allocations)
+            model.run(obs, templates[:n_obj])  # warm-up (first call allocations)
             res = model.run(obs, templates[:n_obj])
             totals.append(res.total_time)
             for k, v in res.timings.items():

@@ -14,6 +14,7 @@ pem_train_subset.pt kept in tests/data/vectors; `sam6d.training.golden`): schedu
 labels, per-layer and total loss (rtol 1e-5), every gradient (1e-4), parameters after one Adam
 step (1e-6), BatchNorm buffers.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,10 +28,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 class Report:
     def __init__(self) -> None:
-        self.rows: list[tuple[str, bool, float]] = []   # (stage, ok, max abs diff; nan for checksums)
+        self.rows: list[tuple[str, bool, float]] = []  # (stage, ok, max abs diff; nan for checksums)
 
-    def close(self, name: str, got, want, atol: float, rtol: float = 0.0, note: str = "",
-              checksum: bool = False) -> None:
+    def close(
+        self, name: str, got, want, atol: float, rtol: float = 0.0, note: str = "", checksum: bool = False
+    ) -> None:
         """Entry-wise comparison; ``checksum`` marks sums over many entries (kept out of the max diff)."""
         got, want = torch.as_tensor(got).double(), torch.as_tensor(want).double()
         if got.shape != want.shape:
@@ -38,8 +40,13 @@ class Report:
             return
         diff = (got - want).abs()
         ok = bool((diff <= atol + rtol * want.abs()).all())
-        self._add(name, ok, float(diff.max()) if diff.numel() else 0.0, checksum,
-                  f"atol {atol:g}" + (f" rtol {rtol:g}" if rtol else "") + (f"; {note}" if note else ""))
+        self._add(
+            name,
+            ok,
+            float(diff.max()) if diff.numel() else 0.0,
+            checksum,
+            f"atol {atol:g}" + (f" rtol {rtol:g}" if rtol else "") + (f"; {note}" if note else ""),
+        )
 
     def equal(self, name: str, got, want, max_mismatch: int = 0, note: str = "") -> None:
         got, want = torch.as_tensor(got).long(), torch.as_tensor(want).long()
@@ -55,20 +62,24 @@ class Report:
 
 def check_keys(shared: Path) -> int:
     from sam6d.pose.pem.model import build_pem
+
     rows = [line.split("\t") for line in (shared / "keys" / "pem_state_dict.tsv").read_text().splitlines()]
     want = {k: tuple(int(s) for s in shape.strip("()").split(",") if s.strip()) for k, shape, _ in rows}
     with torch.device("meta"):
         got = {k: tuple(v.shape) for k, v in build_pem().state_dict().items()}
     n_ok = sum(1 for k, shape in want.items() if got.get(k) == shape)
     extra = sorted(set(got) - set(want))
-    print(f"{'ok  ' if n_ok == len(want) and not extra else 'FAIL'} {'state_dict keys and shapes':42s} "
-          f"{n_ok}/{len(want)} match, {len(extra)} extra")
+    print(
+        f"{'ok  ' if n_ok == len(want) and not extra else 'FAIL'} {'state_dict keys and shapes':42s} "
+        f"{n_ok}/{len(want)} match, {len(extra)} extra"
+    )
     return n_ok if not extra else min(n_ok, len(want) - len(extra))
 
 
 def check_ops(rep: Report, ops: dict) -> None:
     from sam6d.pose.pem.ops import ball_query, furthest_point_sample, pairwise_sq_distance, query_and_group
     from sam6d.pose.pem.solvers import weighted_procrustes
+
     for name, c in ops["fps"].items():
         rep.equal(f"ops/{name}", furthest_point_sample(c["xyz"], int(c["npoint"])), c["idx"])
     for name, c in ops["ball_query"].items():
@@ -98,9 +109,13 @@ def _geo_checks(rep: Report, model, d: dict, s: str) -> None:
     real[:, rows == 0] = False
     real[:, :, 0] = False
     rep.close(f"geo_{s}/emb rows (real points)", emb_rows[real], want_rows[real], 1e-5)
-    rep.close(f"geo_{s}/emb rows+col0 (bg point)", torch.cat([emb_rows[~real], emb[:, :, 0].flatten(0, 1)]),
-              torch.cat([want_rows[~real], d[f"geo_{s}_emb_col0"].flatten(0, 1)]), 1e-4,
-              note="bg distance ~866: 1-2 ulp BLAS rounding")
+    rep.close(
+        f"geo_{s}/emb rows+col0 (bg point)",
+        torch.cat([emb_rows[~real], emb[:, :, 0].flatten(0, 1)]),
+        torch.cat([want_rows[~real], d[f"geo_{s}_emb_col0"].flatten(0, 1)]),
+        1e-4,
+        note="bg distance ~866: 1-2 ulp BLAS rounding",
+    )
     rep.close(f"geo_{s}/emb diag", torch.diagonal(emb, dim1=1, dim2=2).transpose(1, 2), d[f"geo_{s}_emb_diag"], 1e-5)
     rs = emb.double().sum(2)
     rep.close(f"geo_{s}/emb rowsum_f64 (every entry)", rs, d[f"geo_{s}_emb_rowsum_f64"], 1e-3, 1e-5, checksum=True)
@@ -110,6 +125,7 @@ def _geo_checks(rep: Report, model, d: dict, s: str) -> None:
 
 def check_pem_small(rep: Report, d: dict) -> None:
     from sam6d.pose.pem.model import PemConfig, build_pem
+
     model = build_pem(PemConfig.from_official(d["config"]))
     model.load_state_dict(d["state_dict"], strict=True)
     model.eval()
@@ -118,8 +134,7 @@ def check_pem_small(rep: Report, d: dict) -> None:
         # features
         rep.close("vit_levels", fe.levels(d["in_rgb"]), d["vit_levels"], 1e-5)
         rep.close("dense_fm", fe.point_features(d["in_rgb"], d["in_rgb_choose"]), d["dense_fm"], 1e-5)
-        po, fo = fe.object_features(d["tem_rgb"][:, 0], d["tem_pts"][:, 0],
-                                    d["tem_choose"][:, 0], npoint=2048)
+        po, fo = fe.object_features(d["tem_rgb"][:, 0], d["tem_pts"][:, 0], d["tem_choose"][:, 0], npoint=2048)
         rep.close("tem_dense_po", po, d["tem_dense_po"], 1e-6)
         rep.close("tem_dense_fo", fo, d["tem_dense_fo"], 1e-5)
         # object side and sparse sampling
@@ -130,10 +145,18 @@ def check_pem_small(rep: Report, d: dict) -> None:
         observed = model.observe(d["in_pts"] / (obj.radius + 1e-6), d["dense_fm"])
         rep.close("dense_pm_norm", observed.dense_pm, d["dense_pm_norm"], 1e-6)
         rep.equal("fps_idx_m", observed.fps_idx, d["fps_idx_m"])
-        rep.close("sparse_pm / sparse_po", torch.cat([observed.sparse_pm, obj.sparse_po.expand(2, -1, -1)]),
-                  torch.cat([d["sparse_pm"], d["sparse_po"]]), 1e-6)
-        rep.close("sparse_fm / sparse_fo", torch.cat([observed.sparse_fm, obj.sparse_fo.expand(2, -1, -1)]),
-                  torch.cat([d["sparse_fm"], d["sparse_fo"]]), 1e-5)
+        rep.close(
+            "sparse_pm / sparse_po",
+            torch.cat([observed.sparse_pm, obj.sparse_po.expand(2, -1, -1)]),
+            torch.cat([d["sparse_pm"], d["sparse_po"]]),
+            1e-6,
+        )
+        rep.close(
+            "sparse_fm / sparse_fo",
+            torch.cat([observed.sparse_fm, obj.sparse_fo.expand(2, -1, -1)]),
+            torch.cat([d["sparse_fm"], d["sparse_fo"]]),
+            1e-5,
+        )
         for s in ("m", "o"):
             _geo_checks(rep, model, d, s)
         # coarse stage from the stored sets
@@ -141,15 +164,24 @@ def check_pem_small(rep: Report, d: dict) -> None:
         model_n = d["in_model"][:1] / (obj.radius[:, None, None] + 1e-6)
         logits, pose = model.coarse(observed, obj, model_n, sample_idx=d["coarse_sample_idx"], return_details=True)
         rep.close("coarse_logits", logits, d["coarse_logits"], 1e-4)
-        rep.equal("coarse_w1 / w2", torch.cat([pose.details["w1"], pose.details["w2"]]),
-                  torch.cat([d["coarse_w1"], d["coarse_w2"]]))
+        rep.equal(
+            "coarse_w1 / w2",
+            torch.cat([pose.details["w1"], pose.details["w2"]]),
+            torch.cat([d["coarse_w1"], d["coarse_w2"]]),
+        )
         rep.close("coarse_P", pose.details["P"], d["coarse_P"], 1e-6, 1e-5)
         from sam6d.pose.pem.solvers import _inverse_cdf_sample
+
         cdf, idx = _inverse_cdf_sample(d["coarse_P"], uniforms=d["coarse_uniforms"])
         rep.close("coarse_cdf (stored P)", cdf, d["coarse_cdf"], 1e-7)
         rep.equal("coarse_sample_idx (stored P, uniforms)", idx, d["coarse_sample_idx"])
-        rep.close("coarse_triplet_residual (stored idx)", pose.details["triplet_residual"],
-                  d["coarse_triplet_residual"], 1e-5, 1e-5)
+        rep.close(
+            "coarse_triplet_residual (stored idx)",
+            pose.details["triplet_residual"],
+            d["coarse_triplet_residual"],
+            1e-5,
+            1e-5,
+        )
         rep.equal("coarse_top_idx", pose.details["top_idx"], d["coarse_top_idx"])
         rep.close("init_R", pose.R, d["init_R"], 1e-5)
         rep.close("init_t", pose.t, d["init_t"], 1e-5)
@@ -160,22 +192,42 @@ def check_pem_small(rep: Report, d: dict) -> None:
         rep.close("fine_pe_out_o", obj.fine_pe.expand(2, -1, -1), d["fine_pe_out_o"], 1e-5)
         b, i, j = d["fine_logits_sub_idx"].unbind(1)
         rep.close("fine_logits (4096 sampled entries)", logits[b, i, j], d["fine_logits_sub"], 1e-4)
-        rep.close("fine_logits row0 / col0", torch.cat([logits[:, 0], logits[:, :, 0]]),
-                  torch.cat([d["fine_logits_row0"], d["fine_logits_col0"]]), 1e-4)
-        rep.close("fine_logits row/col sums (every entry)", torch.cat([logits.double().sum(2), logits.double().sum(1)]),
-                  torch.cat([d["fine_logits_rowsum_f64"], d["fine_logits_colsum_f64"]]), 1e-2, 1e-5,
-                  checksum=True)
+        rep.close(
+            "fine_logits row0 / col0",
+            torch.cat([logits[:, 0], logits[:, :, 0]]),
+            torch.cat([d["fine_logits_row0"], d["fine_logits_col0"]]),
+            1e-4,
+        )
+        rep.close(
+            "fine_logits row/col sums (every entry)",
+            torch.cat([logits.double().sum(2), logits.double().sum(1)]),
+            torch.cat([d["fine_logits_rowsum_f64"], d["fine_logits_colsum_f64"]]),
+            1e-2,
+            1e-5,
+            checksum=True,
+        )
         rep.equal("fine_label1", pose.details["label1"], d["fine_label1"])
-        rep.equal("fine_label2", pose.details["label2"], d["fine_label2"], max_mismatch=1,
-                  note="the official code flips 1 entry between 1 and 2 threads")
+        rep.equal(
+            "fine_label2",
+            pose.details["label2"],
+            d["fine_label2"],
+            max_mismatch=1,
+            note="the official code flips 1 entry between 1 and 2 threads",
+        )
         rep.close("fine_corr_pts", pose.details["corr_pts"], d["fine_corr_pts"], 1e-5)
         rep.close("fine_corr_weights", pose.details["corr_weights"], d["fine_corr_weights"], 1e-6, 1e-5)
         rep.close("pred_R (stored init)", pose.R, d["pred_R"], 1e-5)
         rep.close("pred_t m (stored init)", pose.t * (obj.radius + 1e-6), d["pred_t"], 1e-6)
         rep.close("pred_pose_score (stored init)", pose.score, d["pred_pose_score"], 1e-6)
         # end to end, the official way: input dict with the object repeated, stored uniforms
-        batch = {"pts": d["in_pts"], "rgb": d["in_rgb"], "rgb_choose": d["in_rgb_choose"], "model": d["in_model"],
-                 "dense_po": d["in_dense_po"], "dense_fo": d["in_dense_fo"]}
+        batch = {
+            "pts": d["in_pts"],
+            "rgb": d["in_rgb"],
+            "rgb_choose": d["in_rgb_choose"],
+            "model": d["in_model"],
+            "dense_po": d["in_dense_po"],
+            "dense_fo": d["in_dense_fo"],
+        }
         out = model(batch, uniforms=d["coarse_uniforms"])
         rep.close("end to end: pred_R", out["pred_R"], d["pred_R"], 1e-5)
         rep.close("end to end: pred_t m", out["pred_t"], d["pred_t"], 1e-6)
@@ -196,6 +248,7 @@ def check_ism(rep: Report, g: dict) -> None:
         semantic_scores,
         visible_ratios,
     )
+
     crops = crop_resize_pad(g["proposal_masks"][:, None], g["proposal_boxes"], 224, "nearest")[:, 0]
     rep.close("ism/query_crop_masks", crops, g["query_crop_masks"], 0.0)
     qv, tv = patch_validity(g["query_crop_masks"]), patch_validity(g["template_crop_masks"].float())
@@ -219,13 +272,18 @@ def check_ism(rep: Report, g: dict) -> None:
     rep.equal("ism/projected_box", box, g["projected_box"])
     iou = box_iou(box, g["proposal_boxes"])
     rep.close("ism/geometric_score", iou, g["geometric_score"], 1e-6)
-    rep.close("ism/final_score", final_scores(g["semantic_score"], g["appearance_score"], iou, g["visible_ratio"]),
-              g["final_score"], 1e-6)
+    rep.close(
+        "ism/final_score",
+        final_scores(g["semantic_score"], g["appearance_score"], iou, g["visible_ratio"]),
+        g["final_score"],
+        1e-6,
+    )
 
 
 def check_train(vec: Path) -> tuple[int, int]:
     """One official training iteration (vectors README §6): prints one line per check, returns (passed, checked)."""
     from sam6d.training.golden import compare_train_step, load_train_vectors, run_train_step
+
     try:
         d = load_train_vectors(vec)
     except (FileNotFoundError, ValueError) as exc:
@@ -250,15 +308,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     keys = check_keys(vec.parent)
     rep = Report()
-    load = lambda f: torch.load(vec / f, weights_only=True)   # noqa: E731
+    load = lambda f: torch.load(vec / f, weights_only=True)  # noqa: E731
     check_ops(rep, load("pem_ops.pt"))
     check_pem_small(rep, load("pem_small.pt"))
     check_ism(rep, load("ism_scores.pt"))
     train_ok, train_n = check_train(vec)
     n_ok = sum(ok for _, ok, _ in rep.rows)
-    diffs = [d for _, _, d in rep.rows if d == d]            # entry-wise stages (not the checksums)
-    print(f"parity: keys={keys}/462 stages_ok={n_ok}/{len(rep.rows)} max_abs_diff={max(diffs):.1e} "
-          f"train_ok={train_ok}/{train_n}")
+    diffs = [d for _, _, d in rep.rows if d == d]  # entry-wise stages (not the checksums)
+    print(
+        f"parity: keys={keys}/462 stages_ok={n_ok}/{len(rep.rows)} max_abs_diff={max(diffs):.1e} "
+        f"train_ok={train_ok}/{train_n}"
+    )
     return 0 if keys == 462 and n_ok == len(rep.rows) and train_ok == train_n else 1
 
 

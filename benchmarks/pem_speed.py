@@ -8,6 +8,7 @@ Each measurement runs in a fresh subprocess, so "peak" is that process's peak re
 network ``--chunk`` at a time, as the pipeline does. Also prints the 42-view template-feature time
 and the accuracy cost of reduced precision against float32 on identical inputs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,20 +33,27 @@ def _synthetic(n: int, gen: torch.Generator):
         q = torch.randn(4, generator=gen)
         q = q / q.norm()
         w, x, y, z = q
-        R = torch.tensor([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                          [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                          [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        R = torch.tensor(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
         t = torch.tensor([0.0, 0.0, 0.7]) + 0.05 * torch.randn(3, generator=gen)
         pts.append(po[torch.randperm(2048, generator=gen)] @ R.T + t + 0.001 * torch.randn(2048, 3, generator=gen))
-    batch = {"pts": torch.stack(pts), "rgb": torch.randn(n, 3, 224, 224, generator=gen),
-             "rgb_choose": torch.randint(0, 224 * 224, (n, 2048), generator=gen)}
+    batch = {
+        "pts": torch.stack(pts),
+        "rgb": torch.randn(n, 3, 224, 224, generator=gen),
+        "rgb_choose": torch.randint(0, 224 * 224, (n, 2048), generator=gen),
+    }
     return po[None], fo[None], po[None, :1024], batch
 
 
 def _peak(device: torch.device) -> dict:
-    out = {"peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+    out = {"peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}
     if device.type == "cuda":
-        out["peak_cuda_gb"] = torch.cuda.max_memory_allocated(device) / 2 ** 30
+        out["peak_cuda_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
     return out
 
 
@@ -56,6 +64,7 @@ def _sync(device):
 
 def _autocast(device, precision):
     import contextlib
+
     dtype = {"float32": None, "bfloat16": torch.bfloat16, "float16": torch.float16}[precision]
     return contextlib.nullcontext() if dtype is None else torch.autocast(device.type, dtype=dtype)
 
@@ -68,8 +77,9 @@ def _accuracy(model, model32, batch, po, fo, model_pts, obj, device, precision) 
     float32 coarse pose to measure what the precision alone costs there.
     """
     b = {k: v[:8].to(device) for k, v in batch.items()}
-    u = torch.rand(b["pts"].shape[0], 3 * model.config.n_proposal1,
-                   generator=torch.Generator().manual_seed(1)).to(device)
+    u = torch.rand(b["pts"].shape[0], 3 * model.config.n_proposal1, generator=torch.Generator().manual_seed(1)).to(
+        device
+    )
     mp = model_pts.to(device)
     with torch.inference_mode():
         obj32 = model32.prepare_object(po.to(device), fo.to(device))
@@ -83,24 +93,27 @@ def _accuracy(model, model32, batch, po, fo, model_pts, obj, device, precision) 
     cos = ((R32.transpose(1, 2) @ fine.R.double()).diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2
     ang = torch.rad2deg(torch.arccos(cos.clamp(-1, 1)))
     t16 = fine.t.double() * (obj.radius.double() + 1e-6)
-    rel = lambda a, ref: float((a.float() - ref.float()).abs().max() / ref.float().abs().max())   # noqa: E731
-    return {"feature_max_rel_err": rel(r16["dense_fm"], r32["dense_fm"]),
-            "coarse_logit_max_abs_err": float((r16["coarse_logits"].float() - r32["coarse_logits"]).abs().max()),
-            "fine_logit_max_abs_err": float((r16["fine_logits"].float() - r32["fine_logits"]).abs().max()),
-            "fine_label_agreement": float((r16["fine_label1"] == r32["fine_label1"]).float().mean()),
-            "same_init_rot_diff_deg_max": float(ang.max()),
-            "same_init_t_diff_mm_max": float((t16 - t32).abs().max() * 1000),
-            "score_diff_max": float((fine.score.float() - r32["pred_pose_score"].float()).abs().max())}
+    rel = lambda a, ref: float((a.float() - ref.float()).abs().max() / ref.float().abs().max())  # noqa: E731
+    return {
+        "feature_max_rel_err": rel(r16["dense_fm"], r32["dense_fm"]),
+        "coarse_logit_max_abs_err": float((r16["coarse_logits"].float() - r32["coarse_logits"]).abs().max()),
+        "fine_logit_max_abs_err": float((r16["fine_logits"].float() - r32["fine_logits"]).abs().max()),
+        "fine_label_agreement": float((r16["fine_label1"] == r32["fine_label1"]).float().mean()),
+        "same_init_rot_diff_deg_max": float(ang.max()),
+        "same_init_t_diff_mm_max": float((t16 - t32).abs().max() * 1000),
+        "score_diff_max": float((fine.score.float() - r32["pred_pose_score"].float()).abs().max()),
+    }
 
 
 def worker(args) -> dict:
     from sam6d.pose.pem.estimator import cast_matmul_weights, run_chunked
     from sam6d.pose.pem.model import build_pem
+
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     model = build_pem().to(device).eval()
     model32 = copy.deepcopy(model) if args.task == "accuracy" else None
-    if args.precision != "float32":      # as the pipeline's estimator does
+    if args.precision != "float32":  # as the pipeline's estimator does
         cast_matmul_weights(model, {"bfloat16": torch.bfloat16, "float16": torch.float16}[args.precision])
     gen = torch.Generator().manual_seed(0)
     if args.task == "templates":
@@ -124,8 +137,7 @@ def worker(args) -> dict:
         _sync(device)
         t0 = time.perf_counter()
         with _autocast(device, args.precision):
-            R, t, s = run_chunked(model, batch, model_pts.to(device), obj, args.chunk,
-                                  torch.Generator().manual_seed(1))
+            R, t, s = run_chunked(model, batch, model_pts.to(device), obj, args.chunk, torch.Generator().manual_seed(1))
         _sync(device)
         times.append(time.perf_counter() - t0)
     out = {"per_instance_s": min(times) / args.n, "total_s": min(times), **_peak(device)}
@@ -135,8 +147,24 @@ def worker(args) -> dict:
 
 
 def run(task: str, n: int, precision: str, args) -> dict:
-    cmd = [sys.executable, __file__, "--worker", task, "--n", str(n), "--precision", precision, "--device",
-           args.device, "--chunk", str(args.chunk), "--threads", str(args.threads), "--repeats", str(args.repeats)]
+    cmd = [
+        sys.executable,
+        __file__,
+        "--worker",
+        task,
+        "--n",
+        str(n),
+        "--precision",
+        precision,
+        "--device",
+        args.device,
+        "--chunk",
+        str(args.chunk),
+        "--threads",
+        str(args.threads),
+        "--repeats",
+        str(args.repeats),
+    ]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         raise SystemExit(f"worker failed: {' '.join(cmd)}\n{res.stderr[-3000:]}")
@@ -163,20 +191,29 @@ def main() -> None:
     for prec in args.precision:
         for n in args.instances:
             r = run("speed", n, prec, args)
-            line = (f"pem {prec:8s} instances={n:3d}  {r['per_instance_s']:.3f} s/instance  "
-                    f"total {r['total_s']:.2f} s  peak_rss {r['peak_rss_gb']:.2f} GB")
+            line = (
+                f"pem {prec:8s} instances={n:3d}  {r['per_instance_s']:.3f} s/instance  "
+                f"total {r['total_s']:.2f} s  peak_rss {r['peak_rss_gb']:.2f} GB"
+            )
             print(line + (f"  peak_cuda {r['peak_cuda_gb']:.2f} GB" if "peak_cuda_gb" in r else ""), flush=True)
         r = run("templates", 0, prec, args)
-        print(f"pem {prec:8s} template features (42 views x 5000 pts -> 2048)  {r['template_features_s']:.2f} s  "
-              f"peak_rss {r['peak_rss_gb']:.2f} GB", flush=True)
+        print(
+            f"pem {prec:8s} template features (42 views x 5000 pts -> 2048)  {r['template_features_s']:.2f} s  "
+            f"peak_rss {r['peak_rss_gb']:.2f} GB",
+            flush=True,
+        )
         if prec != "float32":
             r = run("accuracy", 8, prec, args)
-            print(f"pem {prec:8s} vs float32 (8 instances, random weights): feature max rel err "
-                  f"{r['feature_max_rel_err']:.1e}, coarse logits max err {r['coarse_logit_max_abs_err']:.3f}, "
-                  f"fine logits max err {r['fine_logit_max_abs_err']:.3f}, fine labels agree "
-                  f"{100 * r['fine_label_agreement']:.1f} %; from the same coarse pose: rotation diff max "
-                  f"{r['same_init_rot_diff_deg_max']:.3f} deg, t diff max {r['same_init_t_diff_mm_max']:.2f} mm, "
-                  f"pose score diff max {r['score_diff_max']:.3f}", flush=True)
+            print(
+                f"pem {prec:8s} vs float32 (8 instances, random weights): feature max rel err "
+                f"{r['feature_max_rel_err']:.1e}, coarse logits max err {r['coarse_logit_max_abs_err']:.3f}, "
+                f"fine logits max err {r['fine_logit_max_abs_err']:.3f}, fine labels agree "
+                f"{100 * r['fine_label_agreement']:.1f} %; from the same coarse pose: rotation diff max "
+                f"{r['same_init_rot_diff_deg_max']:.3f} deg, t diff max {r['same_init_t_diff_mm_max']:.2f} mm, "
+                f"pose score diff max {r['score_diff_max']:.3f}",
+                flush=True,
+            )
+
 
 if __name__ == "__main__":
     main()

@@ -11,6 +11,7 @@ detection) drops the table's RANSAC plane (time printed apart) and votes on the 
 (with ``--full``, slow) uses no mask at all. Errors: the best-voted hypothesis, and the best of the
 top 10 (smallest rotation error among those within 0.1 diameter, else the nearest).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,6 +50,7 @@ def _best_time(fn, repeats: int):
 def _errors(R, t, R_gt, t_gt, diameter):
     """(rotation deg, translation / diameter) of the top hypothesis and of the best of the top 10."""
     from sam6d.geometry.transforms import rotation_angle_deg
+
     if len(R) == 0:
         return (np.nan, np.nan), (np.nan, np.nan)
     rot = rotation_angle_deg(R[:10], R_gt[None])
@@ -77,58 +79,76 @@ def main() -> None:
 
     cfg = PpfConfig(skip_flat=args.skip_flat, **({} if args.sampling is None else {"sampling": args.sampling}))
     scene_cfg = DemoSceneConfig(n_images=args.images, instances=(1, 3), n_distractors=3, seed=args.seed)
-    objects, images = make_demo_images(scene_cfg, renderer=make_renderer("auto"),
-                                       objects=[procedural.toolbox(1), procedural.bracket(3)])
-    print(f"CPU: {_cpu_model()} ({os.cpu_count()} cores visible); numpy {np.__version__}; "
-          f"{scene_cfg.width}x{scene_cfg.height}, {args.images} images, best of {args.repeats}")
+    objects, images = make_demo_images(
+        scene_cfg, renderer=make_renderer("auto"), objects=[procedural.toolbox(1), procedural.bracket(3)]
+    )
+    print(
+        f"CPU: {_cpu_model()} ({os.cpu_count()} cores visible); numpy {np.__version__}; "
+        f"{scene_cfg.width}x{scene_cfg.height}, {args.images} images, best of {args.repeats}"
+    )
     print(f"config: {cfg}")
     models = {}
     for o in objects:
         pts, nrm = sample_surface(o.vertices, o.faces, 20000, seed=0)
-        models[o.object_id], tb = _best_time(lambda pts=pts, nrm=nrm, o=o: PpfModel.build(pts, nrm, o.diameter, cfg),
-                                                  args.repeats)
+        models[o.object_id], tb = _best_time(
+            lambda pts=pts, nrm=nrm, o=o: PpfModel.build(pts, nrm, o.diameter, cfg), args.repeats
+        )
         m = models[o.object_id]
-        size = sum(a.nbytes for a in m.to_arrays().values()) / 2 ** 20
-        print(f"build {o.label:8s} diameter {o.diameter:.3f} m: {tb:.3f} s, {len(m.points)} points, "
-              f"{len(m.entries)} entries, {size:.1f} MiB arrays")
+        size = sum(a.nbytes for a in m.to_arrays().values()) / 2**20
+        print(
+            f"build {o.label:8s} diameter {o.diameter:.3f} m: {tb:.3f} s, {len(m.points)} points, "
+            f"{len(m.entries)} entries, {size:.1f} MiB arrays"
+        )
     from sam6d.segmentation.depth_ops import ransac_plane
+
     modes = ["mask", "ref-mask", "no-plane"] + (["full"] if args.full else [])
     rows = []
     for n_im, im in enumerate(images):
         for g in im.gt:
             o = next(o for o in objects if o.object_id == g.object_id)
             model = models[o.object_id]
-            (pts, nrm), ts = _best_time(lambda im=im, o=o: scene_cloud(im.depth, im.K, cfg.sampling * o.diameter),
-                                        args.repeats)
+            (pts, nrm), ts = _best_time(
+                lambda im=im, o=o: scene_cloud(im.depth, im.K, cfg.sampling * o.diameter), args.repeats
+            )
             region = cv2.dilate(g.mask_visib.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
             uv = pts @ im.K.T
             uv = np.round(uv[:, :2] / uv[:, 2:]).astype(int)
             h, w = region.shape
             sel = region[np.clip(uv[:, 1], 0, h - 1), np.clip(uv[:, 0], 0, w - 1)]
             # no detection: drop the table (RANSAC plane inliers facing along its normal), vote on the rest
-            plane, tp = _best_time(lambda pts=pts: ransac_plane(pts, np.random.default_rng(0), 200, 2000, 0.004, 0.7),
-                                   args.repeats)
+            plane, tp = _best_time(
+                lambda pts=pts: ransac_plane(pts, np.random.default_rng(0), 200, 2000, 0.004, 0.7), args.repeats
+            )
             off = (np.abs(pts @ plane.normal + plane.offset) > 0.006) | (np.abs(nrm @ plane.normal) < 0.94)
             for mode in modes:
-                kw = {"mask": dict(ref_mask=sel, pair_mask=sel), "ref-mask": dict(ref_mask=sel),
-                      "no-plane": dict(ref_mask=off, pair_mask=off), "full": {}}[mode]
+                kw = {
+                    "mask": dict(ref_mask=sel, pair_mask=sel),
+                    "ref-mask": dict(ref_mask=sel),
+                    "no-plane": dict(ref_mask=off, pair_mask=off),
+                    "full": {},
+                }[mode]
                 reps = 1 if mode == "full" else args.repeats
                 (R, t, v), th = _best_time(
-                    lambda model=model, pts=pts, nrm=nrm, kw=kw: ppf_hypotheses(model, pts, nrm, cfg, **kw), reps)
+                    lambda model=model, pts=pts, nrm=nrm, kw=kw: ppf_hypotheses(model, pts, nrm, cfg, **kw), reps
+                )
                 (r1, t1), (rb, tb_) = _errors(R, t, g.R, g.t, o.diameter)
                 ok = "ok" if rb < 10 and tb_ < 0.1 else "MISS"
                 rows.append((mode, th, r1 < 10 and t1 < 0.1, rb < 10 and tb_ < 0.1))
                 n_sel = int(off.sum()) if mode == "no-plane" else int(sel.sum())
                 extra = f", plane {tp:.3f} s" if mode == "no-plane" else ""
-                print(f"image {n_im} {o.label:8s} visib {g.visib_fract:.2f} {mode:8s}: cloud {ts:.3f} s{extra} "
-                      f"({len(pts)} pts, {n_sel} selected), hypotheses {th:.3f} s ({len(v)}, "
-                      f"top votes {v[0] if len(v) else 0:.0f}); top-1 {r1:6.1f} deg {t1:.3f} d; "
-                      f"best of 10 {rb:6.1f} deg {tb_:.3f} d {ok}")
+                print(
+                    f"image {n_im} {o.label:8s} visib {g.visib_fract:.2f} {mode:8s}: cloud {ts:.3f} s{extra} "
+                    f"({len(pts)} pts, {n_sel} selected), hypotheses {th:.3f} s ({len(v)}, "
+                    f"top votes {v[0] if len(v) else 0:.0f}); top-1 {r1:6.1f} deg {t1:.3f} d; "
+                    f"best of 10 {rb:6.1f} deg {tb_:.3f} d {ok}"
+                )
     for mode in modes:
         sel = [r for r in rows if r[0] == mode]
         times = [r[1] for r in sel]
-        print(f"{mode:8s}: hypotheses median {np.median(times):.3f} s, max {max(times):.3f} s; top-1 within "
-              f"10 deg / 0.1 d: {sum(r[2] for r in sel)}/{len(sel)}, top-10: {sum(r[3] for r in sel)}/{len(sel)}")
+        print(
+            f"{mode:8s}: hypotheses median {np.median(times):.3f} s, max {max(times):.3f} s; top-1 within "
+            f"10 deg / 0.1 d: {sum(r[2] for r in sel)}/{len(sel)}, top-10: {sum(r[3] for r in sel)}/{len(sel)}"
+        )
 
 
 if __name__ == "__main__":

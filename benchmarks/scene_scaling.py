@@ -7,6 +7,7 @@ preset's seven are taken from the ``tless-like`` set (absent from the scene: the
 work and must not be found). Every preset is measured in the same run, after one warm-up image,
 so the numbers compare on this (shared, noisy) machine. Onboarding is cached and not timed.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,6 +27,7 @@ def main() -> None:
     from sam6d.data.synth import synthesize
     from sam6d.data.synth_presets import preset_objects, synth_preset
     from sam6d.io.bop_dataset import BopDataset
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", nargs="+", default=["builtin-scene", "builtin"])
     ap.add_argument("--images", type=int, default=2)
@@ -35,22 +37,29 @@ def main() -> None:
     print(f"cpu: {cpu_line()}, torch threads {torch.get_num_threads()}")
     data = ROOT / "out" / "scaling" / "data"
     if not (data / "test_targets_bop19.json").exists():
-        synthesize(preset_objects("lmo-like"), data, synth_preset("lmo-like", n_scenes=1, images_per_scene=args.images),
-                   progress=False)
+        synthesize(
+            preset_objects("lmo-like"),
+            data,
+            synth_preset("lmo-like", n_scenes=1, images_per_scene=args.images),
+            progress=False,
+        )
     ds = BopDataset(data)
-    frames = [ds.image(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)][:args.images]
+    frames = [ds.image(s, i) for s in ds.scene_ids() for i in ds.image_ids(s)][: args.images]
     present = [ds.object_model(o) for o in sorted(ds.models)]
     extra = [o for o in preset_objects("tless-like")]
     for k, o in enumerate(extra):
         o.object_id = 100 + k
-    objects = (present + extra)[:max(args.counts)]
+    objects = (present + extra)[: max(args.counts)]
     print(f"{len(frames)} images, objects present: {len(present)}")
-    print(f"{'preset':16s} " + " ".join(f"{n:>3d} obj" for n in args.counts)
-          + "   (s/image; per stage at the largest count)")
+    print(
+        f"{'preset':16s} "
+        + " ".join(f"{n:>3d} obj" for n in args.counts)
+        + "   (s/image; per stage at the largest count)"
+    )
     for name in args.presets:
         model = SAM6D.from_preset(name)
         tpls = [model.onboard(o, cache_dir=ROOT / "out" / "cache") for o in objects]
-        model.run(frames[0].observation(), tpls[:1])   # warm-up: GL context, lazy imports
+        model.run(frames[0].observation(), tpls[:1])  # warm-up: GL context, lazy imports
         cells, stages = [], {}
         for n in args.counts:
             times = []

@@ -7,6 +7,7 @@ The physics runs once per scene and is amortised over that scene's images; the s
 per-scene physics time (and steps to settle), the per-image render time (scene + full masks + noise),
 the per-image write time (PNG + JSON), and the end-to-end seconds per image.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,6 +36,7 @@ def main() -> int:
     args = ap.parse_args()
 
     import torch
+
     torch.set_num_threads(min(2, os.cpu_count() or 1))
     from sam6d.data import procedural
     from sam6d.data.bop_writer import write_models, write_scene, write_targets
@@ -43,11 +45,17 @@ def main() -> int:
 
     makers = [procedural.toolbox, procedural.mug, procedural.bracket]
     objects = [makers[k % 3](k + 1) for k in range(args.objects)]
-    cfg = SynthConfig(n_scenes=args.scenes, images_per_scene=args.images_per_scene, n_distractors=args.distractors,
-                      width=args.width, height=args.height, noise=args.noise)
+    cfg = SynthConfig(
+        n_scenes=args.scenes,
+        images_per_scene=args.images_per_scene,
+        n_distractors=args.distractors,
+        width=args.width,
+        height=args.height,
+        noise=args.noise,
+    )
     renderer = make_renderer(args.renderer)
     one = dataclasses.replace(cfg, images_per_scene=1)
-    render_scene(build_scene(objects, 10_000, one), one, renderer)   # context, uploads
+    render_scene(build_scene(objects, 10_000, one), one, renderer)  # context, uploads
 
     physics, steps, render, write = [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
@@ -66,12 +74,21 @@ def main() -> int:
         write_targets(tmp)
         total = time.perf_counter() - t_all
     n_img = args.scenes * args.images_per_scene
-    res = {"renderer": renderer.name, "cpu_count": os.cpu_count(), "width": args.width, "height": args.height,
-           "objects": args.objects, "distractors": args.distractors, "images_per_scene": args.images_per_scene,
-           "physics_s_per_scene": float(np.mean(physics)), "physics_steps_per_scene": float(np.mean(steps)),
-           "render_s_per_image": float(np.mean(render)), "write_s_per_image": float(np.mean(write)),
-           "total_s_per_image": total / n_img,
-           "total_s_per_image_one_view_per_scene": float(np.mean(physics) + np.mean(render) + np.mean(write))}
+    res = {
+        "renderer": renderer.name,
+        "cpu_count": os.cpu_count(),
+        "width": args.width,
+        "height": args.height,
+        "objects": args.objects,
+        "distractors": args.distractors,
+        "images_per_scene": args.images_per_scene,
+        "physics_s_per_scene": float(np.mean(physics)),
+        "physics_steps_per_scene": float(np.mean(steps)),
+        "render_s_per_image": float(np.mean(render)),
+        "write_s_per_image": float(np.mean(write)),
+        "total_s_per_image": total / n_img,
+        "total_s_per_image_one_view_per_scene": float(np.mean(physics) + np.mean(render) + np.mean(write)),
+    }
     for k, v in res.items():
         print(f"{k:40s} {v:.3f}" if isinstance(v, float) else f"{k:40s} {v}")
     ok = res["total_s_per_image"] <= 2.0

@@ -2,6 +2,7 @@
 
 ``import sam6d`` stays light: heavy modules load on first use.
 """
+
 from __future__ import annotations
 
 from importlib import import_module

@@ -2,6 +2,7 @@
 
 Errors in the input print one line naming the problem and the fix, and exit with status 2.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -15,17 +16,36 @@ from .training.cli import _add_train_parser, cmd_train  # light: argparse only u
 def stage_options(s) -> None:
     """--segmenter/--descriptor/--pose/--refiner (help from the backend registries), --set, --config, --plugin."""
     from .stages import REGISTRIES
+
     for stage, reg in REGISTRIES.items():
-        s.add_argument(f"--{stage}", default=None, metavar="NAME",
-                       help=f"override the preset's {reg.kind}: {reg.describe()}"
-                       + ("; none" if stage == "refiner" else ""))
-    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="any pipeline setting, e.g. --set pose.keep_per_object=4 --set detection_threshold=0.5 "
-                        "--set ism.nms_iou=0.25 (repeatable; see docs/ARCHITECTURE.md)")
-    s.add_argument("--config", type=Path, default=None, metavar="FILE",
-                   help="settings from a JSON or TOML file (applied before --set)")
-    s.add_argument("--plugin", action="append", default=[], metavar="MODULE",
-                   help="import MODULE first (it registers more backends); repeatable")
+        s.add_argument(
+            f"--{stage}",
+            default=None,
+            metavar="NAME",
+            help=f"override the preset's {reg.kind}: {reg.describe()}" + ("; none" if stage == "refiner" else ""),
+        )
+    s.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any pipeline setting, e.g. --set pose.keep_per_object=4 --set detection_threshold=0.5 "
+        "--set ism.nms_iou=0.25 (repeatable; see docs/ARCHITECTURE.md)",
+    )
+    s.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="settings from a JSON or TOML file (applied before --set)",
+    )
+    s.add_argument(
+        "--plugin",
+        action="append",
+        default=[],
+        metavar="MODULE",
+        help="import MODULE first (it registers more backends); repeatable",
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -36,12 +56,19 @@ def _parser() -> argparse.ArgumentParser:
         s.add_argument("--preset", default="builtin", help="pipeline preset (default: builtin, offline, no weights)")
         s.add_argument("--units", default="mm", choices=["mm", "m"], help="unit of the mesh files (default: mm)")
         s.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
-        s.add_argument("--weights-dir", default=None,
-                       help="folder with checkpoints for presets that need them (default: $SAM6D_WEIGHTS "
-                            "or ~/.cache/sam6d/weights)")
-        s.add_argument("--precision", default="float32", choices=["float32", "bfloat16", "float16", "auto"],
-                       help="network precision of weight-based backends (default: float32; auto = bfloat16 "
-                            "where the device computes it natively, else float32)")
+        s.add_argument(
+            "--weights-dir",
+            default=None,
+            help="folder with checkpoints for presets that need them (default: $SAM6D_WEIGHTS "
+            "or ~/.cache/sam6d/weights)",
+        )
+        s.add_argument(
+            "--precision",
+            default="float32",
+            choices=["float32", "bfloat16", "float16", "auto"],
+            help="network precision of weight-based backends (default: float32; auto = bfloat16 "
+            "where the device computes it natively, else float32)",
+        )
         stage_options(s)
 
     s = sub.add_parser("onboard", help="render and describe object templates, cache them")
@@ -53,15 +80,29 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("run", help="find and pose objects in one RGB-D image")
     s.add_argument("--rgb", type=Path, required=True)
     s.add_argument("--depth", type=Path, required=True, help="16-bit png (BOP units, see --depth-scale) or .npy metres")
-    s.add_argument("--camera", type=Path, required=True,
-                   help='camera.json {"cam_K": [...], "depth_scale": s} or BOP scene_camera.json')
+    s.add_argument(
+        "--camera",
+        type=Path,
+        required=True,
+        help='camera.json {"cam_K": [...], "depth_scale": s} or BOP scene_camera.json',
+    )
     s.add_argument("--image-id", type=int, default=None, help="entry of a BOP scene_camera.json")
     s.add_argument("--depth-scale", type=float, default=None, help="override the camera file's depth_scale")
-    s.add_argument("--mesh", action="append", required=True, metavar="PATH[:ID]",
-                   help="object mesh, optionally with its object id (obj_000005.ply:5); repeat for more objects. "
-                        "Default id: the number of a BOP file name (obj_000005.ply -> 5), else the next free one")
-    s.add_argument("--object-id", type=int, action="append", default=None,
-                   help="object id of each --mesh, in order (instead of PATH:ID)")
+    s.add_argument(
+        "--mesh",
+        action="append",
+        required=True,
+        metavar="PATH[:ID]",
+        help="object mesh, optionally with its object id (obj_000005.ply:5); repeat for more objects. "
+        "Default id: the number of a BOP file name (obj_000005.ply -> 5), else the next free one",
+    )
+    s.add_argument(
+        "--object-id",
+        type=int,
+        action="append",
+        default=None,
+        help="object id of each --mesh, in order (instead of PATH:ID)",
+    )
     s.add_argument("--out", type=Path, required=True)
     s.add_argument("--cache", type=Path, default=None, help="template cache (default: OUT/cache)")
     s.add_argument("--vis-threshold", type=float, default=0.0, help="draw poses scoring at least this")
@@ -69,8 +110,12 @@ def _parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("demo", help="make the bundled scene, run the pipeline, print errors and recall")
     s.add_argument("--out", type=Path, default=Path("out/demo"))
-    s.add_argument("--scene", default="procedural", choices=["procedural", "synth"],
-                   help="rendered clutter (default) or a pybullet-settled pile made by `sam6d synth`")
+    s.add_argument(
+        "--scene",
+        default="procedural",
+        choices=["procedural", "synth"],
+        help="rendered clutter (default) or a pybullet-settled pile made by `sam6d synth`",
+    )
     s.add_argument("--images", type=int, default=3)
     s.add_argument("--preset", default="builtin")
     _add_synth_parser(sub)
@@ -86,6 +131,7 @@ def _load_objects(paths: list, units: str, object_ids: list[int] | None = None):
     from tqdm import tqdm
 
     from .types import ObjectModel
+
     if object_ids is None:
         object_ids = list(range(1, len(paths) + 1))
     objs = []
@@ -101,6 +147,7 @@ def mesh_object_ids(specs: list[str], object_ids: list[int] | None = None) -> tu
     import re
 
     from .errors import InputError
+
     if object_ids is not None and len(object_ids) != len(specs):
         raise InputError(f"{len(object_ids)} --object-id for {len(specs)} meshes; give one id per mesh, in order")
     paths, ids = [], []
@@ -120,15 +167,18 @@ def mesh_object_ids(specs: list[str], object_ids: list[int] | None = None) -> tu
     for path in paths:
         key = path.resolve()
         if key in seen:
-            raise InputError(f"mesh '{path}' is given twice (as '{seen[key]}' too); give each object once "
-                             "(one object finds all of its instances)")
+            raise InputError(
+                f"mesh '{path}' is given twice (as '{seen[key]}' too); give each object once "
+                "(one object finds all of its instances)"
+            )
         seen[key] = path
     for oid in set(i for i in ids if i is not None):
         same = [str(p) for p, i in zip(paths, ids) if i == oid]
         if len(same) > 1:
-            raise InputError(f"meshes {', '.join(same)} all have object id {oid}; give each its own id "
-                             "(PATH:ID or --object-id)")
-    free = (i for i in range(1, 10 ** 6) if i not in set(ids))
+            raise InputError(
+                f"meshes {', '.join(same)} all have object id {oid}; give each its own id (PATH:ID or --object-id)"
+            )
+    free = (i for i in range(1, 10**6) if i not in set(ids))
     return paths, [i if i is not None else next(free) for i in ids]
 
 
@@ -142,17 +192,22 @@ def check_device(device: str) -> str:
     import torch
 
     from .errors import InputError
+
     try:
         dev = torch.device(device)
     except (RuntimeError, ValueError):
         raise InputError(f"unknown --device '{device}'; use cpu, cuda or cuda:N") from None
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            raise InputError(f"--device {device} but no CUDA GPU is visible here (torch.cuda.is_available() is "
-                             "False); use --device cpu")
+            raise InputError(
+                f"--device {device} but no CUDA GPU is visible here (torch.cuda.is_available() is "
+                "False); use --device cpu"
+            )
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise InputError(f"--device {device} but only {torch.cuda.device_count()} CUDA GPU(s) are visible; "
-                             f"use cuda:0..cuda:{torch.cuda.device_count() - 1}")
+            raise InputError(
+                f"--device {device} but only {torch.cuda.device_count()} CUDA GPU(s) are visible; "
+                f"use cuda:0..cuda:{torch.cuda.device_count() - 1}"
+            )
     elif dev.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
         raise InputError(f"--device {device} but Apple MPS is not available here; use --device cpu")
     elif dev.type not in ("cpu", "cuda", "mps"):
@@ -163,6 +218,7 @@ def check_device(device: str) -> str:
 def _precision(args) -> str:
     """--precision with "auto" resolved for --device; bfloat16 on a CPU without native bf16 warns (one line)."""
     from . import precision as P
+
     device = str(args.device).split(":")[0]
     chosen = P.resolve_precision(args.precision, device)
     msg = P.slow_bf16_message(device) if chosen == "bfloat16" else None
@@ -185,6 +241,7 @@ def _settings(args) -> list[str]:
 
     from .config import read_settings
     from .stages import load_plugin
+
     for module in getattr(args, "plugin", None) or []:
         load_plugin(module)
     out = []
@@ -198,11 +255,13 @@ def _settings(args) -> list[str]:
 def _pipeline_config(args):
     """The PipelineConfig the command line asks for (errors for unknown names and options come here)."""
     from .config import apply_settings, preset
+
     return apply_settings(preset(args.preset, **_stage_overrides(args)), _settings(args))
 
 
 def _model(config):
     from .pipeline import SAM6D
+
     return SAM6D(config)
 
 
@@ -210,24 +269,28 @@ def cmd_onboard(args) -> int:
     from tqdm import tqdm
 
     from .io.images import write_rgb
+
     model = _model(_pipeline_config(args))
     for obj in tqdm(_meshes(args), desc="onboarding"):
         t0 = time.perf_counter()
         tpl = model.onboard(obj, cache_dir=args.out)
         sheet = _contact_sheet(tpl.rgb)
         write_rgb(args.out / f"{obj.label}_templates.png", sheet)
-        tqdm.write(f"{obj.label}: {tpl.n_views} views, diameter {obj.diameter * 1000:.1f} mm, "
-                   f"{time.perf_counter() - t0:.2f}s -> {args.out}")
+        tqdm.write(
+            f"{obj.label}: {tpl.n_views} views, diameter {obj.diameter * 1000:.1f} mm, "
+            f"{time.perf_counter() - t0:.2f}s -> {args.out}"
+        )
     return 0
 
 
 def _contact_sheet(rgb, cols: int = 7, size: int = 128):
     import cv2
     import numpy as np
+
     tiles = [cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in rgb]
     while len(tiles) % cols:
         tiles.append(np.zeros_like(tiles[0]))
-    return np.concatenate([np.concatenate(tiles[r:r + cols], 1) for r in range(0, len(tiles), cols)], 0)
+    return np.concatenate([np.concatenate(tiles[r : r + cols], 1) for r in range(0, len(tiles), cols)], 0)
 
 
 def cmd_run(args) -> int:
@@ -239,15 +302,17 @@ def cmd_run(args) -> int:
     from .io.result_set import staged_output
     from .io.results import RUN_FILES, write_run_outputs
     from .io.validate import check_depth_scale
+
     out = args.out
-    with staged_output(out, RUN_FILES) as stage:     # checks that --out is writable before any work
+    with staged_output(out, RUN_FILES) as stage:  # checks that --out is writable before any work
         model_config = _pipeline_config(args)
         paths, ids = mesh_object_ids(args.mesh, args.object_id)
-        obs = load_observation(args.rgb, args.depth, camera=args.camera, depth_scale=args.depth_scale,
-                               image_id=args.image_id)
+        obs = load_observation(
+            args.rgb, args.depth, camera=args.camera, depth_scale=args.depth_scale, image_id=args.image_id
+        )
         objs = _load_objects(paths, args.units, ids)
         median = float(np.median(obs.depth[obs.depth > 0]))
-        for o in objs:                               # before any rendering
+        for o in objs:  # before any rendering
             check_mesh_units(o, median)
         check_depth_scale(obs, objs)
         model = _model(model_config)
@@ -256,15 +321,19 @@ def cmd_run(args) -> int:
         try:
             write_run_outputs(stage, obs, res, templates, vis_threshold=args.vis_threshold)
         except OSError as exc:
-            raise InputError(f"could not write the results ({exc.strerror or exc}); {out} keeps its previous "
-                             "results: free some disk space or choose another --out") from None
+            raise InputError(
+                f"could not write the results ({exc.strerror or exc}); {out} keeps its previous "
+                "results: free some disk space or choose another --out"
+            ) from None
     labels = {t.object_id: t.object.label for t in templates}
     stages = ", ".join(f"{k} {v:.2f}s" for k, v in res.timings.items())
     print(f"{len(res.proposals)} proposals, {len(res.instances)} instances, {len(res.poses)} poses ({stages})")
     for i in range(len(res.poses)):
         t_mm = res.poses.t[i] * 1000
-        print(f"  {labels[int(res.poses.object_ids[i])]}: score {res.poses.scores[i]:.3f}, "
-              f"t = [{t_mm[0]:.1f}, {t_mm[1]:.1f}, {t_mm[2]:.1f}] mm")
+        print(
+            f"  {labels[int(res.poses.object_ids[i])]}: score {res.poses.scores[i]:.3f}, "
+            f"t = [{t_mm[0]:.1f}, {t_mm[1]:.1f}, {t_mm[2]:.1f}] mm"
+        )
     print(f"results written to {out}/")
     return 0
 
@@ -272,6 +341,7 @@ def cmd_run(args) -> int:
 def cmd_demo(args) -> int:
     from .demo import run_demo
     from .errors import InputError
+
     if args.images < 1:
         raise InputError(f"--images {args.images}: the demo needs at least 1 image; use --images 1 or more")
     run_demo(args.out, preset=args.preset, n_images=args.images, scene=args.scene)
@@ -281,10 +351,19 @@ def cmd_demo(args) -> int:
 def _add_synth_parser(sub) -> None:
     """``sam6d synth``: physics-based cluttered BOP scenes of the given meshes."""
     s = sub.add_parser("synth", help="make physics-based cluttered RGB-D scenes with ground truth in BOP format")
-    s.add_argument("--meshes", nargs="+", type=Path, default=None,
-                   help="object meshes (ids 1..N in order); default with --preset: the preset's objects")
-    s.add_argument("--preset", default=None, help="scene preset (sam6d.data.synth_presets): lmo-like, tless-like, "
-                   "ycbv-like, dense-pile; options given below override it")
+    s.add_argument(
+        "--meshes",
+        nargs="+",
+        type=Path,
+        default=None,
+        help="object meshes (ids 1..N in order); default with --preset: the preset's objects",
+    )
+    s.add_argument(
+        "--preset",
+        default=None,
+        help="scene preset (sam6d.data.synth_presets): lmo-like, tless-like, "
+        "ycbv-like, dense-pile; options given below override it",
+    )
     s.add_argument("--out", type=Path, required=True, help="output dataset folder")
     s.add_argument("--units", default="mm", choices=["mm", "m"], help="unit of the mesh files (default: mm)")
     s.add_argument("--scenes", type=int, default=None, help="number of scenes (default 1)")
@@ -295,8 +374,13 @@ def _add_synth_parser(sub) -> None:
     s.add_argument("--height", type=int, default=None, help="(default 480)")
     s.add_argument("--seed", type=int, default=None, help="(default 0)")
     s.add_argument("--noise", action="store_true", help="sensor-like depth noise and dropouts, RGB noise")
-    s.add_argument("--scene-ids", type=int, nargs="+", default=None,
-                   help="make only these scenes of range(--scenes) (split a run across processes)")
+    s.add_argument(
+        "--scene-ids",
+        type=int,
+        nargs="+",
+        default=None,
+        help="make only these scenes of range(--scenes) (split a run across processes)",
+    )
 
 
 def cmd_synth(args) -> int:
@@ -304,15 +388,27 @@ def cmd_synth(args) -> int:
 
     from .data.synth import SynthConfig, synthesize
     from .errors import InputError
-    given = {k: v for k, v in (("n_scenes", args.scenes), ("images_per_scene", args.images_per_scene),
-                               ("n_distractors", args.distractors), ("instances_per_object", args.instances),
-                               ("width", args.width), ("height", args.height), ("seed", args.seed)) if v is not None}
+
+    given = {
+        k: v
+        for k, v in (
+            ("n_scenes", args.scenes),
+            ("images_per_scene", args.images_per_scene),
+            ("n_distractors", args.distractors),
+            ("instances_per_object", args.instances),
+            ("width", args.width),
+            ("height", args.height),
+            ("seed", args.seed),
+        )
+        if v is not None
+    }
     given.update({"noise": True} if args.noise else {})
     given["scene_ids"] = tuple(args.scene_ids) if args.scene_ids else None
     if args.preset is None and not args.meshes:
         raise InputError("sam6d synth needs --meshes (object mesh files) or --preset (e.g. --preset lmo-like)")
     if args.preset is not None:
         from .data.synth_presets import preset_objects, synth_preset
+
         base = synth_preset(args.preset, n_scenes=1, images_per_scene=4)
         objects = _load_objects(args.meshes, args.units) if args.meshes else preset_objects(args.preset)
     else:
@@ -327,8 +423,9 @@ def cmd_synth(args) -> int:
 
 def _add_eval_parsers(sub) -> None:
     """``sam6d eval`` (run + score a BOP dataset) and ``sam6d score`` (score existing result files)."""
-    s = sub.add_parser("eval", help="run the pipeline over a BOP dataset (resumable), write BOP19 CSV + COCO "
-                                    "JSON, score them")
+    s = sub.add_parser(
+        "eval", help="run the pipeline over a BOP dataset (resumable), write BOP19 CSV + COCO JSON, score them"
+    )
     s.add_argument("--dataset", type=Path, required=True, help="BOP dataset root (holds models/ and <split>/)")
     s.add_argument("--split", default="test")
     s.add_argument("--split-type", default=None, help="e.g. 'primesense' for test_primesense/")
@@ -340,15 +437,29 @@ def _add_eval_parsers(sub) -> None:
     s.add_argument("--workers", type=int, default=1, help="processes, split over scenes (default 1)")
     s.add_argument("--method", default="sam6d", help="METHOD part of the result file name")
     s.add_argument("--metrics", nargs="+", default=["vsd", "mssd", "mspd"], choices=["vsd", "mssd", "mspd"])
-    s.add_argument("--vsd-convention", default=None, choices=["bop-toolkit", "opencv"],
-                   help="pixel convention of VSD's renders (default bop-toolkit: AR_VSD as the BOP toolkit and "
-                        "leaderboard compute it; opencv: pixel centres at integers)")
+    s.add_argument(
+        "--vsd-convention",
+        default=None,
+        choices=["bop-toolkit", "opencv"],
+        help="pixel convention of VSD's renders (default bop-toolkit: AR_VSD as the BOP toolkit and "
+        "leaderboard compute it; opencv: pixel centres at integers)",
+    )
     s.add_argument("--no-score", action="store_true", help="only write the result files")
-    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="any pipeline setting, e.g. --set pose.keep_per_object=4 (repeatable)")
+    s.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any pipeline setting, e.g. --set pose.keep_per_object=4 (repeatable)",
+    )
     s.add_argument("--config", type=Path, default=None, metavar="FILE", help="settings from a JSON or TOML file")
-    s.add_argument("--plugin", action="append", default=[], metavar="MODULE",
-                   help="import MODULE first (it registers more backends)")
+    s.add_argument(
+        "--plugin",
+        action="append",
+        default=[],
+        metavar="MODULE",
+        help="import MODULE first (it registers more backends)",
+    )
     s = sub.add_parser("score", help="score a BOP19 results CSV (and COCO detections) against a BOP dataset")
     s.add_argument("--dataset", type=Path, required=True)
     s.add_argument("--split", default="test")
@@ -357,15 +468,23 @@ def _add_eval_parsers(sub) -> None:
     s.add_argument("--detections", type=Path, default=None, help="BOP22 COCO detections JSON")
     s.add_argument("--out", type=Path, default=None, help="folder for scores.json/report.md (default: CSV's)")
     s.add_argument("--metrics", nargs="+", default=["vsd", "mssd", "mspd"], choices=["vsd", "mssd", "mspd"])
-    s.add_argument("--vsd-convention", default=None, choices=["bop-toolkit", "opencv"],
-                   help="pixel convention of VSD's renders (default bop-toolkit: AR_VSD as the BOP toolkit and "
-                        "leaderboard compute it; opencv: pixel centres at integers)")
+    s.add_argument(
+        "--vsd-convention",
+        default=None,
+        choices=["bop-toolkit", "opencv"],
+        help="pixel convention of VSD's renders (default bop-toolkit: AR_VSD as the BOP toolkit and "
+        "leaderboard compute it; opencv: pixel centres at integers)",
+    )
 
 
 def _print_scores(paths: dict) -> None:
     bop = paths["summary"]["bop19"]
-    names = [("AR_VSD", "bop19_average_recall_vsd"), ("AR_MSSD", "bop19_average_recall_mssd"),
-             ("AR_MSPD", "bop19_average_recall_mspd"), ("AR", "bop19_average_recall")]
+    names = [
+        ("AR_VSD", "bop19_average_recall_vsd"),
+        ("AR_MSSD", "bop19_average_recall_mssd"),
+        ("AR_MSPD", "bop19_average_recall_mspd"),
+        ("AR", "bop19_average_recall"),
+    ]
     print(" ".join(f"{n}={bop[k]:.4f}" for n, k in names if bop.get(k) is not None))
     for ann, c in (paths["summary"].get("coco") or {}).items():
         v = c.get("mAP", c.get("map"))
@@ -377,14 +496,26 @@ def _print_scores(paths: dict) -> None:
 def cmd_eval(args) -> int:
     from .eval.runner import run_dataset
     from .io.bop_dataset import BopDataset
+
     ds = BopDataset(args.dataset, args.split, args.split_type)
-    paths = run_dataset(ds, args.out, preset=args.preset, objects=args.objects, method=args.method,
-                        scenes=args.scenes, workers=args.workers, score=not args.no_score,
-                        metrics=tuple(args.metrics),
-                        overrides={"device": check_device(args.device)} if args.device else None,
-                        vsd_convention=args.vsd_convention, settings=_settings(args) or None)
-    print(f"{paths['n_images']} images ({paths['n_run']} run now, {paths['seconds']:.1f}s) -> {paths['csv']}, "
-          f"{paths['detections']}")
+    paths = run_dataset(
+        ds,
+        args.out,
+        preset=args.preset,
+        objects=args.objects,
+        method=args.method,
+        scenes=args.scenes,
+        workers=args.workers,
+        score=not args.no_score,
+        metrics=tuple(args.metrics),
+        overrides={"device": check_device(args.device)} if args.device else None,
+        vsd_convention=args.vsd_convention,
+        settings=_settings(args) or None,
+    )
+    print(
+        f"{paths['n_images']} images ({paths['n_run']} run now, {paths['seconds']:.1f}s) -> {paths['csv']}, "
+        f"{paths['detections']}"
+    )
     if not args.no_score:
         _print_scores(paths)
     return 0
@@ -394,12 +525,15 @@ def cmd_score(args) -> int:
     from .eval.runner import score_and_report
     from .io.bop import check_result_filename
     from .io.bop_dataset import BopDataset
+
     check_result_filename(args.results)
     ds = BopDataset(args.dataset, args.split, args.split_type)
-    paths = score_and_report(ds, args.results, args.detections, args.out, metrics=tuple(args.metrics),
-                             vsd_convention=args.vsd_convention)
+    paths = score_and_report(
+        ds, args.results, args.detections, args.out, metrics=tuple(args.metrics), vsd_convention=args.vsd_convention
+    )
     _print_scores(paths)
     return 0
+
 
 def _add_weights_parser(sub) -> None:
     """``sam6d weights list|download|verify``: the checkpoint table, fetching and checking files."""
@@ -419,6 +553,7 @@ def _add_weights_parser(sub) -> None:
 
 def cmd_backends(args) -> int:
     from .stages import backend_table
+
     print(backend_table())
     return 0
 
@@ -426,6 +561,7 @@ def cmd_backends(args) -> int:
 def cmd_weights(args) -> int:
     from . import weights as W
     from .errors import InputError
+
     if args.weights_command == "list":
         print("\n".join(W.describe(args.dir)))
         return 0
@@ -439,8 +575,10 @@ def cmd_weights(args) -> int:
     bad = [st.name for st in statuses.values() if not st.ok and (args.names or st.status != "missing")]
     if bad:
         where = f" --dir {args.dir}" if args.dir else ""
-        raise InputError(f"{len(bad)} file(s) failed verification; fetch them again with "
-                         f"`sam6d weights download {' '.join(bad)}{where}`")
+        raise InputError(
+            f"{len(bad)} file(s) failed verification; fetch them again with "
+            f"`sam6d weights download {' '.join(bad)}{where}`"
+        )
     return 0
 
 
@@ -448,20 +586,30 @@ def main(argv: list[str] | None = None) -> int:
     import warnings
 
     from .errors import Sam6dError
+
     args = _parser().parse_args(argv)
     shown: set[str] = set()
 
-    def one_line(message, category, filename, lineno, file=None, line=None):   # noqa: ARG001
+    def one_line(message, category, filename, lineno, file=None, line=None):  # noqa: ARG001
         text = f"sam6d {args.command}: warning: {message}"
-        if text not in shown:                      # the same warning from two stages prints once
+        if text not in shown:  # the same warning from two stages prints once
             shown.add(text)
             print(text, file=sys.stderr if file is None else file)
+
     previous = warnings.showwarning
     warnings.showwarning = one_line
     try:
-        return {"onboard": cmd_onboard, "run": cmd_run, "demo": cmd_demo, "synth": cmd_synth, "eval": cmd_eval,
-                "score": cmd_score, "weights": cmd_weights, "backends": cmd_backends,
-                "train": cmd_train}[args.command](args)
+        return {
+            "onboard": cmd_onboard,
+            "run": cmd_run,
+            "demo": cmd_demo,
+            "synth": cmd_synth,
+            "eval": cmd_eval,
+            "score": cmd_score,
+            "weights": cmd_weights,
+            "backends": cmd_backends,
+            "train": cmd_train,
+        }[args.command](args)
     except Sam6dError as exc:
         print(f"sam6d {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -9,6 +9,7 @@ only assembles them. Every setting is reachable by a dotted key (``apply_setting
     pose.iterations=20               an option of the stage's config (nested: pose.ppf.voxel=0.01)
     ism.nms_iou=0.25                 a field of the ISM scorer's config (also onboarding.*)
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -31,25 +32,25 @@ class PipelineConfig:
     segmenter: StageSpec = StageSpec("builtin")
     descriptor: StageSpec = StageSpec("handcrafted")
     pose: StageSpec = StageSpec("builtin")
-    refiner: StageSpec | None = None       # e.g. StageSpec("icp")
-    renderer: str = "auto"                 # "auto" | "moderngl" | "torch"
+    refiner: StageSpec | None = None  # e.g. StageSpec("icp")
+    renderer: str = "auto"  # "auto" | "moderngl" | "torch"
     onboarding: OnboardingConfig = field(default_factory=OnboardingConfig)
     # box NMS would drop a whole object in favour of a higher-scoring part of it; the mask-
     # disjointness of sam6d.matching.selection replaces it and keeps such segments as alternatives
     ism: IsmScoreConfig = field(default_factory=lambda: IsmScoreConfig(nms_iou=None))
-    detection_threshold: float = 0.2       # ISM score a detection needs to reach the pose stage
-    max_instances_per_object: int = 8      # best detections per object sent to the pose stage
-    max_overlap: float = 0.3               # a detection mostly inside a better one is not a new instance
-    max_alternatives: int = 1              # ... but may be posed as an alternative segment of it
-    alternative_ratio: float = 0.8         # if it scores at least this x the better one
-    pose_threshold: float = 0.15           # final score (pose x detection) a pose needs to be kept
-    duplicate_distance: float = 0.3        # poses of one object closer than this x diameter are merged
+    detection_threshold: float = 0.2  # ISM score a detection needs to reach the pose stage
+    max_instances_per_object: int = 8  # best detections per object sent to the pose stage
+    max_overlap: float = 0.3  # a detection mostly inside a better one is not a new instance
+    max_alternatives: int = 1  # ... but may be posed as an alternative segment of it
+    alternative_ratio: float = 0.8  # if it scores at least this x the better one
+    pose_threshold: float = 0.15  # final score (pose x detection) a pose needs to be kept
+    duplicate_distance: float = 0.3  # poses of one object closer than this x diameter are merged
     device: str = "cpu"
-    weights_dir: str | None = None         # checkpoints of weight-based backends (see sam6d.weights)
-    precision: str = "float32"             # autocast dtype of those networks: float32 | bfloat16 | float16
+    weights_dir: str | None = None  # checkpoints of weight-based backends (see sam6d.weights)
+    precision: str = "float32"  # autocast dtype of those networks: float32 | bfloat16 | float16
 
     def __post_init__(self):
-        for stage in STAGES:       # a plain name or {"name": ..., option: value} is accepted for a stage
+        for stage in STAGES:  # a plain name or {"name": ..., option: value} is accepted for a stage
             value = getattr(self, stage)
             if value is not None and not isinstance(value, StageSpec):
                 object.__setattr__(self, stage, StageSpec.of(value))
@@ -84,8 +85,9 @@ PRESETS: dict[str, PipelineConfig] = {
     # the paper's pipeline: SAM ViT-H or FastSAM-x proposals, DINOv2 ViT-L/14 matching, the PEM
     # (official detection threshold 0.2)
     "sam6d-sam": PipelineConfig(segmenter=StageSpec("sam"), descriptor=StageSpec("dinov2"), pose=StageSpec("sam6d")),
-    "sam6d-fastsam": PipelineConfig(segmenter=StageSpec("fastsam"), descriptor=StageSpec("dinov2"),
-                                    pose=StageSpec("sam6d")),
+    "sam6d-fastsam": PipelineConfig(
+        segmenter=StageSpec("fastsam"), descriptor=StageSpec("dinov2"), pose=StageSpec("sam6d")
+    ),
 }
 
 
@@ -121,8 +123,9 @@ def apply_settings(config: PipelineConfig, settings: dict[str, Any] | list[str])
     for key, value in pairs:
         head, _, rest = key.partition(".")
         if head not in names:
-            raise InputError(f"unknown setting '{key}'; settings are {', '.join(names)} and STAGE.OPTION "
-                             f"(e.g. pose.iterations=20)")
+            raise InputError(
+                f"unknown setting '{key}'; settings are {', '.join(names)} and STAGE.OPTION (e.g. pose.iterations=20)"
+            )
         current = getattr(config, head)
         if head in STAGES:
             if not rest:
@@ -132,7 +135,7 @@ def apply_settings(config: PipelineConfig, settings: dict[str, Any] | list[str])
                 raise InputError(f"setting '{key}': no {head} is configured; set {head}=NAME first")
             else:
                 spec = current.with_options(**{rest: value})
-            stage: Any = check_stage_options(head, spec) if spec is not None else None   # any stage field
+            stage: Any = check_stage_options(head, spec) if spec is not None else None  # any stage field
             config = replace(config, **{head: stage})
         elif rest:
             config = replace(config, **{head: apply_options(current, {rest: value}, f"setting '{head}'")})
@@ -156,6 +159,7 @@ def check_stage_options(stage: str, spec: StageSpec) -> StageSpec:
         for part in key.split("."):
             value = getattr(value, part)
         return value
+
     return StageSpec(spec.name, tuple((k, read(k)) for k, _ in spec.options))
 
 
@@ -170,8 +174,9 @@ def read_settings(path: str | Path) -> dict[str, Any]:
             try:
                 import tomllib
             except ImportError:  # Python 3.10
-                raise InputError(f"reading TOML ('{p}') needs Python 3.11 or later; "
-                                 "write the settings as JSON") from None
+                raise InputError(
+                    f"reading TOML ('{p}') needs Python 3.11 or later; write the settings as JSON"
+                ) from None
             data = tomllib.loads(p.read_text())
         else:
             data = json.loads(p.read_text())
@@ -190,5 +195,6 @@ def read_settings(path: str | Path) -> dict[str, Any]:
                 walk(key + ".", {kk: vv for kk, vv in v.items() if kk != "name"})
             else:
                 flat[key] = v
+
     walk("", data)
     return flat

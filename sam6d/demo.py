@@ -5,6 +5,7 @@ Prints per-instance rotation/translation errors and, last, the line
 (visible fraction >= 0.3) is found when the estimate of its object with the lowest MSSD is below
 0.1 x the object diameter.
 """
+
 from __future__ import annotations
 
 import time
@@ -17,6 +18,7 @@ def _procedural_scene(out: Path, n_images: int, renderer) -> tuple[Path, list]:
     """The default scene: rendered procedural clutter (no physics), written in the BOP layout;
     returns the dataset folder and the target ObjectModels."""
     from .data.demo_scene import DemoSceneConfig, make_demo_images, write_bop_scene
+
     objects, images = make_demo_images(DemoSceneConfig(n_images=n_images), renderer=renderer)
     write_bop_scene(out, objects, images)
     return out, objects
@@ -26,13 +28,21 @@ def _synth_scene(out: Path, n_images: int, renderer) -> tuple[Path, list]:
     """A pybullet-settled pile of the three demo objects plus distractors (``sam6d synth``)."""
     from .data import procedural
     from .data.synth import SynthConfig, synthesize
+
     objects = procedural.demo_objects()
-    return synthesize(objects, out, SynthConfig(images_per_scene=n_images, noise=True), renderer=renderer,
-                      progress=False), objects
+    return synthesize(
+        objects, out, SynthConfig(images_per_scene=n_images, noise=True), renderer=renderer, progress=False
+    ), objects
 
 
-def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images: int = 3,
-             min_visib: float = 0.3, echo=print, scene: str = "procedural") -> dict:
+def run_demo(
+    out_dir: str | Path = "out/demo",
+    preset: str = "builtin",
+    n_images: int = 3,
+    min_visib: float = 0.3,
+    echo=print,
+    scene: str = "procedural",
+) -> dict:
     """``scene``: "procedural" (rendered clutter, the default) or "synth" (physics, needs pybullet)."""
     from .errors import InputError
     from .eval.pose_errors import mssd_errors
@@ -50,10 +60,12 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
     if scene not in makers:
         raise InputError(f"unknown demo scene '{scene}'; use one of {', '.join(makers)}")
     root, objects = makers[scene](out / "data", n_images, model.renderer)
-    data = BopDataset(root)   # read back as a user would
+    data = BopDataset(root)  # read back as a user would
     frames = [data.image(sid, iid) for sid in data.scene_ids() for iid in data.image_ids(sid)]
-    echo(f"scene ({scene}): {len(frames)} images with {sum(len(f.gt) for f in frames)} object instances "
-         f"written to {data.root} ({time.perf_counter() - t0:.2f}s)")
+    echo(
+        f"scene ({scene}): {len(frames)} images with {sum(len(f.gt) for f in frames)} object instances "
+        f"written to {data.root} ({time.perf_counter() - t0:.2f}s)"
+    )
 
     templates = []
     labels_by_id = {o.object_id: o.label for o in objects}
@@ -61,8 +73,10 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
         t1 = time.perf_counter()
         obj = ObjectModel.from_mesh(info.path, units="mm", object_id=oid, label=labels_by_id.get(oid))
         templates.append(model.onboard(obj, cache_dir=out / "cache"))
-        echo(f"onboard {obj.label}: {templates[-1].n_views} views, diameter {obj.diameter * 1000:.0f} mm "
-             f"({time.perf_counter() - t1:.2f}s)")
+        echo(
+            f"onboard {obj.label}: {templates[-1].n_views} views, diameter {obj.diameter * 1000:.0f} mm "
+            f"({time.perf_counter() - t1:.2f}s)"
+        )
     by_id = {t.object_id: t for t in templates}
 
     rows, times, n_inst, n_found = [], [], 0, 0
@@ -71,8 +85,10 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
         res = model.run(obs, templates)
         times.append(res.total_time)
         stages = " ".join(f"{k}={v:.2f}s" for k, v in res.timings.items())
-        echo(f"image {i}: {len(res.proposals)} proposals, {len(res.instances)} instances, "
-             f"{len(res.poses)} poses ({stages})")
+        echo(
+            f"image {i}: {len(res.proposals)} proposals, {len(res.instances)} instances, "
+            f"{len(res.poses)} poses ({stages})"
+        )
         for g in frame.gt:
             if g.visib_fract is None or g.visib_fract < min_visib:
                 continue
@@ -86,11 +102,13 @@ def run_demo(out_dir: str | Path = "out/demo", preset: str = "builtin", n_images
             j = cand[int(np.argmin(errs))]
             ok = min(errs) < 0.1 * obj.diameter
             n_found += ok
-            echo(f"  {obj.label:8s} visib {g.visib_fract:.2f}: "
-                 f"rot err {float(rotation_angle_deg(res.poses.R[j], g.R)):6.2f} deg, "
-                 f"trans err {np.linalg.norm(res.poses.t[j] - g.t) * 1000:6.1f} mm, "
-                 f"mssd {min(errs) / obj.diameter:.3f} x diam, score {res.poses.scores[j]:.2f} "
-                 f"{'ok' if ok else 'MISS'}")
+            echo(
+                f"  {obj.label:8s} visib {g.visib_fract:.2f}: "
+                f"rot err {float(rotation_angle_deg(res.poses.R[j], g.R)):6.2f} deg, "
+                f"trans err {np.linalg.norm(res.poses.t[j] - g.t) * 1000:6.1f} mm, "
+                f"mssd {min(errs) / obj.diameter:.3f} x diam, score {res.poses.scores[j]:.2f} "
+                f"{'ok' if ok else 'MISS'}"
+            )
         sid, iid = frame.scene_id, frame.im_id
         rows += pose_rows(res.poses, scene_id=sid, im_id=iid, time_s=res.total_time)
         write_frame_outputs(out, obs, res, templates, suffix=f"_{i:06d}")

@@ -1,4 +1,5 @@
 """Errors raised for bad input. Every message names the problem and the fix."""
+
 from __future__ import annotations
 
 
@@ -19,7 +20,7 @@ class RendererUnavailable(Sam6dError, RuntimeError):
 
 
 def name_list(names, limit: int = 8) -> str:
-    """"a, b, c, ... (N more)": the first ``limit`` names, for messages that list bad keys or files."""
+    """ "a, b, c, ... (N more)": the first ``limit`` names, for messages that list bad keys or files."""
     names = [str(n) for n in names]
     more = f", ... ({len(names) - limit} more)" if len(names) > limit else ""
     return ", ".join(names[:limit]) + more

@@ -7,6 +7,7 @@
 This module only orchestrates: the stages come from the registries of ``sam6d.stages``, instance
 selection from ``sam6d.matching.selection``, the result files from ``sam6d.io.results``.
 """
+
 from __future__ import annotations
 
 import time
@@ -57,6 +58,7 @@ class SAM6D:
 
     def __init__(self, config: PipelineConfig = PipelineConfig()):
         from .stages import DESCRIPTORS, POSE_ESTIMATORS, REFINERS, SEGMENTERS
+
         self.config = config
         self._renderer = None
         context = replace(config.context, renderer=lambda: self.renderer)
@@ -76,18 +78,22 @@ class SAM6D:
     def renderer(self):
         if self._renderer is None:
             from .render import make_renderer
+
             self._renderer = make_renderer(self.config.renderer)
         return self._renderer
 
-    def onboard(self, obj: ObjectModel | str | Path, cache_dir: str | Path | None = None,
-                units: str = "mm", object_id: int = 1) -> ObjectTemplates:
+    def onboard(
+        self, obj: ObjectModel | str | Path, cache_dir: str | Path | None = None, units: str = "mm", object_id: int = 1
+    ) -> ObjectTemplates:
         """Render, describe and prepare one object (cached in ``cache_dir`` when given)."""
         from .onboarding.templates import component_key, onboard
+
         if not isinstance(obj, ObjectModel):
             obj = ObjectModel.from_mesh(obj, units=units, object_id=object_id)
         pose = self.pose_estimator
-        return onboard(obj, self.renderer, self.descriptor, self.config.onboarding, cache_dir, [pose.prepare],
-                       component_key(pose))
+        return onboard(
+            obj, self.renderer, self.descriptor, self.config.onboarding, cache_dir, [pose.prepare], component_key(pose)
+        )
 
     def __call__(self, observation: Observation, templates: list[ObjectTemplates]) -> PoseEstimates:
         return self.run(observation, templates).poses
@@ -95,6 +101,7 @@ class SAM6D:
     def run(self, observation: Observation, templates: list[ObjectTemplates]) -> PipelineResult:
         """All stages on one frame, for any number of objects and instances."""
         from .io.validate import check_pipeline_inputs
+
         by_id = check_pipeline_inputs(observation, templates)
         timings: dict[str, float] = {}
         with _timed(timings, "segmentation"):
@@ -109,6 +116,7 @@ class SAM6D:
         """ISM scores of the proposals the scorer keeps (the others are never described)."""
         from .description.describe import describe_crops
         from .matching.ism import score_proposals, size_ok
+
         scored = np.nonzero(size_ok(proposals, self.config.ism))[0]
         if len(scored) == 0:
             return Detections.empty(*obs.depth.shape)
@@ -118,10 +126,17 @@ class SAM6D:
         detections.proposal_index = scored[detections.proposal_index]
         return detections
 
-    def _run_per_instance(self, obs: Observation, proposals: Proposals, detections: Detections,
-                          by_id: dict[int, ObjectTemplates], timings: dict[str, float]) -> PipelineResult:
+    def _run_per_instance(
+        self,
+        obs: Observation,
+        proposals: Proposals,
+        detections: Detections,
+        by_id: dict[int, ObjectTemplates],
+        timings: dict[str, float],
+    ) -> PipelineResult:
         """Instance groups first, one pose per group, optional refinement, then the final filter."""
         from .matching.selection import best_pose_per_group, filter_poses, select_instance_groups
+
         selection = self.config.selection
         with _timed(timings, "pose"):
             groups = select_instance_groups(detections, selection)
@@ -136,8 +151,14 @@ class SAM6D:
         instances = np.array([g[0] for g in groups], dtype=np.int64)
         return PipelineResult(proposals, detections, poses, instances, timings)
 
-    def _run_scene_level(self, obs: Observation, proposals: Proposals, detections: Detections,
-                         by_id: dict[int, ObjectTemplates], timings: dict[str, float]) -> PipelineResult:
+    def _run_scene_level(
+        self,
+        obs: Observation,
+        proposals: Proposals,
+        detections: Detections,
+        by_id: dict[int, ObjectTemplates],
+        timings: dict[str, float],
+    ) -> PipelineResult:
         """A pose stage that interprets the whole scene takes every scored proposal as evidence and
         returns the accepted instances; they become the detections of the result."""
         with _timed(timings, "pose"):

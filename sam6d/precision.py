@@ -6,6 +6,7 @@ Every network stage (SAM, FastSAM, DINOv2, the PEM) takes ``precision`` as one o
 AVX512-BF16 or AMX), else float32: emulated bf16 on an AVX2-only CPU is about 10x slower than
 float32, so asking for bfloat16 there warns once and names what to use.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -16,7 +17,7 @@ from pathlib import Path
 from .errors import InputError
 
 PRECISIONS = ("float32", "bfloat16", "float16", "auto")
-_BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")    # x86 /proc/cpuinfo flags of native bf16 matmuls
+_BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")  # x86 /proc/cpuinfo flags of native bf16 matmuls
 _warned_slow_bf16 = False
 
 
@@ -40,6 +41,7 @@ def cpu_has_native_bf16() -> bool:
     Asks PyTorch first (its own CPUID probes), then /proc/cpuinfo.
     """
     import torch
+
     cpu = getattr(torch, "cpu", None)
     for probe in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"):
         fn = getattr(cpu, probe, None)
@@ -52,6 +54,7 @@ def cpu_has_native_bf16() -> bool:
 def native_bf16(device_type: str) -> bool:
     """Whether bfloat16 is native on ``device_type`` ("cpu", "cuda", ...)."""
     import torch
+
     if device_type == "cuda":
         return bool(torch.cuda.is_available() and torch.cuda.is_bf16_supported())
     if device_type == "cpu":
@@ -71,8 +74,11 @@ def slow_bf16_message(device_type: str = "cpu") -> str | None:
     if str(device_type).split(":")[0] != "cpu" or cpu_has_native_bf16():
         return None
     import torch
-    return (f"bfloat16 is emulated on this CPU (kernels {torch.backends.cpu.get_cpu_capability()}, no "
-            "AVX512-BF16/AMX) and runs about 10x slower than float32; use --precision float32 (or auto)")
+
+    return (
+        f"bfloat16 is emulated on this CPU (kernels {torch.backends.cpu.get_cpu_capability()}, no "
+        "AVX512-BF16/AMX) and runs about 10x slower than float32; use --precision float32 (or auto)"
+    )
 
 
 def warn_if_slow_bf16(precision: str, device_type: str = "cpu") -> None:
@@ -96,6 +102,7 @@ def check_precision(precision: str, owner: str = "precision") -> str:
 def torch_dtype(precision: str, device_type: str = "cpu"):
     """The torch dtype of a precision name ("auto" resolved for ``device_type``)."""
     import torch
+
     precision = resolve_precision(precision, device_type)
     return {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[precision]
 
@@ -104,6 +111,7 @@ def autocast(device_type: str, precision: str):
     """Context manager: nothing for float32, else `torch.autocast(device_type, dtype)` ("auto" resolved
     for ``device_type``; bfloat16 on a CPU without native bf16 warns once)."""
     import torch
+
     precision = resolve_precision(precision, device_type)
     if precision == "float32":
         return contextlib.nullcontext()

@@ -17,6 +17,7 @@ modules of the stage packages that register one; other packages register through
 The CLI choices and help, the error for an unknown name and the README backend table all come
 from these registries (``sam6d backends`` prints the table).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -32,10 +33,28 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["StageContext", "StageSpec", "Segmenter", "Descriptor", "PoseEstimator", "Refiner", "Backend",
-           "Registry", "SEGMENTERS", "DESCRIPTORS", "POSE_ESTIMATORS", "REFINERS", "REGISTRIES",
-           "register_segmenter", "register_descriptor", "register_pose_estimator", "register_refiner",
-           "apply_options", "backend_table", "load_plugin"]
+__all__ = [
+    "StageContext",
+    "StageSpec",
+    "Segmenter",
+    "Descriptor",
+    "PoseEstimator",
+    "Refiner",
+    "Backend",
+    "Registry",
+    "SEGMENTERS",
+    "DESCRIPTORS",
+    "POSE_ESTIMATORS",
+    "REFINERS",
+    "REGISTRIES",
+    "register_segmenter",
+    "register_descriptor",
+    "register_pose_estimator",
+    "register_refiner",
+    "apply_options",
+    "backend_table",
+    "load_plugin",
+]
 
 
 # ------------------------------------------------------------------------------------ contracts
@@ -211,8 +230,16 @@ class Registry:
         self._backends: dict[str, Backend] = {}
         self._loaded = False
 
-    def register(self, name: str, *, variants: tuple[str, ...] = (), default: str | None = None,
-                 config: type | None = None, summary: str = "", requires: str = ""):
+    def register(
+        self,
+        name: str,
+        *,
+        variants: tuple[str, ...] = (),
+        default: str | None = None,
+        config: type | None = None,
+        summary: str = "",
+        requires: str = "",
+    ):
         """Decorator of a factory ``(context, variant, config) -> stage``; ``default`` is the variant
         the bare name means (default: the first variant)."""
         if default is None and variants:
@@ -221,9 +248,11 @@ class Registry:
         def decorate(factory):
             if name in self._backends and self._backends[name].build is not factory:
                 raise ValueError(f"{self.kind} '{name}' is registered twice")
-            self._backends[name] = Backend(self.kind, name, factory, tuple(variants), default, config, summary,
-                                           requires)
+            self._backends[name] = Backend(
+                self.kind, name, factory, tuple(variants), default, config, summary, requires
+            )
             return factory
+
         return decorate
 
     def _load(self) -> None:
@@ -263,8 +292,8 @@ class Registry:
             b = self._backends[name]
             return b, b.default_variant
         for b in self.backends():
-            if name.startswith(b.name + "-") and name[len(b.name) + 1:] in b.variants:
-                return b, name[len(b.name) + 1:]
+            if name.startswith(b.name + "-") and name[len(b.name) + 1 :] in b.variants:
+                return b, name[len(b.name) + 1 :]
         raise InputError(f"unknown {self.kind} '{name}'; available: {self.describe()}")
 
     def build(self, spec: StageSpec | str, context: StageContext = StageContext()):
@@ -300,6 +329,7 @@ def _load_entry_points() -> None:
         return
     _ENTRY_POINTS_LOADED = True
     from importlib.metadata import entry_points
+
     for ep in entry_points(group="sam6d.backends"):
         ep.load()
 
@@ -309,8 +339,9 @@ def load_plugin(module: str) -> None:
     try:
         importlib.import_module(module)
     except ImportError as exc:
-        raise InputError(f"cannot import plugin module '{module}' ({exc}); put it on PYTHONPATH or install "
-                         "its package") from exc
+        raise InputError(
+            f"cannot import plugin module '{module}' ({exc}); put it on PYTHONPATH or install its package"
+        ) from exc
 
 
 def backend_table() -> str:

@@ -5,6 +5,7 @@ unexpected and mis-shaped keys are collected into one report whose summary goes 
 loader's error message, next to its own hint about what the file looks like. torch is imported
 only inside the functions that need it.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
@@ -20,11 +21,11 @@ _LIST_LIMIT = 10
 class StateDictReport:
     """How a state dict matches a model. Keys are as in the model's own `state_dict()`."""
 
-    missing: list[str] = field(default_factory=list)        # in the model, not in the state
-    unexpected: list[str] = field(default_factory=list)     # in the state, not in the model
+    missing: list[str] = field(default_factory=list)  # in the model, not in the state
+    unexpected: list[str] = field(default_factory=list)  # in the state, not in the model
     mismatched: list[tuple[str, tuple, Any]] = field(default_factory=list)  # (key, expected shape, got)
-    tolerated: list[str] = field(default_factory=list)      # allowed to be absent or to differ, ignored
-    matched: int = 0                                         # keys with the right shape
+    tolerated: list[str] = field(default_factory=list)  # allowed to be absent or to differ, ignored
+    matched: int = 0  # keys with the right shape
 
     @property
     def ok(self) -> bool:
@@ -32,6 +33,7 @@ class StateDictReport:
 
     def summary(self, limit: int = _LIST_LIMIT) -> str:
         """One paragraph listing the first `limit` bad keys of each kind with their counts."""
+
         def block(name: str, items: list[str]) -> str:
             return f"{len(items)} {name}: " + name_list(items, limit)
 
@@ -47,8 +49,9 @@ class StateDictReport:
         return "; ".join(parts)
 
 
-def compare_state_dict(expected: Mapping[str, Any], state: Mapping[str, Any],
-                       tolerated: Callable[[str], bool] = lambda key: False) -> StateDictReport:
+def compare_state_dict(
+    expected: Mapping[str, Any], state: Mapping[str, Any], tolerated: Callable[[str], bool] = lambda key: False
+) -> StateDictReport:
     """Compare `state` with `expected` (key -> tensor or shape, e.g. `model.state_dict()`).
 
     A value without a shape (not a tensor) counts as mis-shaped, reported by its type name.
@@ -80,6 +83,7 @@ def state_hash(weights) -> str:
     import hashlib
 
     import torch
+
     h = hashlib.sha1()
     state = weights.state_dict() if hasattr(weights, "state_dict") else weights
     for key, value in state.items():
@@ -93,16 +97,19 @@ def read_checkpoint(path, what: str):
     (legacy non-zip files are read whole), ``weights_only``. Any failure raises InputError
     "cannot read {what} checkpoint '{path}': ..." with a hint to re-download it."""
     import torch
+
     try:
         try:
             return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-        except RuntimeError as e:   # legacy (non-zip) serialisation cannot be memory-mapped
+        except RuntimeError as e:  # legacy (non-zip) serialisation cannot be memory-mapped
             if "mmap" not in str(e):
                 raise
             return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - truncated download, wrong file, pickled objects
-        raise InputError(f"cannot read {what} checkpoint '{path}': the file is damaged or incomplete "
-                         f"({_first_line(e)}); {_redownload_hint(path)}") from None
+        raise InputError(
+            f"cannot read {what} checkpoint '{path}': the file is damaged or incomplete "
+            f"({_first_line(e)}); {_redownload_hint(path)}"
+        ) from None
 
 
 def _first_line(exc: BaseException) -> str:
@@ -117,6 +124,7 @@ def _redownload_hint(path) -> str:
     from pathlib import Path
 
     from .weights import REGISTRY
+
     names = [n for n, f in REGISTRY.items() if f.filename == Path(path).name]
     if names:
         return f"get it again with `sam6d weights download {names[0]}` (`sam6d weights verify` checks it)"

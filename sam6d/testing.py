@@ -5,6 +5,7 @@
 * ``write_random_checkpoint``: an ultralytics checkpoint in FastSAM's layout with random weights
   (no real FastSAM weights can be downloaded where the suite runs).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -16,8 +17,14 @@ from .geometry.camera import project
 __all__ = ["mssd_reference", "mspd_reference", "write_random_checkpoint"]
 
 
-def mssd_reference(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, points: np.ndarray,
-         symmetries: list[tuple[np.ndarray, np.ndarray]] | None = None) -> float:
+def mssd_reference(
+    R_est: np.ndarray,
+    t_est: np.ndarray,
+    R_gt: np.ndarray,
+    t_gt: np.ndarray,
+    points: np.ndarray,
+    symmetries: list[tuple[np.ndarray, np.ndarray]] | None = None,
+) -> float:
     """MSSD (m) by the BOP definition, a float64 loop over symmetries S: min_S max_p ||T_est p - T_gt S p||."""
     est = points @ R_est.T + t_est
     best = np.inf
@@ -61,7 +68,7 @@ def write_random_checkpoint(path: str | Path, model: str = "FastSAM-s", seed: in
     cfg = {k: d[k] for k in ("scales", "backbone", "head")}
     cfg["nc"] = 1
     with tempfile.TemporaryDirectory() as tmp:
-        yml = Path(tmp) / f"yolov8{size}-seg.yaml"          # ultralytics reads the scale from the name
+        yml = Path(tmp) / f"yolov8{size}-seg.yaml"  # ultralytics reads the scale from the name
         yml.write_text(yaml.safe_dump(cfg))
         yolo = ultralytics.YOLO(str(yml))
     g = torch.Generator().manual_seed(seed)
@@ -69,7 +76,7 @@ def write_random_checkpoint(path: str | Path, model: str = "FastSAM-s", seed: in
     net = yolo.model
     with torch.no_grad():
         for mod in net.modules():
-            if isinstance(mod, (torch.nn.Conv2d, torch.nn.ConvTranspose2d)):   # the proto upsampler is the latter
+            if isinstance(mod, (torch.nn.Conv2d, torch.nn.ConvTranspose2d)):  # the proto upsampler is the latter
                 mod.weight.copy_(rn(mod.weight, (1.0 / mod.weight[0].numel()) ** 0.5))
                 if mod.bias is not None:
                     mod.bias.copy_(rn(mod.bias, 0.1))
@@ -92,15 +99,15 @@ def write_random_checkpoint(path: str | Path, model: str = "FastSAM-s", seed: in
         for bn in bns:
             bn.momentum = 0.1
         head = net.model[-1]
-        for seq in head.cv3:           # class logits around -2.5 (FastSAM-s: scores ~0.08-0.3)
+        for seq in head.cv3:  # class logits around -2.5 (FastSAM-s: scores ~0.08-0.3)
             seq[-1].bias.fill_(-2.5)
             seq[-1].weight.mul_(0.05)
-        for seq in head.cv2:           # DFL bins favour short distances: boxes of a few strides
+        for seq in head.cv2:  # DFL bins favour short distances: boxes of a few strides
             seq[-1].bias.copy_((-0.6 * torch.arange(16.0)).repeat(4))
             seq[-1].weight.mul_(0.2)
-        for seq in head.cv4:           # mask coefficients ~1: masks = mostly the sum of the prototypes (smooth)
+        for seq in head.cv4:  # mask coefficients ~1: masks = mostly the sum of the prototypes (smooth)
             seq[-1].bias.fill_(1.0)
             seq[-1].weight.mul_(0.05)
-        head.dfl.conv.weight.copy_(torch.arange(16.0).view(1, 16, 1, 1))   # fixed in every YOLOv8
+        head.dfl.conv.weight.copy_(torch.arange(16.0).view(1, 16, 1, 1))  # fixed in every YOLOv8
     yolo.save(str(path))
     return {k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}

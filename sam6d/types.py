@@ -11,6 +11,7 @@ Conventions, stated once for the whole package:
 * Boxes are ``xyxy`` floats with an exclusive max: ``w = x2 - x1`` is the pixel count.
 * Arrays in these dataclasses are numpy; stages convert to torch internally.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -26,7 +27,12 @@ if TYPE_CHECKING:
     import torch
 
 __all__ = [
-    "ObjectModel", "Observation", "ObjectTemplates", "Descriptors", "Proposals", "Detections",
+    "ObjectModel",
+    "Observation",
+    "ObjectTemplates",
+    "Descriptors",
+    "Proposals",
+    "Detections",
     "PoseEstimates",
 ]
 
@@ -65,11 +71,12 @@ class ObjectModel:
         self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float32)
         self.faces = np.ascontiguousarray(self.faces, dtype=np.int64)
         if self.vertices.ndim != 2 or self.vertices.shape[1] != 3 or len(self.vertices) == 0:
-            raise MeshError(f"mesh '{self.label}' has no vertices (shape {self.vertices.shape}); "
-                            "check that the file is a triangle mesh")
+            raise MeshError(
+                f"mesh '{self.label}' has no vertices (shape {self.vertices.shape}); "
+                "check that the file is a triangle mesh"
+            )
         if self.faces.ndim != 2 or self.faces.shape[1] != 3 or len(self.faces) == 0:
-            raise MeshError(f"mesh '{self.label}' has no triangle faces; sam6d needs a surface mesh, "
-                            "not a point cloud")
+            raise MeshError(f"mesh '{self.label}' has no triangle faces; sam6d needs a surface mesh, not a point cloud")
         if self.faces.min() < 0 or self.faces.max() >= len(self.vertices):
             raise MeshError(f"mesh '{self.label}' has face indices outside its {len(self.vertices)} vertices")
         if not np.isfinite(self.vertices).all():
@@ -79,23 +86,26 @@ class ObjectModel:
         if (self.uv is None) != (self.texture is None):
             raise MeshError(f"mesh '{self.label}': uv and texture must be given together")
         if self.uv is not None:
-            assert self.texture is not None     # checked just above: given together
+            assert self.texture is not None  # checked just above: given together
             self.uv = np.ascontiguousarray(self.uv, dtype=np.float32)
             self.texture = np.ascontiguousarray(self.texture[..., :3], dtype=np.uint8)
         from .geometry.mesh_ops import mesh_diameter, sample_surface
+
         self.diameter = mesh_diameter(self.vertices)
         if self.diameter <= 0:
             raise MeshError(f"mesh '{self.label}' is degenerate (all vertices coincide)")
         self.points, self.point_normals = sample_surface(self.vertices, self.faces, self.n_points, self.seed)
 
     @classmethod
-    def from_mesh(cls, path: str | Path, units: str = "mm", object_id: int = 1,
-                  label: str | None = None, **kwargs) -> ObjectModel:
+    def from_mesh(
+        cls, path: str | Path, units: str = "mm", object_id: int = 1, label: str | None = None, **kwargs
+    ) -> ObjectModel:
         """Load .ply/.obj/.stl/.glb (via trimesh). ``units`` is the file's unit: "mm" or "m"."""
         from .checks import check_mesh_units
         from .io.mesh import load_mesh
+
         model = load_mesh(path, units=units, object_id=object_id, label=label, **kwargs)
-        check_mesh_units(model, warn=True)          # a 0.2 mm object is a mesh in metres read as mm
+        check_mesh_units(model, warn=True)  # a 0.2 mm object is a mesh in metres read as mm
         return model
 
     @property
@@ -134,16 +144,26 @@ class Observation:
 
     def __post_init__(self) -> None:
         from .checks import validate_observation
+
         self.rgb, self.depth, self.K = validate_observation(self.rgb, self.depth, self.K)
 
     @classmethod
-    def from_files(cls, rgb: str | Path, depth: str | Path, camera: str | Path | None = None,
-                   K: np.ndarray | None = None, depth_scale: float | None = None,
-                   scene_id: int = 0, image_id: int = 0) -> Observation:
+    def from_files(
+        cls,
+        rgb: str | Path,
+        depth: str | Path,
+        camera: str | Path | None = None,
+        K: np.ndarray | None = None,
+        depth_scale: float | None = None,
+        scene_id: int = 0,
+        image_id: int = 0,
+    ) -> Observation:
         """Read rgb (png/jpg), depth (16-bit png in BOP units, or .npy/.exr metres) and a camera file."""
         from .io.observation import load_observation
-        return load_observation(rgb, depth, camera=camera, K=K, depth_scale=depth_scale,
-                                scene_id=scene_id, image_id=image_id)
+
+        return load_observation(
+            rgb, depth, camera=camera, K=K, depth_scale=depth_scale, scene_id=scene_id, image_id=image_id
+        )
 
     @property
     def height(self) -> int:
@@ -257,12 +277,21 @@ class Detections:
     def from_poses(cls, poses: PoseEstimates) -> Detections:
         """Detections of posed instances: their masks and boxes, score = pose score, no ISM parts."""
         from .geometry.boxes import mask_boxes
+
         n = len(poses)
         zeros = np.zeros(n, np.float32)
-        return cls(object_ids=poses.object_ids.copy(), masks=poses.masks,
-                   boxes=mask_boxes(poses.masks) if n else np.zeros((0, 4)), scores=poses.scores.copy(),
-                   semantic=zeros, appearance=zeros.copy(), geometric=zeros.copy(), visible_ratio=zeros.copy(),
-                   best_template=np.full(n, -1, np.int64), proposal_index=np.full(n, -1, np.int64))
+        return cls(
+            object_ids=poses.object_ids.copy(),
+            masks=poses.masks,
+            boxes=mask_boxes(poses.masks) if n else np.zeros((0, 4)),
+            scores=poses.scores.copy(),
+            semantic=zeros,
+            appearance=zeros.copy(),
+            geometric=zeros.copy(),
+            visible_ratio=zeros.copy(),
+            best_template=np.full(n, -1, np.int64),
+            proposal_index=np.full(n, -1, np.int64),
+        )
 
     def select(self, idx) -> Detections:
         idx = np.asarray(idx, dtype=np.int64)
@@ -286,13 +315,24 @@ class GroundTruth:
     mask_visib: np.ndarray | None = None
 
     @classmethod
-    def from_masks(cls, obj_id: int, R: np.ndarray, t: np.ndarray, mask: np.ndarray, mask_visib: np.ndarray,
-                   gt_index: int = 0) -> GroundTruth:
+    def from_masks(
+        cls, obj_id: int, R: np.ndarray, t: np.ndarray, mask: np.ndarray, mask_visib: np.ndarray, gt_index: int = 0
+    ) -> GroundTruth:
         """An instance with its masks; the visibility statistics are computed from them (BOP's way)."""
         from .geometry.boxes import mask_bbox_xywh
+
         n_all, n_vis = int(mask.sum()), int(mask_visib.sum())
-        return cls(int(obj_id), R, t, gt_index, n_vis / n_all if n_all else 0.0, n_vis, mask_bbox_xywh(mask_visib),
-                   mask, mask_visib)
+        return cls(
+            int(obj_id),
+            R,
+            t,
+            gt_index,
+            n_vis / n_all if n_all else 0.0,
+            n_vis,
+            mask_bbox_xywh(mask_visib),
+            mask,
+            mask_visib,
+        )
 
 
 @dataclass
@@ -321,20 +361,30 @@ class PoseEstimates:
         rows = sorted(rows, key=lambda r: r[0])
         idx = np.array([r[0] for r in rows], np.int64)
         pose_scores = np.array([r[3] for r in rows], np.float32)
-        return cls(object_ids=detections.object_ids[idx].astype(np.int64),
-                   R=np.stack([r[1] for r in rows]).astype(np.float32),
-                   t=np.stack([r[2] for r in rows]).astype(np.float32),
-                   scores=(pose_scores * detections.scores[idx]).astype(np.float32),
-                   pose_scores=pose_scores, detection_index=idx, masks=detections.masks[idx])
+        return cls(
+            object_ids=detections.object_ids[idx].astype(np.int64),
+            R=np.stack([r[1] for r in rows]).astype(np.float32),
+            t=np.stack([r[2] for r in rows]).astype(np.float32),
+            scores=(pose_scores * detections.scores[idx]).astype(np.float32),
+            pose_scores=pose_scores,
+            detection_index=idx,
+            masks=detections.masks[idx],
+        )
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])
 
     @classmethod
     def empty(cls, height: int, width: int) -> PoseEstimates:
-        return cls(np.zeros(0, np.int64), np.zeros((0, 3, 3), np.float32), np.zeros((0, 3), np.float32),
-                   np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64),
-                   np.zeros((0, height, width), bool))
+        return cls(
+            np.zeros(0, np.int64),
+            np.zeros((0, 3, 3), np.float32),
+            np.zeros((0, 3), np.float32),
+            np.zeros(0, np.float32),
+            np.zeros(0, np.float32),
+            np.zeros(0, np.int64),
+            np.zeros((0, height, width), bool),
+        )
 
     def select(self, idx) -> PoseEstimates:
         idx = np.asarray(idx, dtype=np.int64)

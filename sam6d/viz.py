@@ -1,4 +1,5 @@
 """Overlays people would rather look at than read: detections and poses drawn on the image."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -9,6 +10,7 @@ from .types import Detections, ObjectTemplates, PoseEstimates
 def _palette(n: int) -> np.ndarray:
     """n distinct RGB colours (golden-angle hues)."""
     import cv2
+
     hues = (np.arange(max(n, 1)) * 137.508) % 180
     hsv = np.stack([hues, np.full_like(hues, 200), np.full_like(hues, 255)], -1).astype(np.uint8)[None]
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0]
@@ -16,6 +18,7 @@ def _palette(n: int) -> np.ndarray:
 
 def _label(img: np.ndarray, text: str, xy: tuple[int, int], color) -> None:
     import cv2
+
     x, y = max(int(xy[0]), 0), max(int(xy[1]), 12)
     (w, h), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.42, 1)
     cv2.rectangle(img, (x, y - h - 4), (x + w + 4, y + 2), tuple(int(c) for c in color), -1)
@@ -25,9 +28,10 @@ def _label(img: np.ndarray, text: str, xy: tuple[int, int], color) -> None:
 def draw_detections(rgb: np.ndarray, det: Detections, labels: dict[int, str] | None = None) -> np.ndarray:
     """Every detection's mask (alpha 0.45), contour and "label score" tag, right of the original image."""
     import cv2
+
     out = (0.6 * cv2.cvtColor(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)).astype(np.float32)
     colors = _palette(len(det))
-    order = np.argsort(det.scores)          # best drawn last, on top
+    order = np.argsort(det.scores)  # best drawn last, on top
     for i in order:
         m = det.masks[i]
         out[m] = 0.55 * out[m] + 0.45 * colors[i]
@@ -41,10 +45,12 @@ def draw_detections(rgb: np.ndarray, det: Detections, labels: dict[int, str] | N
     return np.concatenate([rgb, out], axis=1)
 
 
-def draw_poses(rgb: np.ndarray, poses: PoseEstimates, templates: dict[int, ObjectTemplates], K: np.ndarray,
-               threshold: float = 0.0) -> np.ndarray:
+def draw_poses(
+    rgb: np.ndarray, poses: PoseEstimates, templates: dict[int, ObjectTemplates], K: np.ndarray, threshold: float = 0.0
+) -> np.ndarray:
     """Projected 3D bounding boxes, axes and model points of every pose scoring >= threshold."""
     import cv2
+
     out = rgb.copy()
     colors = _palette(len(poses))
     edges = [(0, 1), (1, 3), (3, 2), (2, 0), (4, 5), (5, 7), (7, 6), (6, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
@@ -57,6 +63,7 @@ def draw_poses(rgb: np.ndarray, poses: PoseEstimates, templates: dict[int, Objec
         def proj(p, R=R, t=t):
             q = (p @ R.T + t) @ K.T
             return (q[:, :2] / np.maximum(q[:, 2:3], 1e-9)).round().astype(int)
+
         col = tuple(int(c) for c in colors[i])
         for u, v in proj(obj.points[::4]):
             if 0 <= v < out.shape[0] and 0 <= u < out.shape[1]:

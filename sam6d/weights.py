@@ -17,6 +17,7 @@ Hugging Face repositories hold of the files the authors publish; the SAM md5 pre
 the official file names. Where nothing is published the fields are ``None`` and ``list`` says
 "not published"; such files can be fetched but not verified.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -51,15 +52,15 @@ class WeightsNotDownloadable(InputError):
 
 @dataclass(frozen=True)
 class WeightsFile:
-    name: str                       # registry key
-    filename: str                   # file name inside the weights directory
+    name: str  # registry key
+    filename: str  # file name inside the weights directory
     description: str
-    source: str                     # where the file is published (human readable)
-    url: str | None = None          # direct HTTP(S) URL; None = not downloadable by URL
-    size: int | None = None         # bytes, only where known
-    sha256: str | None = None       # full hex digest, only where known
-    md5_prefix: str | None = None   # leading hex digits of the md5 (SAM file names carry them)
-    manual: str | None = None       # how to get the file by hand when url is None
+    source: str  # where the file is published (human readable)
+    url: str | None = None  # direct HTTP(S) URL; None = not downloadable by URL
+    size: int | None = None  # bytes, only where known
+    sha256: str | None = None  # full hex digest, only where known
+    md5_prefix: str | None = None  # leading hex digits of the md5 (SAM file names carry them)
+    manual: str | None = None  # how to get the file by hand when url is None
 
 
 _SAM = "https://dl.fbaipublicfiles.com/segment_anything/"
@@ -68,8 +69,10 @@ _DINO = "https://dl.fbaipublicfiles.com/dinov2/"
 _DINO_SRC = "github.com/facebookresearch/dinov2 (Pretrained models)"
 # The FastSAM authors' Hugging Face Space (linked from github.com/CASIA-IVA-Lab/FastSAM), pinned to a
 # commit; its checkpoints/FastSAM.pt has the sha256 of FastSAM-x.pt.
-_FASTSAM_X = ("https://huggingface.co/spaces/An-619/FastSAM/resolve/4d2656676ef9167f99978ef5a2c9f23b80c68146/"
-              "checkpoints/FastSAM.pt")
+_FASTSAM_X = (
+    "https://huggingface.co/spaces/An-619/FastSAM/resolve/4d2656676ef9167f99978ef5a2c9f23b80c68146/"
+    "checkpoints/FastSAM.pt"
+)
 _FASTSAM_SRC = "github.com/CASIA-IVA-Lab/FastSAM (Model Checkpoints: Google Drive / Baidu)"
 
 
@@ -79,48 +82,105 @@ def _entries(*files: WeightsFile) -> dict[str, WeightsFile]:
 
 REGISTRY: dict[str, WeightsFile] = _entries(
     # --- segmentation (ISM proposals) ---
-    WeightsFile("sam-vit-h", "sam_vit_h_4b8939.pth", "Segment Anything ViT-H (default SAM model)",
-                _SAM + "sam_vit_h_4b8939.pth", url=_SAM + "sam_vit_h_4b8939.pth", size=2564550879,
-                sha256="a7bf3b02f3ebf1267aba913ff637d9a2d5c33d3173bb679e46d9f338c26f262e", md5_prefix="4b8939"),
-    WeightsFile("sam-vit-l", "sam_vit_l_0b3195.pth", "Segment Anything ViT-L",
-                _SAM + "sam_vit_l_0b3195.pth", url=_SAM + "sam_vit_l_0b3195.pth", size=1249524607,
-                sha256="3adcc4315b642a4d2101128f611684e8734c41232a17c648ed1693702a49a622", md5_prefix="0b3195"),
-    WeightsFile("sam-vit-b", "sam_vit_b_01ec64.pth", "Segment Anything ViT-B",
-                _SAM + "sam_vit_b_01ec64.pth", url=_SAM + "sam_vit_b_01ec64.pth", size=375042383,
-                sha256="ec2df62732614e57411cdcf32a23ffdf28910380d03139ee0f4fcbe91eb8c912", md5_prefix="01ec64"),
-    WeightsFile("fastsam-x", "FastSAM-x.pt", "FastSAM-x (YOLOv8x-seg, the default FastSAM model)",
-                f"{_FASTSAM_SRC}; direct copy: Hugging Face Space An-619/FastSAM", url=_FASTSAM_X,
-                size=144943063, sha256="c0be4e7ddbe4c15333d15a859c676d053c486d0a746a3be6a7a9790d52a9b6d7"),
-    WeightsFile("fastsam-s", "FastSAM-s.pt", "FastSAM-s (YOLOv8s-seg, small FastSAM model)", _FASTSAM_SRC,
-                manual="open github.com/CASIA-IVA-Lab/FastSAM, section Model Checkpoints, download FastSAM-s "
-                       "from its Google Drive link"),
+    WeightsFile(
+        "sam-vit-h",
+        "sam_vit_h_4b8939.pth",
+        "Segment Anything ViT-H (default SAM model)",
+        _SAM + "sam_vit_h_4b8939.pth",
+        url=_SAM + "sam_vit_h_4b8939.pth",
+        size=2564550879,
+        sha256="a7bf3b02f3ebf1267aba913ff637d9a2d5c33d3173bb679e46d9f338c26f262e",
+        md5_prefix="4b8939",
+    ),
+    WeightsFile(
+        "sam-vit-l",
+        "sam_vit_l_0b3195.pth",
+        "Segment Anything ViT-L",
+        _SAM + "sam_vit_l_0b3195.pth",
+        url=_SAM + "sam_vit_l_0b3195.pth",
+        size=1249524607,
+        sha256="3adcc4315b642a4d2101128f611684e8734c41232a17c648ed1693702a49a622",
+        md5_prefix="0b3195",
+    ),
+    WeightsFile(
+        "sam-vit-b",
+        "sam_vit_b_01ec64.pth",
+        "Segment Anything ViT-B",
+        _SAM + "sam_vit_b_01ec64.pth",
+        url=_SAM + "sam_vit_b_01ec64.pth",
+        size=375042383,
+        sha256="ec2df62732614e57411cdcf32a23ffdf28910380d03139ee0f4fcbe91eb8c912",
+        md5_prefix="01ec64",
+    ),
+    WeightsFile(
+        "fastsam-x",
+        "FastSAM-x.pt",
+        "FastSAM-x (YOLOv8x-seg, the default FastSAM model)",
+        f"{_FASTSAM_SRC}; direct copy: Hugging Face Space An-619/FastSAM",
+        url=_FASTSAM_X,
+        size=144943063,
+        sha256="c0be4e7ddbe4c15333d15a859c676d053c486d0a746a3be6a7a9790d52a9b6d7",
+    ),
+    WeightsFile(
+        "fastsam-s",
+        "FastSAM-s.pt",
+        "FastSAM-s (YOLOv8s-seg, small FastSAM model)",
+        _FASTSAM_SRC,
+        manual="open github.com/CASIA-IVA-Lab/FastSAM, section Model Checkpoints, download FastSAM-s "
+        "from its Google Drive link",
+    ),
     # --- descriptors (ISM matching) ---
-    WeightsFile("dinov2-vits14", "dinov2_vits14_pretrain.pth", "DINOv2 ViT-S/14 backbone",
-                _DINO + "dinov2_vits14/dinov2_vits14_pretrain.pth",
-                url=_DINO + "dinov2_vits14/dinov2_vits14_pretrain.pth", size=88283115,
-                sha256="b938bf1bc15cd2ec0feacfe3a1bb553fe8ea9ca46a7e1d8d00217f29aef60cd9"),
-    WeightsFile("dinov2-vitb14", "dinov2_vitb14_pretrain.pth", "DINOv2 ViT-B/14 backbone",
-                _DINO + "dinov2_vitb14/dinov2_vitb14_pretrain.pth",
-                url=_DINO + "dinov2_vitb14/dinov2_vitb14_pretrain.pth", size=346378731,
-                sha256="0b8b82f85de91b424aded121c7e1dcc2b7bc6d0adeea651bf73a13307fad8c73"),
-    WeightsFile("dinov2-vitl14", "dinov2_vitl14_pretrain.pth", "DINOv2 ViT-L/14 backbone (SAM-6D's descriptor)",
-                _DINO + "dinov2_vitl14/dinov2_vitl14_pretrain.pth",
-                url=_DINO + "dinov2_vitl14/dinov2_vitl14_pretrain.pth", size=1217586395,
-                sha256="d5383ea8f4877b2472eb973e0fd72d557c7da5d3611bd527ceeb1d7162cbf428"),
-    WeightsFile("dinov2-vitg14", "dinov2_vitg14_pretrain.pth", "DINOv2 ViT-g/14 backbone",
-                _DINO + "dinov2_vitg14/dinov2_vitg14_pretrain.pth",
-                url=_DINO + "dinov2_vitg14/dinov2_vitg14_pretrain.pth"),
+    WeightsFile(
+        "dinov2-vits14",
+        "dinov2_vits14_pretrain.pth",
+        "DINOv2 ViT-S/14 backbone",
+        _DINO + "dinov2_vits14/dinov2_vits14_pretrain.pth",
+        url=_DINO + "dinov2_vits14/dinov2_vits14_pretrain.pth",
+        size=88283115,
+        sha256="b938bf1bc15cd2ec0feacfe3a1bb553fe8ea9ca46a7e1d8d00217f29aef60cd9",
+    ),
+    WeightsFile(
+        "dinov2-vitb14",
+        "dinov2_vitb14_pretrain.pth",
+        "DINOv2 ViT-B/14 backbone",
+        _DINO + "dinov2_vitb14/dinov2_vitb14_pretrain.pth",
+        url=_DINO + "dinov2_vitb14/dinov2_vitb14_pretrain.pth",
+        size=346378731,
+        sha256="0b8b82f85de91b424aded121c7e1dcc2b7bc6d0adeea651bf73a13307fad8c73",
+    ),
+    WeightsFile(
+        "dinov2-vitl14",
+        "dinov2_vitl14_pretrain.pth",
+        "DINOv2 ViT-L/14 backbone (SAM-6D's descriptor)",
+        _DINO + "dinov2_vitl14/dinov2_vitl14_pretrain.pth",
+        url=_DINO + "dinov2_vitl14/dinov2_vitl14_pretrain.pth",
+        size=1217586395,
+        sha256="d5383ea8f4877b2472eb973e0fd72d557c7da5d3611bd527ceeb1d7162cbf428",
+    ),
+    WeightsFile(
+        "dinov2-vitg14",
+        "dinov2_vitg14_pretrain.pth",
+        "DINOv2 ViT-g/14 backbone",
+        _DINO + "dinov2_vitg14/dinov2_vitg14_pretrain.pth",
+        url=_DINO + "dinov2_vitg14/dinov2_vitg14_pretrain.pth",
+    ),
     # --- pose estimation model ---
-    WeightsFile("sam6d-pem", "sam-6d-pem-base.pth",
-                "SAM-6D pose estimation model (ViT-B backbone, 462 tensors, 108M parameters)",
-                "Google Drive file id 1joW9IvwsaRJYxoUmGo68dBVg-HcFNyI7, linked from github.com/JiehongLin/SAM-6D "
-                "(Pose_Estimation_Model/download_sam6d-pem.py fetches it with gdown)",
-                manual="open https://drive.google.com/file/d/1joW9IvwsaRJYxoUmGo68dBVg-HcFNyI7 in a browser "
-                       "(or run `gdown 1joW9IvwsaRJYxoUmGo68dBVg-HcFNyI7`) and save it as sam-6d-pem-base.pth"),
-    WeightsFile("mae-vit-base", "mae_pretrain_vit_base.pth",
-                "MAE ViT-B/16 pre-training weights (initialisation for training the PEM only)",
-                "https://dl.fbaipublicfiles.com/mae/pretrain/mae_pretrain_vit_base.pth",
-                url="https://dl.fbaipublicfiles.com/mae/pretrain/mae_pretrain_vit_base.pth"),
+    WeightsFile(
+        "sam6d-pem",
+        "sam-6d-pem-base.pth",
+        "SAM-6D pose estimation model (ViT-B backbone, 462 tensors, 108M parameters)",
+        "Google Drive file id 1joW9IvwsaRJYxoUmGo68dBVg-HcFNyI7, linked from github.com/JiehongLin/SAM-6D "
+        "(Pose_Estimation_Model/download_sam6d-pem.py fetches it with gdown)",
+        manual="open https://drive.google.com/file/d/1joW9IvwsaRJYxoUmGo68dBVg-HcFNyI7 in a browser "
+        "(or run `gdown 1joW9IvwsaRJYxoUmGo68dBVg-HcFNyI7`) and save it as sam-6d-pem-base.pth",
+    ),
+    WeightsFile(
+        "mae-vit-base",
+        "mae_pretrain_vit_base.pth",
+        "MAE ViT-B/16 pre-training weights (initialisation for training the PEM only)",
+        "https://dl.fbaipublicfiles.com/mae/pretrain/mae_pretrain_vit_base.pth",
+        url="https://dl.fbaipublicfiles.com/mae/pretrain/mae_pretrain_vit_base.pth",
+    ),
 )
 
 _CHUNK = 1 << 20
@@ -142,18 +202,23 @@ def _lookup(name: str, registry: Mapping[str, WeightsFile] | None) -> WeightsFil
     return reg[name]
 
 
-def weights_path(name: str, directory: str | Path | None = None, *,
-                 registry: Mapping[str, WeightsFile] | None = None) -> Path:
+def weights_path(
+    name: str, directory: str | Path | None = None, *, registry: Mapping[str, WeightsFile] | None = None
+) -> Path:
     """Path of registered weights ``name``; raises :class:`WeightsMissing` if the file is not there."""
     entry = _lookup(name, registry)
     folder = weights_dir(directory)
     path = folder / entry.filename
     if not path.is_file():
-        how = (f"run `sam6d weights download {entry.name}`, or download it from {entry.source}"
-               if entry.url else f"download it from {entry.source}")
+        how = (
+            f"run `sam6d weights download {entry.name}`, or download it from {entry.source}"
+            if entry.url
+            else f"download it from {entry.source}"
+        )
         raise WeightsMissing(
             f"{entry.description}: file '{entry.filename}' not found in {folder}. To get it, {how} and put it "
-            f"there (or pass weights_dir=..., --weights-dir, or set SAM6D_WEIGHTS).")
+            f"there (or pass weights_dir=..., --weights-dir, or set SAM6D_WEIGHTS)."
+        )
     return path
 
 
@@ -167,9 +232,11 @@ def resolve_weights(name: str, explicit: str | Path | None = None, directory: st
     path = Path(explicit).expanduser()
     if not path.is_file():
         entry = _lookup(name, None)
-        raise WeightsMissing(f"{entry.description}: checkpoint '{path}' not found; pass an existing file, or none "
-                             f"to use '{entry.filename}' from the weights directory (`sam6d weights download "
-                             f"{entry.name}`; published at {entry.source})")
+        raise WeightsMissing(
+            f"{entry.description}: checkpoint '{path}' not found; pass an existing file, or none "
+            f"to use '{entry.filename}' from the weights directory (`sam6d weights download "
+            f"{entry.name}`; published at {entry.source})"
+        )
     return path
 
 
@@ -185,7 +252,7 @@ def file_key(path: str | Path) -> str:
 class WeightsStatus:
     name: str
     path: Path
-    status: str        # "ok" | "missing" | "size mismatch" | "checksum mismatch" | "unverifiable"
+    status: str  # "ok" | "missing" | "size mismatch" | "checksum mismatch" | "unverifiable"
     detail: str = ""
 
     @property
@@ -220,19 +287,24 @@ def _check(entry: WeightsFile, path: Path, expected_size: int | None = None) -> 
         return WeightsStatus(entry.name, path, "checksum mismatch", f"expected sha256 {entry.sha256}, got {sha}")
     # md5 is computed whenever md5_prefix is set
     if entry.md5_prefix is not None and not cast(str, md5).startswith(entry.md5_prefix.lower()):
-        return WeightsStatus(entry.name, path, "checksum mismatch",
-                             f"expected md5 starting {entry.md5_prefix}, got {md5}")
+        return WeightsStatus(
+            entry.name, path, "checksum mismatch", f"expected md5 starting {entry.md5_prefix}, got {md5}"
+        )
     what = "sha256" if entry.sha256 is not None else f"md5 prefix {entry.md5_prefix} (partial check)"
     return WeightsStatus(entry.name, path, "ok", f"{got} bytes, {what} matches")
 
 
-def verify(names: Iterable[str] | None = None, directory: str | Path | None = None, *,
-           registry: Mapping[str, WeightsFile] | None = None) -> dict[str, WeightsStatus]:
+def verify(
+    names: Iterable[str] | None = None,
+    directory: str | Path | None = None,
+    *,
+    registry: Mapping[str, WeightsFile] | None = None,
+) -> dict[str, WeightsStatus]:
     """Per-file status of ``names`` (default: every registered file) in the weights directory."""
     reg = REGISTRY if registry is None else registry
     folder = weights_dir(directory)
     out = {}
-    for name in (list(names) if names else list(reg)):
+    for name in list(names) if names else list(reg):
         entry = _lookup(name, reg)
         out[name] = _check(entry, folder / entry.filename)
     return out
@@ -255,26 +327,30 @@ def _transfer(entry: WeightsFile, part: Path, opener: Callable, progress: bool) 
         part.unlink()
         have = 0
     if entry.size is not None and have == entry.size:
-        return entry.size                                    # complete .part from an earlier run
-    assert entry.url is not None        # download() refuses entries without a url before getting here
+        return entry.size  # complete .part from an earlier run
+    assert entry.url is not None  # download() refuses entries without a url before getting here
     req = urllib.request.Request(entry.url, headers={"User-Agent": "sam6d-weights"})
     if have:
         req.add_header("Range", f"bytes={have}-")
     try:
         resp = opener(req)
     except urllib.error.HTTPError as exc:
-        if exc.code == 416 and have:                          # .part already holds the whole file
+        if exc.code == 416 and have:  # .part already holds the whole file
             m = re.search(r"/(\d+)", exc.headers.get("Content-Range", "") or "")
             if m and int(m.group(1)) == have:
                 return have
-            part.unlink()                                     # unusable .part: start over once
+            part.unlink()  # unusable .part: start over once
             return _transfer(entry, part, opener, progress)
-        raise WeightsDownloadError(f"downloading {entry.filename} from {entry.url} failed: HTTP {exc.code} "
-                                   f"{exc.reason}; try again later or fetch it by hand from {entry.source}") from exc
+        raise WeightsDownloadError(
+            f"downloading {entry.filename} from {entry.url} failed: HTTP {exc.code} "
+            f"{exc.reason}; try again later or fetch it by hand from {entry.source}"
+        ) from exc
     except (urllib.error.URLError, OSError) as exc:
         reason = getattr(exc, "reason", exc)
-        raise WeightsDownloadError(f"cannot reach {entry.url} for {entry.filename} ({reason}); check the "
-                                   f"network or fetch it by hand from {entry.source}") from exc
+        raise WeightsDownloadError(
+            f"cannot reach {entry.url} for {entry.filename} ({reason}); check the "
+            f"network or fetch it by hand from {entry.source}"
+        ) from exc
     with resp:
         status = getattr(resp, "status", None) or resp.getcode()
         total = None
@@ -283,16 +359,25 @@ def _transfer(entry: WeightsFile, part: Path, opener: Callable, progress: bool) 
             if not m or int(m.group(1)) != have:
                 raise WeightsDownloadError(
                     f"downloading {entry.filename}: server answered the resume request at byte {have} with "
-                    f"Content-Range '{resp.headers.get('Content-Range')}'; delete {part} and try again")
+                    f"Content-Range '{resp.headers.get('Content-Range')}'; delete {part} and try again"
+                )
             total = int(m.group(3)) if m.group(3) != "*" else None
             mode = "ab"
-        else:                                                 # 200: Range ignored (or fresh start)
+        else:  # 200: Range ignored (or fresh start)
             have, mode = 0, "wb"
             length = resp.headers.get("Content-Length")
             total = int(length) if length and length.isdigit() else None
         expected = entry.size if entry.size is not None else total
-        bar = tqdm(total=expected, initial=have, unit="B", unit_scale=True, unit_divisor=1024,
-                   desc=entry.filename, disable=not progress, leave=False)
+        bar = tqdm(
+            total=expected,
+            initial=have,
+            unit="B",
+            unit_scale=True,
+            unit_divisor=1024,
+            desc=entry.filename,
+            disable=not progress,
+            leave=False,
+        )
         try:
             with open(part, mode) as f:
                 while True:
@@ -305,7 +390,8 @@ def _transfer(entry: WeightsFile, part: Path, opener: Callable, progress: bool) 
                     except OSError as exc:
                         raise WeightsDownloadError(
                             f"downloading {entry.filename} stopped ({exc}); run the download again to resume "
-                            f"from {part}") from exc
+                            f"from {part}"
+                        ) from exc
                     if not block:
                         break
                     f.write(block)
@@ -317,8 +403,14 @@ def _transfer(entry: WeightsFile, part: Path, opener: Callable, progress: bool) 
     return total
 
 
-def download(names: Iterable[str] | str, directory: str | Path | None = None, *, progress: bool = True,
-             opener: Callable | None = None, registry: Mapping[str, WeightsFile] | None = None) -> dict[str, Path]:
+def download(
+    names: Iterable[str] | str,
+    directory: str | Path | None = None,
+    *,
+    progress: bool = True,
+    opener: Callable | None = None,
+    registry: Mapping[str, WeightsFile] | None = None,
+) -> dict[str, Path]:
     """Fetch registered weights into the weights directory; returns ``{name: path}``.
 
     Files already there that pass :func:`verify` are skipped. Each transfer goes to ``<file>.part``
@@ -330,7 +422,7 @@ def download(names: Iterable[str] | str, directory: str | Path | None = None, *,
     names = [names] if isinstance(names, str) else list(names)
     if not names:
         raise InputError("no weights named; pick names from `sam6d weights list`")
-    entries = [_lookup(n, registry) for n in names]            # fail on a typo before fetching anything
+    entries = [_lookup(n, registry) for n in names]  # fail on a typo before fetching anything
     folder = weights_dir(directory)
     opener = opener or _default_opener
     out = {}
@@ -345,7 +437,8 @@ def download(names: Iterable[str] | str, directory: str | Path | None = None, *,
         if entry.url is None:
             raise WeightsNotDownloadable(
                 f"{entry.filename} ({entry.description}) has no direct download URL: {entry.manual or entry.source}"
-                f", then put it in {folder} (or pass --dir / set SAM6D_WEIGHTS)")
+                f", then put it in {folder} (or pass --dir / set SAM6D_WEIGHTS)"
+            )
         folder.mkdir(parents=True, exist_ok=True)
         part = final.with_name(final.name + ".part")
         total = _transfer(entry, part, opener, progress)
@@ -354,16 +447,21 @@ def download(names: Iterable[str] | str, directory: str | Path | None = None, *,
         if expected is not None and got < expected:
             raise WeightsDownloadError(
                 f"download of {entry.filename} was cut short: expected {expected} bytes, got {got}; run the "
-                f"download again to resume from {part}")
+                f"download again to resume from {part}"
+            )
         st = _check(entry, part, expected_size=expected)
         if st.status == "size mismatch":
             part.unlink()
-            raise WeightsDownloadError(f"download of {entry.filename} has the wrong size: {st.detail}; "
-                                       f"the partial file was deleted, run the download again")
+            raise WeightsDownloadError(
+                f"download of {entry.filename} has the wrong size: {st.detail}; "
+                f"the partial file was deleted, run the download again"
+            )
         if st.status == "checksum mismatch":
             part.unlink()
-            raise WeightsChecksumError(f"download of {entry.filename} is corrupted: {st.detail}; the partial "
-                                       f"file was deleted, run the download again")
+            raise WeightsChecksumError(
+                f"download of {entry.filename} is corrupted: {st.detail}; the partial "
+                f"file was deleted, run the download again"
+            )
         os.replace(part, final)
         out[entry.name] = final
     return out
@@ -380,8 +478,7 @@ def _human(n: float | None) -> str:
     return ""  # pragma: no cover
 
 
-def describe(directory: str | Path | None = None, *,
-             registry: Mapping[str, WeightsFile] | None = None) -> list[str]:
+def describe(directory: str | Path | None = None, *, registry: Mapping[str, WeightsFile] | None = None) -> list[str]:
     """Lines of ``sam6d weights list``: every registered file, its size, checksum, source and presence."""
     reg = REGISTRY if registry is None else registry
     folder = weights_dir(directory)

@@ -1,4 +1,5 @@
 """BOP dataset reader: round trip of a tiny hand-written BOP dataset (mm on disk, metres in memory)."""
+
 from __future__ import annotations
 
 import json
@@ -16,9 +17,11 @@ def tiny(tmp_path_factory):
     from sam6d.data.demo_scene import DemoSceneConfig, make_demo_images, write_bop_scene
     from sam6d.io.atomic import atomic_save_png
     from sam6d.io.images import write_depth_png, write_rgb
+
     root = tmp_path_factory.mktemp("bop") / "tiny"
-    objs, ims = make_demo_images(DemoSceneConfig(n_images=2, width=160, height=120, fx=143, fy=143,
-                                                 n_distractors=1, instances=(1, 1, 2)))
+    objs, ims = make_demo_images(
+        DemoSceneConfig(n_images=2, width=160, height=120, fx=143, fy=143, n_distractors=1, instances=(1, 1, 2))
+    )
     scene = write_bop_scene(root, objs, ims)
     # image 1: jpg colour and depth at depth_scale 0.1 (PNG value = mm / 0.1)
     (scene / "rgb" / "000001.png").unlink()
@@ -31,7 +34,7 @@ def tiny(tmp_path_factory):
     mask = np.zeros((120, 160), np.uint8)
     mask[10:20, 30:50] = 255
     atomic_save_png(scene / "mask_visib" / "000000_000001.png", mask)
-    (scene / "mask_visib" / "000000_000000.png").unlink()      # and none for image 0, gt 0
+    (scene / "mask_visib" / "000000_000000.png").unlink()  # and none for image 0, gt 0
     # image 1, gt 0 is barely visible: excluded from the gt-derived targets
     info = json.loads((scene / "scene_gt_info.json").read_text())
     info["1"][0]["visib_fract"] = 0.05
@@ -40,9 +43,14 @@ def tiny(tmp_path_factory):
     mi["2"]["symmetries_discrete"] = [[-1, 0, 0, 0, 0, -1, 0, 10, 0, 0, 1, 0, 0, 0, 0, 1]]
     mi["2"]["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 5]}]
     (root / "models" / "models_info.json").write_text(json.dumps(mi))
-    (root / "test_targets_bop19.json").write_text(json.dumps(
-        [{"scene_id": 0, "im_id": 1, "obj_id": 2, "inst_count": 1},
-         {"scene_id": 0, "im_id": 0, "obj_id": 1, "inst_count": 2}]))
+    (root / "test_targets_bop19.json").write_text(
+        json.dumps(
+            [
+                {"scene_id": 0, "im_id": 1, "obj_id": 2, "inst_count": 1},
+                {"scene_id": 0, "im_id": 0, "obj_id": 1, "inst_count": 2},
+            ]
+        )
+    )
     return root, objs, ims
 
 
@@ -57,14 +65,14 @@ def test_cameras_gt_and_depth_round_trip(tiny):
         assert len(im.gt) == len(ims[i].gt) == 3
         for g, ref in zip(im.gt, ims[i].gt):
             assert g.obj_id == ref.obj_id and g.gt_index == ref.gt_index
-            np.testing.assert_allclose(g.t, ref.t, atol=1e-6)          # written in mm, read in metres
+            np.testing.assert_allclose(g.t, ref.t, atol=1e-6)  # written in mm, read in metres
             np.testing.assert_allclose(g.R, ref.R, atol=1e-6)
         d = im.depth()
         assert d.dtype == np.float32 and d.shape == (120, 160)
-        np.testing.assert_allclose(d, ims[i].depth, atol=1e-6)        # 1 mm data, either depth_scale
+        np.testing.assert_allclose(d, ims[i].depth, atol=1e-6)  # 1 mm data, either depth_scale
     im1 = ds.image(0, 1)
     assert im1.depth_scale == 0.1 and im1.rgb_path.suffix == ".jpg"
-    assert np.abs(im1.rgb().astype(int) - ims[1].rgb).mean() < 4      # jpeg loss only
+    assert np.abs(im1.rgb().astype(int) - ims[1].rgb).mean() < 4  # jpeg loss only
     obs = im1.observation()
     assert (obs.scene_id, obs.image_id) == (0, 1) and obs.rgb.shape == (120, 160, 3)
     g = ds.image(0, 0).gt[0]
@@ -84,7 +92,7 @@ def test_models_info_symmetries_and_meshes(tiny):
     ds = BopDataset(root)
     assert sorted(ds.models) == [1, 2, 3]
     info = ds.models[2]
-    assert info.diameter == pytest.approx(objs[1].diameter, rel=1e-6)   # mm in the file, metres here
+    assert info.diameter == pytest.approx(objs[1].diameter, rel=1e-6)  # mm in the file, metres here
     assert len(info.symmetries_discrete) == 1
     np.testing.assert_allclose(info.symmetries_discrete[0][:3, 3], [0, 0.01, 0])
     np.testing.assert_allclose(info.symmetries_discrete[0][:3, :3], np.diag([-1, -1, 1]))
@@ -94,7 +102,7 @@ def test_models_info_symmetries_and_meshes(tiny):
     m = ds.object_model(2)
     assert m.object_id == 2
     np.testing.assert_allclose(m.vertices, objs[1].vertices, atol=1e-6)
-    assert ds.object_model(2, eval=True) is m                           # no models_eval/: same mesh
+    assert ds.object_model(2, eval=True) is m  # no models_eval/: same mesh
 
 
 def test_targets_file_and_from_gt(tiny, tmp_path):
@@ -165,6 +173,7 @@ def test_camera_entries_and_masks_are_checked(tiny, tmp_path):
 
 def test_write_targets_is_the_readers_gt_targets(tiny, tmp_path):
     from sam6d.data.bop_writer import write_targets
+
     copy = tmp_path / "tiny"
     shutil.copytree(tiny[0], copy)
     write_targets(copy)

@@ -1,4 +1,5 @@
 """Known-answer tests of the BOP pose errors: symmetries, MSSD, MSPD, VSD."""
+
 from __future__ import annotations
 
 from types import SimpleNamespace
@@ -22,8 +23,20 @@ def box_model(ext=(0.10, 0.06, 0.02), object_id: int = 1) -> ObjectModel:
     """Axis-aligned box centred at the origin (8 vertices, 12 outward triangles)."""
     a, b, c = (e / 2 for e in ext)
     v = np.array([[x, y, z] for x in (-a, a) for y in (-b, b) for z in (-c, c)])
-    f = [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-         [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]
+    f = [
+        [0, 1, 3],
+        [0, 3, 2],
+        [4, 6, 7],
+        [4, 7, 5],
+        [0, 4, 5],
+        [0, 5, 1],
+        [2, 3, 7],
+        [2, 7, 6],
+        [0, 2, 6],
+        [0, 6, 4],
+        [1, 5, 7],
+        [1, 7, 3],
+    ]
     return ObjectModel(v, np.array(f), object_id=object_id)
 
 
@@ -38,18 +51,20 @@ def test_symmetry_transforms_discrete_and_continuous():
     T[:3, :3] = rz(180)
     disc = symmetry_transforms(SimpleNamespace(symmetries_discrete=[T], symmetries_continuous=[]))
     assert disc.shape == (2, 4, 4) and np.allclose(disc[0], np.eye(4)) and np.allclose(disc[1], T)
-    info = SimpleNamespace(symmetries_discrete=[T],
-                           symmetries_continuous=[{"axis": [0, 0, 1], "offset": [0.0, 0.0, 0.0]}])
+    info = SimpleNamespace(
+        symmetries_discrete=[T], symmetries_continuous=[{"axis": [0, 0, 1], "offset": [0.0, 0.0, 0.0]}]
+    )
     syms = symmetry_transforms(info, max_disc_step=0.01)
     n = continuous_steps(0.01)
     assert n == 315 and syms.shape == (2 * n, 4, 4) and np.allclose(syms[0], np.eye(4))
     # neighbouring continuous samples move a point at radius d/2 by <= 0.01 d
-    p = np.array([0.5, 0.0, 0.0])            # diameter 1
+    p = np.array([0.5, 0.0, 0.0])  # diameter 1
     moved = np.linalg.norm(syms[2, :3, :3] @ p - syms[0, :3, :3] @ p)
     assert 0.009 < moved <= 0.01
     # offset axis: a rotation about the axis through (1, 0, 0) keeps that point fixed
-    off = symmetry_transforms(SimpleNamespace(symmetries_discrete=[], symmetries_continuous=[
-        {"axis": [0, 0, 1], "offset": [1.0, 0.0, 0.0]}]))
+    off = symmetry_transforms(
+        SimpleNamespace(symmetries_discrete=[], symmetries_continuous=[{"axis": [0, 0, 1], "offset": [1.0, 0.0, 0.0]}])
+    )
     assert np.allclose(off[:, :3, :3] @ [1.0, 0, 0] + off[:, :3, 3], [1.0, 0, 0])
     bad = np.eye(4)
     bad[0, 0] = 2
@@ -74,7 +89,7 @@ def test_mssd_mspd_identity_and_translation():
 
 
 def test_discrete_symmetry_makes_flipped_box_correct():
-    m = box_model()                  # 0.10 x 0.06 x 0.02: symmetric under 180 deg about z
+    m = box_model()  # 0.10 x 0.06 x 0.02: symmetric under 180 deg about z
     T = np.eye(4)
     T[:3, :3] = rz(180)
     syms = symmetry_transforms(SimpleNamespace(symmetries_discrete=[T], symmetries_continuous=[]))
@@ -89,8 +104,9 @@ def test_discrete_symmetry_makes_flipped_box_correct():
 def test_continuous_symmetry_cylinder():
     ang = np.linspace(0, 2 * np.pi, 400, endpoint=False)
     r, h = 0.04, 0.1
-    pts = np.concatenate([np.stack([r * np.cos(ang), r * np.sin(ang), np.full_like(ang, z)], 1)
-                          for z in (-h / 2, h / 2)])
+    pts = np.concatenate(
+        [np.stack([r * np.cos(ang), r * np.sin(ang), np.full_like(ang, z)], 1) for z in (-h / 2, h / 2)]
+    )
     diameter = np.hypot(2 * r, h)
     info = SimpleNamespace(symmetries_discrete=[], symmetries_continuous=[{"axis": [0, 0, 1], "offset": [0, 0, 0]}])
     syms = symmetry_transforms(info, 0.01)
@@ -123,18 +139,20 @@ def test_matrix_versions_match_pairwise():
 @pytest.fixture(scope="module")
 def renderer():
     from sam6d.render import make_renderer
+
     return make_renderer("auto")
 
 
 def test_vsd_perfect_and_shifted(renderer):
     from sam6d.render import render_views
+
     m = box_model((0.10, 0.10, 0.02))
     d = m.diameter
     R, t = np.eye(3), np.array([0.0, 0.0, 0.5])
     depth = render_views(renderer, m, R, t, K, 160, 120).depth[0]
     assert (depth > 0).sum() > 1000
     assert np.all(vsd_error(R, t, R, t, depth, K, m, d, VSD_TAUS, renderer=renderer) == 0)
-    for dz in (0.6 * d, -0.6 * d):        # behind / in front by more than the largest tau
+    for dz in (0.6 * d, -0.6 * d):  # behind / in front by more than the largest tau
         e = vsd_error(R, t + [0, 0, dz], R, t, depth, K, m, d, VSD_TAUS, renderer=renderer)
         assert np.all(e == 1.0), (dz, e)
     # behind by 0.25 d: taus <= 0.25 see every overlapping pixel as wrong; larger taus only the
@@ -149,10 +167,11 @@ def test_vsd_perfect_and_shifted(renderer):
 
 def test_vsd_occluded_gt_ignores_hidden_part(renderer):
     from sam6d.render import render_views
+
     m = box_model((0.10, 0.10, 0.02))
     R, t = np.eye(3), np.array([0.0, 0.0, 0.5])
     depth = render_views(renderer, m, R, t, K, 160, 120).depth[0].copy()
-    depth[:, :80][depth[:, :80] > 0] = 0.3          # an occluder covers the left half
+    depth[:, :80][depth[:, :80] > 0] = 0.3  # an occluder covers the left half
     # an estimate shifted right by 0.05 m mostly overlaps the hidden half: still not perfect
     e_occ = vsd_error(R, t, R, t, depth, K, m, m.diameter, [0.1], renderer=renderer)
     assert e_occ[0] == 0.0

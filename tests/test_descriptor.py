@@ -1,4 +1,5 @@
 """Hand-crafted descriptor, crop helper and describe_* preprocessing."""
+
 from __future__ import annotations
 
 import cv2
@@ -54,7 +55,7 @@ def _scene(obj, angle: float, scale: float, gain: float, seed: int):
     A[:, 2] += (160 - S / 2, 120 - S / 2)
     wim = cv2.warpAffine(im, A, (320, 240), flags=cv2.INTER_LINEAR).astype(np.float32)
     wm = cv2.warpAffine(m.astype(np.uint8), A, (320, 240), flags=cv2.INTER_NEAREST).astype(bool)
-    bg = (rng.uniform(60, 180, 3) + cv2.GaussianBlur(rng.normal(0, 40, (240, 320, 3)).astype(np.float32), (0, 0), 5))
+    bg = rng.uniform(60, 180, 3) + cv2.GaussianBlur(rng.normal(0, 40, (240, 320, 3)).astype(np.float32), (0, 0), 5)
     rgb = np.where(wm[..., None], wim * gain, bg).clip(0, 255).astype(np.uint8)
     prop = cv2.dilate(wm.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     return rgb, prop
@@ -94,8 +95,14 @@ def test_determinism_and_empty(desc):
 def test_rotated_scaled_object_matches_itself(desc):
     objs = _objects()
     T = describe_templates(desc, np.stack([o[0] for o in objs]), np.stack([o[1] for o in objs]))
-    cases = [(0, 90, 1.0, 1.0), (0, 37, 0.6, 0.8), (1, 45, 0.8, 1.15), (1, 200, 1.2, 0.9),
-             (2, 120, 0.7, 0.85), (2, 15, 1.1, 1.1)]
+    cases = [
+        (0, 90, 1.0, 1.0),
+        (0, 37, 0.6, 0.8),
+        (1, 45, 0.8, 1.15),
+        (1, 200, 1.2, 0.9),
+        (2, 120, 0.7, 0.85),
+        (2, 15, 1.1, 1.1),
+    ]
     q = []
     for k, (o, ang, sc, gain) in enumerate(cases):
         rgb, prop = _scene(objs[o], ang, sc, gain, seed=k)
@@ -132,8 +139,9 @@ def test_crop_resize_pad_bilinear_and_normalisation():
     out = crop_resize_pad(img, torch.tensor([[10, 10, 50, 20]]), 224, "bilinear")
     assert out.shape == (1, 1, 224, 224)
     rows = torch.nonzero(out[0, 0].sum(1) > 0).flatten()
-    assert (rows.min().item() == 84 and rows.max().item() == 139
-            and torch.allclose(out[0, 0, 84:140], torch.ones(56, 224)))
+    assert (
+        rows.min().item() == 84 and rows.max().item() == 139 and torch.allclose(out[0, 0, 84:140], torch.ones(56, 224))
+    )
     near = crop_resize_pad(img.repeat(2, 1, 1, 1), torch.tensor([[10, 10, 50, 20], [0, 0, 100, 50]]), 224, "nearest")
     # official nearest quirk (Official: ISM/utils/bbox_utils.py:CropResizePad): float32 reciprocal
     # scale gives a 223 x 55 resize, padded
@@ -157,6 +165,7 @@ def _two_pass_prepare_crops(images, masks, boxes, size=224, mode="bilinear"):
 @pytest.mark.parametrize("mode", ["nearest", "bilinear"])
 def test_prepare_crops_one_pass_equals_two_passes(mode):
     from sam6d.description.describe import prepare_crops
+
     g = torch.Generator().manual_seed(0)
     n, H, W = 6, 97, 131
     for shared, dtype, size in ((True, torch.float32, 224), (False, torch.float32, 56), (True, torch.float64, 56)):
@@ -175,6 +184,7 @@ def test_prepare_crops_one_pass_equals_two_passes(mode):
 def test_describe_chunks_by_the_descriptors_config(desc):
     """No chunk given: crops reach the descriptor config.chunk at a time (else 16)."""
     from types import SimpleNamespace
+
     calls = []
 
     def spy(crops, masks):

@@ -1,4 +1,5 @@
 """DINOv2 descriptor: official checkpoint layout, strict loading, pos-embed resampling, forward semantics."""
+
 from __future__ import annotations
 
 import subprocess
@@ -82,14 +83,20 @@ def _reference_forward(sd: dict, x: torch.Tensor, heads: int):
     for i in range(depth):
         b = f"blocks.{i}."
         h = F.layer_norm(t, (D,), sd[b + "norm1.weight"], sd[b + "norm1.bias"], 1e-6)
-        q, k, v = F.linear(h, sd[b + "attn.qkv.weight"], sd[b + "attn.qkv.bias"]).reshape(
-            n, L, 3, heads, D // heads).permute(2, 0, 3, 1, 4)
+        q, k, v = (
+            F.linear(h, sd[b + "attn.qkv.weight"], sd[b + "attn.qkv.bias"])
+            .reshape(n, L, 3, heads, D // heads)
+            .permute(2, 0, 3, 1, 4)
+        )
         a = ((q @ k.transpose(-2, -1)) * (D // heads) ** -0.5).softmax(-1) @ v
         a = F.linear(a.transpose(1, 2).reshape(n, L, D), sd[b + "attn.proj.weight"], sd[b + "attn.proj.bias"])
         t = t + sd[b + "ls1.gamma"] * a
         h = F.layer_norm(t, (D,), sd[b + "norm2.weight"], sd[b + "norm2.bias"], 1e-6)
-        h = F.linear(F.gelu(F.linear(h, sd[b + "mlp.fc1.weight"], sd[b + "mlp.fc1.bias"])),
-                     sd[b + "mlp.fc2.weight"], sd[b + "mlp.fc2.bias"])
+        h = F.linear(
+            F.gelu(F.linear(h, sd[b + "mlp.fc1.weight"], sd[b + "mlp.fc1.bias"])),
+            sd[b + "mlp.fc2.weight"],
+            sd[b + "mlp.fc2.bias"],
+        )
         t = t + sd[b + "ls2.gamma"] * h
     t = F.layer_norm(t, (D,), sd["norm.weight"], sd["norm.bias"], 1e-6)
     return t[:, 0], t[:, 1:]
@@ -100,7 +107,7 @@ def _crops(n: int = 2, seed: int = 1):
     g = torch.Generator().manual_seed(seed)
     img = F.interpolate(torch.rand(n, 3, 14, 14, generator=g), size=(224, 224), mode="bilinear", align_corners=False)
     yy, xx = torch.meshgrid(torch.arange(224.0), torch.arange(224.0), indexing="ij")
-    shapes = [((yy - 100) ** 2 + (xx - 120) ** 2 < 80 ** 2).float(), (xx < 112).float()]
+    shapes = [((yy - 100) ** 2 + (xx - 120) ** 2 < 80**2).float(), (xx < 112).float()]
     masks = torch.stack([shapes[i % 2] for i in range(n)])
     return img * masks[:, None], masks
 
@@ -122,7 +129,7 @@ def out2(vits):
 
 
 def test_official_layout_matches_key_lists():
-    assert official_layout("vitl14") == _tsv()                      # order and shapes, 343 tensors
+    assert official_layout("vitl14") == _tsv()  # order and shapes, 343 tensors
     assert list(official_layout("vitl14")) == list(_tsv())
     assert official_layout("vits14") == _vits_layout_from_tsv()
     g = official_layout("vitg14")
@@ -155,12 +162,12 @@ def test_matches_independent_reference(vits, out2):
     sd, _, desc = vits
     crops, masks = _crops(2)
     out = out2
-    x = (crops - MEAN) / STD * masks[:, None]        # official: normalise, multiply by the mask
+    x = (crops - MEAN) / STD * masks[:, None]  # official: normalise, multiply by the mask
     cls, patch = _reference_forward(sd, x, heads=6)
     assert torch.allclose(out.global_, F.normalize(cls, dim=-1), atol=1e-4)
     ref_p = F.normalize(patch * out.patch_valid[..., None], dim=-1)
     assert torch.allclose(out.patches, ref_p, atol=1e-4)
-    cls_t, patch_t = desc.tokens(desc.normalize(crops[:1], masks[:1]))    # raw x_norm_* tokens
+    cls_t, patch_t = desc.tokens(desc.normalize(crops[:1], masks[:1]))  # raw x_norm_* tokens
     assert torch.allclose(cls_t, cls[:1], atol=1e-4) and torch.allclose(patch_t, patch[:1], atol=1e-4)
 
 
@@ -191,14 +198,14 @@ def test_pos_embed_interpolation_37_to_16(vits):
     assert pe.shape == (1, 1370, 384)
     out = interpolate_pos_embed(pe, 16)
     assert out.shape == (1, 257, 384)
-    assert torch.equal(out[:, 0], pe[:, 0])                          # cls position untouched
-    W = _cubic_resample_1d(37, 16, (16 + 0.1) / 37)                  # the official scale factor
+    assert torch.equal(out[:, 0], pe[:, 0])  # cls position untouched
+    W = _cubic_resample_1d(37, 16, (16 + 0.1) / 37)  # the official scale factor
     grid = pe[0, 1:].double().numpy().reshape(37, 37, 384)
     ref = np.einsum("ai,bj,ijc->abc", W, W, grid).reshape(256, 384)
     assert np.allclose(out[0, 1:].double().numpy(), ref, atol=1e-5)
     # what the model holds after loading the 518-px checkpoint
     assert torch.allclose(desc.model.pos_embed.detach(), out, atol=0)
-    assert torch.equal(interpolate_pos_embed(out, 16), out)          # already 16x16: unchanged
+    assert torch.equal(interpolate_pos_embed(out, 16), out)  # already 16x16: unchanged
     assert torch.equal(convert_official_state_dict({"pos_embed": out})["pos_embed"], out)
 
 
@@ -213,7 +220,7 @@ def test_bad_checkpoints_name_the_keys(vits, tmp_path):
     with pytest.raises(InputError, match="blocks.3.ls1.gamma") as e:
         Dinov2Descriptor(Dinov2Config(arch="vits14", weights=str(p)))
     assert "blocks.0.attn.extra_scale" in str(e.value) and "bad.pth" in str(e.value)
-    with pytest.raises(InputError, match=r"arch='vits14'"):          # ViT-S file, ViT-B model
+    with pytest.raises(InputError, match=r"arch='vits14'"):  # ViT-S file, ViT-B model
         Dinov2Descriptor(Dinov2Config(arch="vitb14", weights=str(path)))
     resized = dict(sd, **{"blocks.2.mlp.fc1.weight": torch.zeros(10, 384)})
     with pytest.raises(InputError, match=r"blocks.2.mlp.fc1.weight \(model \(1536, 384\), file \(10, 384\)\)"):
@@ -258,8 +265,8 @@ def test_background_is_zero_in_normalised_space(vits):
     assert torch.allclose(x, (crops - MEAN) / STD * masks[:, None], atol=1e-6)
     soft = masks * 0.8
     sdesc = Dinov2Descriptor(Dinov2Config(arch="vits14", soft_masks=True), state_dict=sd)
-    image = crops / masks.clamp(min=1e-6)[:, None]                   # the uncropped image inside the mask
-    xs = sdesc.normalize(image * soft[:, None], soft)                 # official: normalised image x soft mask
+    image = crops / masks.clamp(min=1e-6)[:, None]  # the uncropped image inside the mask
+    xs = sdesc.normalize(image * soft[:, None], soft)  # official: normalised image x soft mask
     assert torch.allclose(xs, (image - MEAN) / STD * soft[:, None], atol=1e-5)
 
 
@@ -278,6 +285,7 @@ def test_bfloat16_autocast(vits, out2):
 def test_describe_round_trip(vits):
     from sam6d.description.describe import describe_crops, describe_templates
     from sam6d.matching.ism import appearance_scores, semantic_scores
+
     _, _, desc = vits
     rng = np.random.default_rng(0)
     rgb = np.zeros((120, 160, 3), np.uint8)
@@ -293,7 +301,7 @@ def test_describe_round_trip(vits):
     assert torch.allclose(q.global_[1:], t.global_, atol=1e-5) and torch.allclose(q.patches[1:], t.patches, atol=1e-5)
     sem = semantic_scores(q.global_, t.global_)
     assert sem.shape == (2, 1) and abs(float(sem[1, 0]) - 1) < 1e-4 and float(sem[0, 0]) < 1 - 1e-3
-    app = appearance_scores(q.patches, t.patches.expand(2, -1, -1))   # each query vs the template
+    app = appearance_scores(q.patches, t.patches.expand(2, -1, -1))  # each query vs the template
     assert app.shape == (2,) and abs(float(app[1]) - 1) < 1e-3 and float(app[0]) < float(app[1])
     none = describe_crops(desc, rgb, masks[:0])
     assert none.global_.shape == (0, 384)
@@ -317,8 +325,9 @@ def test_input_errors(vits):
 
 
 def test_timm_is_imported_lazily(monkeypatch):
-    code = ("import sys, sam6d, sam6d.description.dinov2, sam6d.config; "
-            "assert 'timm' not in sys.modules, 'timm imported'")
+    code = (
+        "import sys, sam6d, sam6d.description.dinov2, sam6d.config; assert 'timm' not in sys.modules, 'timm imported'"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
     monkeypatch.setitem(sys.modules, "timm", None)
     with pytest.raises(InputError, match=r"pip install 'sam6d\[dinov2\]'"):
@@ -346,14 +355,14 @@ def test_cache_key_follows_the_weights_and_output_settings(vits):
     other = dict(sd, **{"norm.bias": sd["norm.bias"] + 1})
     a = Dinov2Descriptor(Dinov2Config(arch="vits14"), state_dict=sd)
     b = Dinov2Descriptor(Dinov2Config(arch="vits14"), state_dict=other)
-    assert a.cache_key != b.cache_key                                # two in-memory weight sets
+    assert a.cache_key != b.cache_key  # two in-memory weight sets
     same = Dinov2Descriptor(Dinov2Config(arch="vits14", chunk=3), state_dict=sd)
-    assert same.cache_key == a.cache_key                             # chunk does not change outputs
+    assert same.cache_key == a.cache_key  # chunk does not change outputs
     assert Dinov2Descriptor(Dinov2Config(arch="vits14", precision="bfloat16"), state_dict=sd).cache_key != a.cache_key
     filed = Dinov2Descriptor(Dinov2Config(arch="vits14", weights=str(path), chunk=4, device="cpu"))
     assert filed.cache_key == desc.cache_key and str(path.resolve()) in desc.cache_key
     by_dir = Dinov2Descriptor(Dinov2Config(arch="vits14", weights_dir=str(path.parent)))
-    assert by_dir.cache_key == desc.cache_key                        # where the file was found does not matter
+    assert by_dir.cache_key == desc.cache_key  # where the file was found does not matter
     assert Dinov2Descriptor(Dinov2Config(arch="vits14", weights=str(path), soft_masks=True)).cache_key != desc.cache_key
 
 

@@ -1,4 +1,5 @@
 """FastSAM segmenter: checkpoints in the official layout (random weights), letterbox-correct masks, no network."""
+
 import importlib.util
 import os
 import socket
@@ -30,8 +31,10 @@ needs_ultralytics = pytest.mark.skipif(not HAVE_ULTRALYTICS, reason="needs sam6d
 @pytest.fixture(scope="module", autouse=True)
 def no_network():
     """Any connection or DNS lookup during these tests is an error."""
+
     def refuse(*args, **kwargs):
         raise AssertionError(f"network access attempted: {args[:2]}")
+
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(socket.socket, "connect", refuse)
         mp.setattr(socket, "create_connection", refuse)
@@ -42,12 +45,14 @@ def no_network():
 def _build(size: str, folder: Path):
     """An untrained YOLOv8{size}-seg with one class (FastSAM's layout), from ultralytics' bundled yaml."""
     import yaml
+
     ultralytics = _import_ultralytics()
     from ultralytics.nn.tasks import yaml_model_load
+
     d = yaml_model_load(f"yolov8{size}-seg.yaml")
     cfg = {k: d[k] for k in ("scales", "backbone", "head")}
     cfg["nc"] = 1
-    path = folder / f"yolov8{size}-seg.yaml"   # ultralytics reads the scale from the file name
+    path = folder / f"yolov8{size}-seg.yaml"  # ultralytics reads the scale from the file name
     path.write_text(yaml.safe_dump(cfg))
     return ultralytics.YOLO(str(path))
 
@@ -58,7 +63,7 @@ def fastsam_s(tmp_path_factory):
     if not HAVE_ULTRALYTICS:
         pytest.skip("needs sam6d[fastsam] (ultralytics)")
     path = tmp_path_factory.mktemp("fastsam") / "FastSAM-s.pt"
-    written = write_random_checkpoint(path, "FastSAM-s")   # YOLO.save: {"model": fp16 module, "date", ...}
+    written = write_random_checkpoint(path, "FastSAM-s")  # YOLO.save: {"model": fp16 module, "date", ...}
     return path, written
 
 
@@ -94,7 +99,7 @@ def _inside_box(masks: np.ndarray, boxes: np.ndarray, tol: float = 2.0) -> np.nd
 
 def _centroids(masks: np.ndarray) -> np.ndarray:
     """(N, 2) mean (x, y) of each mask's pixels."""
-    ys, xs = np.mgrid[:masks.shape[1], :masks.shape[2]]
+    ys, xs = np.mgrid[: masks.shape[1], : masks.shape[2]]
     n = np.maximum(masks.sum((1, 2)), 1)
     return np.stack([(masks * xs).sum((1, 2)) / n, (masks * ys).sum((1, 2)) / n], 1)
 
@@ -121,14 +126,14 @@ def test_fastsam_s_layout_and_strict_load(fastsam_s, segmenter):
     shapes = {k: tuple(v.shape) for k, v in written.items()}
     assert shapes["model.0.conv.weight"] == (32, 3, 3, 3)
     assert shapes["model.22.dfl.conv.weight"] == (1, 16, 1, 1)
-    for i in range(3):   # box (4 x 16 DFL bins), one class, 32 mask coefficients
+    for i in range(3):  # box (4 x 16 DFL bins), one class, 32 mask coefficients
         assert shapes[f"model.22.cv2.{i}.2.weight"][0] == 64
         assert shapes[f"model.22.cv3.{i}.2.weight"][0] == 1
         assert shapes[f"model.22.cv4.{i}.2.weight"][0] == 32
     assert shapes["model.22.proto.cv3.conv.weight"][0] == 32
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     assert isinstance(ckpt, dict) and isinstance(ckpt["model"], torch.nn.Module)
-    assert next(ckpt["model"].parameters()).dtype == torch.float16     # as ultralytics ships checkpoints
+    assert next(ckpt["model"].parameters()).dtype == torch.float16  # as ultralytics ships checkpoints
     stored = ckpt["model"].state_dict()
     assert set(stored) == set(written)
     for k, v in written.items():
@@ -179,8 +184,12 @@ def test_masks_aligned_like_ultralytics_retina_masks(fastsam_s, segmenter):
     assert np.median(err) < 1.0 and err.max() < 3.0
     # the official code: F.interpolate of the padded (256, 320) masks straight to (480, 640)
     assert raw.masks.data.shape[-2:] == (256, 320)
-    official = torch.nn.functional.interpolate(raw.masks.data[:, None].float(), size=(480, 640), mode="bilinear",
-                                               align_corners=False)[:, 0].numpy() > 0.5
+    official = (
+        torch.nn.functional.interpolate(
+            raw.masks.data[:, None].float(), size=(480, 640), mode="bilinear", align_corners=False
+        )[:, 0].numpy()
+        > 0.5
+    )
     raw_boxes = raw.boxes.xyxy.numpy()
     official = official[[int(np.flatnonzero(np.abs(raw_boxes - b).max(1) < 1e-3)[0]) for b in ours.boxes]]
     err_off = np.abs(_centroids(official) - c_ret).max(1)
@@ -193,10 +202,11 @@ def test_unletterbox_inverts_ultralytics_letterbox():
     """A mask letterboxed by ultralytics' own LetterBox comes back onto the original pixels."""
     _import_ultralytics()
     from ultralytics.data.augment import LetterBox
+
     for (h, w), imgsz in (((480, 640), 320), ((360, 640), 640), ((500, 375), 320), ((480, 640), 640)):
         full = np.zeros((h, w), np.uint8)
         cv2.ellipse(full, (w // 3, h // 2), (w // 6, h // 4), 20, 0, 360, 255, -1)
-        cv2.rectangle(full, (int(0.6 * w), int(0.7 * h)), (w - 1, h - 1), 255, -1)   # touches the corner
+        cv2.rectangle(full, (int(0.6 * w), int(0.7 * h)), (w - 1, h - 1), 255, -1)  # touches the corner
         lb = LetterBox((imgsz, imgsz), auto=True, stride=32)(image=np.repeat(full[..., None], 3, 2))[..., 0]
         assert max(lb.shape) == imgsz and lb.shape[0] % 32 == 0 and lb.shape[1] % 32 == 0
         back = unletterbox_masks(torch.from_numpy(lb > 127)[None], h, w)[0].numpy()
@@ -232,6 +242,7 @@ def test_channel_order_and_bfloat16(fastsam_s, segmenter, monkeypatch):
     def spy(source, **kw):
         seen.append(source.copy())
         return real(source, **kw)
+
     monkeypatch.setattr(segmenter.model, "predict", spy)
     segmenter(obs)
     assert np.array_equal(seen[-1], obs.rgb[..., ::-1])
@@ -265,14 +276,16 @@ def test_bad_config_and_bad_file(tmp_path):
 
 def test_missing_ultralytics_says_which_extra(tmp_path, monkeypatch):
     (tmp_path / "FastSAM-x.pt").write_bytes(b"x")
-    monkeypatch.setitem(sys.modules, "ultralytics", None)   # import ultralytics -> ImportError
+    monkeypatch.setitem(sys.modules, "ultralytics", None)  # import ultralytics -> ImportError
     with pytest.raises(InputError, match=r"pip install sam6d\[fastsam\]"):
         FastSamSegmenter(FastSamConfig(weights_dir=str(tmp_path)))
 
 
 def test_lazy_import():
-    code = ("import sys, sam6d, sam6d.segmentation.fastsam, sam6d.pipeline; "
-            "assert 'ultralytics' not in sys.modules, 'ultralytics imported eagerly'")
+    code = (
+        "import sys, sam6d, sam6d.segmentation.fastsam, sam6d.pipeline; "
+        "assert 'ultralytics' not in sys.modules, 'ultralytics imported eagerly'"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
@@ -282,6 +295,6 @@ def test_unletterbox_at_the_image_size_only_thresholds():
     soft = torch.rand(3, 24, 32, generator=g)
     soft[0, :2] = 0.5
     assert torch.equal(unletterbox_masks(soft, 24, 32), soft >= 0.5)
-    binary = (soft > 0.3).to(torch.uint8)                            # ultralytics' masks are 0/1 uint8
+    binary = (soft > 0.3).to(torch.uint8)  # ultralytics' masks are 0/1 uint8
     assert torch.equal(unletterbox_masks(binary, 24, 32), binary > 0.5)
     assert unletterbox_masks(binary[:0], 24, 32).shape == (0, 24, 32)

@@ -1,4 +1,5 @@
 """sam6d.io: round trips of every file format and the error messages for bad input."""
+
 from __future__ import annotations
 
 import json
@@ -18,7 +19,7 @@ from sam6d.io import atomic, bop, camera, images, mesh, observation, rle
 from sam6d.types import Detections, ObjectModel, Observation, PoseEstimates
 
 K_DEMO = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1]])
-K_SMALL = np.array([[60.0, 0, 32], [0, 60, 24], [0, 0, 1]])   # for the 64x48 test images
+K_SMALL = np.array([[60.0, 0, 32], [0, 60, 24], [0, 0, 1]])  # for the 64x48 test images
 
 
 def _depth(h=48, w=64, seed=0):
@@ -35,7 +36,7 @@ def test_atomic_write_replaces_and_leaves_no_temp(tmp_path, monkeypatch):
     monkeypatch.setattr(os, "replace", lambda *a: (_ for _ in ()).throw(OSError("disk full")))
     with pytest.raises(OSError):
         atomic.atomic_write_text(p, "partial")
-    assert json.loads(p.read_text())["x"] == 1.5          # old content intact
+    assert json.loads(p.read_text())["x"] == 1.5  # old content intact
     assert sorted(f.name for f in p.parent.iterdir()) == ["a.json"]  # temp file removed
 
 
@@ -98,7 +99,7 @@ def test_read_rgb_variants(tmp_path):
     cv2.imwrite(str(tmp_path / "16.png"), (rgb[:, :, ::-1].astype(np.uint16) * 257))
     assert np.array_equal(images.read_rgb(tmp_path / "16.png"), rgb)
     solid = np.tile(np.array([200, 50, 10], np.uint8), (16, 16, 1))
-    images.write_rgb(tmp_path / "c.jpg", solid)                       # RGB order survives JPEG
+    images.write_rgb(tmp_path / "c.jpg", solid)  # RGB order survives JPEG
     assert np.abs(images.read_rgb(tmp_path / "c.jpg").astype(int) - solid).max() <= 3
     (tmp_path / "bad.png").write_bytes(b"not an image")
     with pytest.raises(InputError, match="bad.png"):
@@ -145,22 +146,30 @@ def test_validate_observation_normalises():
     assert K.shape == (3, 3) and K.dtype == np.float64
 
 
-@pytest.mark.parametrize("rgb,depth,K,hint", [
-    (np.zeros((3, 48, 64), np.uint8), _depth(), K_SMALL, "channel-first"),
-    (np.zeros((48, 64, 3), np.float32), _depth(), K_SMALL, r"\* 255"),
-    (np.zeros((48, 64, 3), np.uint8), _depth(24, 32), K_SMALL, "32x24.*64x48"),
-    (np.zeros((48, 64, 3), np.uint8), _depth(), None, "--camera camera.json or K"),
-    (np.zeros((48, 64, 3), np.uint8), _depth(), np.eye(2), "needs 9"),
-    (np.zeros((48, 64, 3), np.uint8), _depth(), np.diag([-5.0, 5, 1]), "must be > 0"),
-    (np.zeros((48, 64, 3), np.uint8), _depth(), np.array([[5, 0, 300], [0, 5, 20], [0, 0, 1.0]]), "outside the 64x48"),
-    (np.zeros((48, 64, 3), np.uint8), _depth(), np.full((3, 3), np.nan), "NaN"),
-    (np.zeros((48, 64, 3), np.uint8), _depth(), K_SMALL.T, "transposed"),
-    (np.zeros((48, 64, 3), np.uint8), np.zeros((48, 64)), K_SMALL, "no valid pixels"),
-    (np.zeros((48, 64, 3), np.uint8), -_depth(), K_SMALL, "negative"),
-    (np.zeros((48, 64, 3), np.uint8), _depth() * 1000, K_SMALL, "looks like millimetres; pass depth_scale"),
-    (np.zeros((48, 64, 3), np.uint8), _depth() / 1000, K_SMALL, "scale looks wrong"),
-    (np.zeros((48, 64, 3), np.uint8), (_depth() * 1000).astype(np.uint16), K_SMALL, r"/ 1000"),
-])
+@pytest.mark.parametrize(
+    "rgb,depth,K,hint",
+    [
+        (np.zeros((3, 48, 64), np.uint8), _depth(), K_SMALL, "channel-first"),
+        (np.zeros((48, 64, 3), np.float32), _depth(), K_SMALL, r"\* 255"),
+        (np.zeros((48, 64, 3), np.uint8), _depth(24, 32), K_SMALL, "32x24.*64x48"),
+        (np.zeros((48, 64, 3), np.uint8), _depth(), None, "--camera camera.json or K"),
+        (np.zeros((48, 64, 3), np.uint8), _depth(), np.eye(2), "needs 9"),
+        (np.zeros((48, 64, 3), np.uint8), _depth(), np.diag([-5.0, 5, 1]), "must be > 0"),
+        (
+            np.zeros((48, 64, 3), np.uint8),
+            _depth(),
+            np.array([[5, 0, 300], [0, 5, 20], [0, 0, 1.0]]),
+            "outside the 64x48",
+        ),
+        (np.zeros((48, 64, 3), np.uint8), _depth(), np.full((3, 3), np.nan), "NaN"),
+        (np.zeros((48, 64, 3), np.uint8), _depth(), K_SMALL.T, "transposed"),
+        (np.zeros((48, 64, 3), np.uint8), np.zeros((48, 64)), K_SMALL, "no valid pixels"),
+        (np.zeros((48, 64, 3), np.uint8), -_depth(), K_SMALL, "negative"),
+        (np.zeros((48, 64, 3), np.uint8), _depth() * 1000, K_SMALL, "looks like millimetres; pass depth_scale"),
+        (np.zeros((48, 64, 3), np.uint8), _depth() / 1000, K_SMALL, "scale looks wrong"),
+        (np.zeros((48, 64, 3), np.uint8), (_depth() * 1000).astype(np.uint16), K_SMALL, r"/ 1000"),
+    ],
+)
 def test_validate_observation_errors(rgb, depth, K, hint):
     with pytest.raises(InputError, match=hint):
         Observation(rgb, depth, K)
@@ -178,7 +187,7 @@ def test_check_mesh_units():
     with pytest.raises(InputError, match='units="m"'):
         checks.check_mesh_units(_box_model(1e-4))
     with pytest.raises(InputError, match='units="m"'):
-        checks.check_mesh_units(_box_model(0.003), 5.0)   # 3 m car loaded as mm
+        checks.check_mesh_units(_box_model(0.003), 5.0)  # 3 m car loaded as mm
     with pytest.raises(InputError, match='units="mm"'):
         checks.check_mesh_units(_box_model(2.0), 0.05)
 
@@ -231,11 +240,11 @@ def test_mesh_texture_obj(tmp_path):
     # image missing altogether: the material's main colour (Kd) becomes the vertex colour
     (tmp_path / "tex" / "material_0.png").unlink()
     m = mesh.load_mesh(tmp_path / "sub" / "box.obj")
-    assert m.texture is None and (m.vertex_colors == 102).all()   # Kd 0.4 -> 102
+    assert m.texture is None and (m.vertex_colors == 102).all()  # Kd 0.4 -> 102
 
 
 def test_mesh_texture_glb(tmp_path):
-    uv, tex = _textured_box(tmp_path, "box.glb")     # PBR material, baseColorTexture
+    uv, tex = _textured_box(tmp_path, "box.glb")  # PBR material, baseColorTexture
     m = mesh.load_mesh(tmp_path / "box.glb")
     assert np.array_equal(m.texture, tex) and np.abs(m.uv - uv).max() < 1e-6
 
@@ -245,16 +254,17 @@ def test_multi_material_obj_merged_missing_image_gets_main_colour(tmp_path):
     for i, grey in enumerate((50, 150)):
         b = trimesh.creation.box(extents=[40.0] * 3)
         b.apply_translation([60.0 * i, 0, 0])
-        b.visual = trimesh.visual.TextureVisuals(uv=np.full((8, 2), 0.5),
-                                                 image=Image.fromarray(np.full((4, 4, 3), grey, np.uint8)))
+        b.visual = trimesh.visual.TextureVisuals(
+            uv=np.full((8, 2), 0.5), image=Image.fromarray(np.full((4, 4, 3), grey, np.uint8))
+        )
         parts.append(b)
     trimesh.Scene(parts).export(tmp_path / "two.obj")
-    (tmp_path / "material_1.png").unlink()           # the second part's image is gone
+    (tmp_path / "material_1.png").unlink()  # the second part's image is gone
     m = mesh.load_mesh(tmp_path / "two.obj")
     assert m.vertices.shape == (16, 3) and m.texture is not None
     grey = mesh._bake_texture(m.uv, m.texture)[:, 0]
     x = m.vertices[:, 0]
-    assert (grey[x > 0.03] == 102).all() and (grey[x < 0.03] == 50).all()   # Kd 0.4 -> 102
+    assert (grey[x > 0.03] == 102).all() and (grey[x < 0.03] == 50).all()  # Kd 0.4 -> 102
 
 
 def test_save_mesh_ply_round_trip(tmp_path):
@@ -301,8 +311,9 @@ def test_load_observation(tmp_path):
     images.write_depth_png(tmp_path / "depth.png", d, depth_scale=0.1)
     K = np.array([[60.0, 0, 32], [0, 60, 24], [0, 0, 1]])
     camera.write_scene_camera(tmp_path / "scene_camera.json", {4: (K, 0.1)})
-    obs = Observation.from_files(tmp_path / "rgb.png", tmp_path / "depth.png", tmp_path / "scene_camera.json",
-                                 scene_id=2, image_id=4)
+    obs = Observation.from_files(
+        tmp_path / "rgb.png", tmp_path / "depth.png", tmp_path / "scene_camera.json", scene_id=2, image_id=4
+    )
     assert np.abs(obs.depth - d).max() <= 0.5e-4 + 1e-6 and np.array_equal(obs.K, K) and obs.image_id == 4
     K2 = K.copy()
     K2[0, 0] = 70
@@ -310,7 +321,7 @@ def test_load_observation(tmp_path):
     assert obs.K[0, 0] == 70 and np.abs(obs.depth - d).max() < 1e-4
     with pytest.raises(InputError, match="--camera camera.json or K"):
         observation.load_observation(tmp_path / "rgb.png", tmp_path / "depth.png")
-    with pytest.raises(InputError, match="millimetres"):   # PNG at 0.1 mm read with scale 1000
+    with pytest.raises(InputError, match="millimetres"):  # PNG at 0.1 mm read with scale 1000
         observation.load_observation(tmp_path / "rgb.png", tmp_path / "depth.png", K=K, depth_scale=1000)
 
 
@@ -357,15 +368,32 @@ def _poses(h=30, w=40):
     R = np.stack([np.eye(3), [[0, -1, 0], [1, 0, 0], [0, 0, 1]]]).astype(np.float32)
     t = np.array([[0.1234, -0.05, 0.9], [0.001, 0.2, 1.5]], np.float32)
     masks = np.stack(_masks()[3:] * 2)
-    return PoseEstimates(np.array([5, 8]), R, t, np.array([0.9, 0.3], np.float32),
-                         np.array([0.95, 0.5], np.float32), np.array([1, -1]), masks)
+    return PoseEstimates(
+        np.array([5, 8]),
+        R,
+        t,
+        np.array([0.9, 0.3], np.float32),
+        np.array([0.95, 0.5], np.float32),
+        np.array([1, -1]),
+        masks,
+    )
 
 
 def _dets():
     m = np.stack([_masks()[3], np.roll(_masks()[3], 10, axis=1)])
     z = np.zeros(2, np.float32)
-    return Detections(np.array([5, 8]), m, np.array([[0, 0, 9, 20], [10, 0, 19, 20]], np.float32),
-                      np.array([0.7, 0.6], np.float32), z, z, z, z, np.zeros(2, int), np.arange(2))
+    return Detections(
+        np.array([5, 8]),
+        m,
+        np.array([[0, 0, 9, 20], [10, 0, 19, 20]], np.float32),
+        np.array([0.7, 0.6], np.float32),
+        z,
+        z,
+        z,
+        z,
+        np.zeros(2, int),
+        np.arange(2),
+    )
 
 
 def test_bop_csv_round_trip_mm(tmp_path):
@@ -405,8 +433,9 @@ def test_coco_detections_round_trip(tmp_path, name):
     assert back[1]["category_id"] == 8 and back[0]["time"] == 0.25 and back[0]["score"] == 0.7
     for r, m in zip(back, dets.masks):
         assert isinstance(r["segmentation"]["counts"], str)
-        assert np.array_equal(mask_utils.decode({"size": r["segmentation"]["size"],
-                                                 "counts": r["segmentation"]["counts"].encode()}), m)
+        assert np.array_equal(
+            mask_utils.decode({"size": r["segmentation"]["size"], "counts": r["segmentation"]["counts"].encode()}), m
+        )
     with pytest.raises(InputError, match="lacks"):
         bop.write_coco_detections(tmp_path / "x.json", [{"scene_id": 0}])
 
@@ -426,7 +455,7 @@ def test_detection_ism_pem_json(tmp_path):
     bop.write_detection_pem_json(tmp_path / "detection_pem.json", poses, dets)
     raw = json.loads((tmp_path / "detection_pem.json").read_text())
     assert raw[0]["t"] == [123.4, -50.0, 900.0] and raw[0]["score"] == 0.9 and raw[1]["R"][0] == [0.0, -1.0, 0.0]
-    assert raw[0]["bbox"] == [10.0, 0.0, 9.0, 20.0]             # detection_index 1
-    assert raw[1]["bbox"] == [0.0, 0.0, 9.0, 20.0]              # no detection: box of poses.masks[1]
+    assert raw[0]["bbox"] == [10.0, 0.0, 9.0, 20.0]  # detection_index 1
+    assert raw[1]["bbox"] == [0.0, 0.0, 9.0, 20.0]  # no detection: box of poses.masks[1]
     pem = bop.read_detection_pem_json(tmp_path / "detection_pem.json", 30, 40)
     assert np.allclose(pem[1]["t"], [0.001, 0.2, 1.5], atol=1e-12) and np.array_equal(pem[0]["mask"], dets.masks[1])

@@ -1,4 +1,5 @@
 """ISM scores against the official golden vectors (ism_scores.pt) plus hand-made edge cases."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -32,6 +33,7 @@ ATOL = 1e-6
 @pytest.fixture(scope="module")
 def g():
     from conftest import _vector_file
+
     return _vector_file(VEC.name)
 
 
@@ -61,7 +63,7 @@ def test_semantic_top5_and_best_template(g):
     close(aggregate_top_k(s, 5), g["semantic_score"])
     assert torch.equal(g["semantic_all"][:, 0].argmax(1), g["best_template"])
     top2 = g["semantic_all"][:, 0].topk(2, dim=1).values
-    clear = top2[:, 0] - top2[:, 1] > ATOL          # a recomputed argmax is exact where the stored top-2 gap is clear
+    clear = top2[:, 0] - top2[:, 1] > ATOL  # a recomputed argmax is exact where the stored top-2 gap is clear
     assert clear.any() and torch.equal(s.argmax(1)[clear], g["best_template"][clear])
 
 
@@ -78,7 +80,7 @@ def test_translation_projection_iou_final(g):
     t = depth_translation(g["proposal_masks"], depth_m, K)
     close(t, g["translate"])
     R = g["template_poses"][g["best_template"], :3, :3]
-    t = g["translate"]          # pixel indices are compared exactly only from the stored inputs
+    t = g["translate"]  # pixel indices are compared exactly only from the stored inputs
     uv = project_points_uv(g["cad_points"], R, t, K, 160, 120)
     assert uv.dtype == torch.int32 and torch.equal(uv, g["image_uv"])
     box = project_boxes(g["cad_points"], R, t, K, 160, 120)
@@ -104,19 +106,33 @@ def _templates(g, obj: ObjectModel, glob, patches, valid) -> ObjectTemplates:
     V = glob.shape[0]
     R = g["template_poses"][:, :3, :3].numpy()[:V]
     z = np.zeros((V, 4, 4), np.float32)
-    return ObjectTemplates(obj, R, np.zeros((V, 3), np.float32), np.eye(3), z[..., None].repeat(3, -1).astype(np.uint8),
-                           z > 0, z[..., None].repeat(3, -1), z, np.zeros((V, 4), np.float32),
-                           descriptors=Descriptors(glob, patches, valid))
+    return ObjectTemplates(
+        obj,
+        R,
+        np.zeros((V, 3), np.float32),
+        np.eye(3),
+        z[..., None].repeat(3, -1).astype(np.uint8),
+        z > 0,
+        z[..., None].repeat(3, -1),
+        z,
+        np.zeros((V, 4), np.float32),
+        descriptors=Descriptors(glob, patches, valid),
+    )
 
 
 def _scene(g, idx):
-    obs = Observation(np.zeros((120, 160, 3), np.uint8), g["depth"].numpy().astype(np.float32) / 1000,
-                      g["cam_K"].numpy())
-    props = Proposals(g["proposal_masks"][idx].numpy() > 0, g["proposal_boxes"][idx].numpy().astype(np.float32),
-                      np.ones(len(idx), np.float32))
+    obs = Observation(
+        np.zeros((120, 160, 3), np.uint8), g["depth"].numpy().astype(np.float32) / 1000, g["cam_K"].numpy()
+    )
+    props = Proposals(
+        g["proposal_masks"][idx].numpy() > 0,
+        g["proposal_boxes"][idx].numpy().astype(np.float32),
+        np.ones(len(idx), np.float32),
+    )
     query = Descriptors(g["query_cls"][idx], g["query_patch"][idx], g["query_patch_valid"][idx])
-    tmpl = _templates(g, _object(g["cad_points"].numpy(), 5), g["template_cls"], g["template_patch"],
-                      g["template_patch_valid"])
+    tmpl = _templates(
+        g, _object(g["cad_points"].numpy(), 5), g["template_cls"], g["template_patch"], g["template_patch_valid"]
+    )
     return obs, props, query, tmpl
 
 
@@ -127,9 +143,13 @@ def test_score_proposals_matches_official_on_binary_proposals(g):
     assert len(det) == 4 and set(det.proposal_index.tolist()) == {0, 1, 2, 3}
     order = np.argsort(det.proposal_index)
     sel = torch.as_tensor(idx)
-    for field, key in [("semantic", "semantic_score"), ("appearance", "appearance_score"),
-                       ("visible_ratio", "visible_ratio"), ("geometric", "geometric_score"),
-                       ("scores", "final_score")]:
+    for field, key in [
+        ("semantic", "semantic_score"),
+        ("appearance", "appearance_score"),
+        ("visible_ratio", "visible_ratio"),
+        ("geometric", "geometric_score"),
+        ("scores", "final_score"),
+    ]:
         close(getattr(det, field)[order], g[key][sel])
     assert np.array_equal(det.best_template[order], g["best_template"][sel].numpy())
     assert (det.object_ids == 5).all() and np.all(np.diff(det.scores) <= 0)
@@ -148,8 +168,9 @@ def test_single_proposal_and_empty(g):
     det = score_proposals(obs, props, query, [tmpl], IsmScoreConfig(official_box_iou=True))
     assert len(det) == 1 and det.proposal_index.tolist() == [0]
     close(det.scores, g["final_score"][[2]])
-    empty = score_proposals(obs, Proposals.empty(120, 160),
-                            Descriptors(query.global_[:0], query.patches[:0], query.patch_valid[:0]), [tmpl])
+    empty = score_proposals(
+        obs, Proposals.empty(120, 160), Descriptors(query.global_[:0], query.patches[:0], query.patch_valid[:0]), [tmpl]
+    )
     assert len(empty) == 0 and empty.masks.shape == (0, 120, 160)
     # a proposal below the semantic threshold yields an empty result, not an error
     low = Descriptors(-query.global_, query.patches, query.patch_valid)
@@ -164,8 +185,7 @@ def test_multi_object_assignment(g):
     gen = torch.Generator().manual_seed(3)
     glob7 = g["query_cls"][4] + 0.3 * torch.randn(42, 64, generator=gen)
     glob7[30] = g["query_cls"][4]
-    t7 = _templates(g, _object(g["cad_points"].numpy() * 1.1, 7), glob7, g["template_patch"],
-                    g["template_patch_valid"])
+    t7 = _templates(g, _object(g["cad_points"].numpy() * 1.1, 7), glob7, g["template_patch"], g["template_patch_valid"])
     s7 = aggregate_top_k(semantic_scores(g["query_cls"][idx], glob7), 5)
     assert s7[2] > 0.95 and (s7[:2] < g["semantic_score"][[0, 2]]).all()
     det = score_proposals(obs, props, query, [t5, t7], IsmScoreConfig(nms_iou=None))
@@ -187,7 +207,7 @@ def test_box_iou_is_per_pair():
 
 
 def test_nms_per_object():
-    boxes = torch.tensor([[0, 0, 10, 10], [1, 1, 11, 11], [0, 0, 10, 10], [50, 50, 60, 60], [2, 0, 12, 10.]])
+    boxes = torch.tensor([[0, 0, 10, 10], [1, 1, 11, 11], [0, 0, 10, 10], [50, 50, 60, 60], [2, 0, 12, 10.0]])
     scores = torch.tensor([0.9, 0.8, 0.7, 0.6, 0.95])
     ids = torch.tensor([1, 1, 2, 1, 1])
     keep = nms_per_object(boxes, scores, ids, iou=0.25)
@@ -220,10 +240,11 @@ def test_appearance_and_visibility_hand_made():
 
 def test_template_descriptors_move_to_the_query_device_once(g):
     from sam6d.matching.ism import _object_tensors
+
     _, _, query, tmpl = _scene(g, [0, 2])
     cpu = tmpl.descriptors
-    assert _object_tensors([tmpl], query)[0] is cpu                  # same device: used as is
+    assert _object_tensors([tmpl], query)[0] is cpu  # same device: used as is
     meta = Descriptors(query.global_.to("meta"), query.patches.to("meta"), query.patch_valid.to("meta"))
     moved = _object_tensors([tmpl], meta)[0]
     assert moved.global_.is_meta and moved.patches.is_meta and moved.patch_valid.is_meta
-    assert tmpl.descriptors is moved and _object_tensors([tmpl], meta)[0] is moved   # kept for later frames
+    assert tmpl.descriptors is moved and _object_tensors([tmpl], meta)[0] is moved  # kept for later frames

@@ -1,4 +1,5 @@
 """The package layout rules of docs/ARCHITECTURE.md, checked on the source."""
+
 from __future__ import annotations
 
 import ast
@@ -23,7 +24,7 @@ def _module_level_imports() -> dict[str, set[str]]:
         out = set()
         for node in ast.parse(path.read_text()).body:
             if isinstance(node, ast.ImportFrom):
-                base = package[:len(package) - node.level + 1] if node.level else []
+                base = package[: len(package) - node.level + 1] if node.level else []
                 target = ".".join(base + ([node.module] if node.module else [])) if node.level else node.module
                 for alias in node.names:
                     full = f"{target}.{alias.name}"
@@ -36,7 +37,7 @@ def _module_level_imports() -> dict[str, set[str]]:
 
 def test_no_import_circle_between_modules():
     graph = _module_level_imports()
-    assert "sam6d.matching.ism" in graph["sam6d.config"]          # the graph is real
+    assert "sam6d.matching.ism" in graph["sam6d.config"]  # the graph is real
     state: dict[str, int] = {}
     path: list[str] = []
 
@@ -44,11 +45,12 @@ def test_no_import_circle_between_modules():
         state[m] = 1
         path.append(m)
         for n in sorted(graph[m]):
-            assert state.get(n) != 1, "import circle: " + " -> ".join(path[path.index(n):] + [n])
+            assert state.get(n) != 1, "import circle: " + " -> ".join(path[path.index(n) :] + [n])
             if n not in state:
                 visit(n)
         path.pop()
         state[m] = 2
+
     for m in sorted(graph):
         if m not in state:
             visit(m)
@@ -63,8 +65,12 @@ def test_pipeline_only_orchestrates():
 
 
 def test_no_citation_of_documents_outside_the_repository():
-    bad = [f"{p.relative_to(PKG.parent)}:{i}" for p in PKG.rglob("*.py")
-           for i, line in enumerate(p.read_text().splitlines(), 1) if "spec §" in line or "SAM6D_SPEC" in line]
+    bad = [
+        f"{p.relative_to(PKG.parent)}:{i}"
+        for p in PKG.rglob("*.py")
+        for i, line in enumerate(p.read_text().splitlines(), 1)
+        if "spec §" in line or "SAM6D_SPEC" in line
+    ]
     assert not bad, f"cite the official code (file:function) or docs/ instead: {bad}"
 
 

@@ -1,4 +1,5 @@
 """benchmarks/parity.py runs every golden comparison and reports all of them within tolerance."""
+
 import importlib.util
 from pathlib import Path
 

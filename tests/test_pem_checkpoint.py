@@ -1,4 +1,5 @@
 """PEM checkpoint loading (official layouts, strict key check) and MAE ViT init."""
+
 from __future__ import annotations
 
 import time
@@ -70,8 +71,12 @@ def test_official_key_list_passes_check_at_full_size():
 def test_round_trip_official_layouts(layout, small, pem_small, tmp_path):
     cfg, sd, _, feats = small
     wrapped = {
-        "gorilla": {"meta": {"iter": 600000, "epoch": 15, "time": "Mon Jan  1 00:00:00 2024"}, "model": sd,
-                    "optimizer": {"state": {}, "param_groups": [{"lr": 1e-4}]}, "scheduler": {"last_epoch": 3}},
+        "gorilla": {
+            "meta": {"iter": 600000, "epoch": 15, "time": "Mon Jan  1 00:00:00 2024"},
+            "model": sd,
+            "optimizer": {"state": {}, "param_groups": [{"lr": 1e-4}]},
+            "scheduler": {"last_epoch": 3},
+        },
         "state_dict": {"state_dict": sd},
         "raw": sd,
         "module": {"model": {"module." + k: v for k, v in sd.items()}},
@@ -99,7 +104,7 @@ def test_missing_head_and_bn_counters_tolerated(small, pem_small):
     model = load_pem_checkpoint(trimmed, config=cfg)
     own = model.state_dict()
     assert all(torch.equal(own[k], v) for k, v in trimmed.items())
-    assert not own[HEAD[0]].any() and not own[HEAD[1]].any()        # unused head: zeros, not meta/garbage
+    assert not own[HEAD[0]].any() and not own[HEAD[1]].any()  # unused head: zeros, not meta/garbage
     assert all(own[k] == 0 for k in own if k.endswith("num_batches_tracked"))
     torch.testing.assert_close(features(model, pem_small), pem_small["dense_fm"], atol=1e-5, rtol=1e-5)
     report = check_state_dict(model, trimmed)
@@ -123,8 +128,9 @@ def test_bad_keys_raise_input_error_naming_them(small, tmp_path):
         load_pem_checkpoint(extra, model=model)
 
     shaped = dict(sd, **{key: torch.zeros(5, 5)})
-    with pytest.raises(InputError,
-                       match=r"1 mis-shaped: geo_embedding.proj_d.weight \(model \(32, 32\), file \(5, 5\)\)"):
+    with pytest.raises(
+        InputError, match=r"1 mis-shaped: geo_embedding.proj_d.weight \(model \(32, 32\), file \(5, 5\)\)"
+    ):
         load_pem_checkpoint(shaped, model=model)
 
     many = {k: v for i, (k, v) in enumerate(sd.items()) if i % 9 or k in HEAD}
@@ -164,7 +170,7 @@ def test_full_size_round_trip(tmp_path):
     try:
         loaded = load_pem_checkpoint(path)
     finally:
-        path.unlink()    # pytest keeps old tmp dirs: do not leave 430 MB behind
+        path.unlink()  # pytest keeps old tmp dirs: do not leave 430 MB behind
     assert_same_state(loaded, sd)
     assert {t.device.type for t in loaded.state_dict().values()} == {"cpu"}
     assert all(p.requires_grad for p in loaded.parameters())
@@ -182,6 +188,7 @@ def test_in_memory_state_is_copied(small):
 
 
 # ----------------------------------------------------------------------------------------------- MAE
+
 
 def _mae_state(grid: int, g: torch.Generator, embed: int = 48, depth: int = 4) -> dict[str, torch.Tensor]:
     """MAE-layout encoder keys for a ViT with `grid`² patches (plus a decoder key MAE may carry)."""
@@ -209,10 +216,10 @@ def test_mae_weights_same_grid():
 
 def test_mae_weights_bicubic_pos_embed_and_head(tmp_path):
     g = torch.Generator().manual_seed(1)
-    state = _mae_state(7, g)                           # 7x7 grid -> resized to 14x14
-    state["pos_embed"][:, 1:] = 0.25                   # constant grid stays constant under bicubic resize
+    state = _mae_state(7, g)  # 7x7 grid -> resized to 14x14
+    state["pos_embed"][:, 1:] = 0.25  # constant grid stays constant under bicubic resize
     state["pos_embed"][:, 0] = torch.arange(48.0)
-    state["head.weight"] = torch.zeros(10, 48)         # different head shape: dropped
+    state["head.weight"] = torch.zeros(10, 48)  # different head shape: dropped
     state["head.bias"] = torch.zeros(10)
     path = tmp_path / "mae_pretrain_vit_base.pth"
     torch.save({"model": state}, path)
@@ -234,8 +241,8 @@ def test_resize_pos_embed_known_values():
     out = resize_pos_embed(pe, (8, 8))
     grid = out[0, 1:, 0].reshape(8, 8)
     assert out[0, 0, 0] == 9.0 and out.shape == (1, 65, 1)
-    assert torch.allclose(grid, grid[:1].expand(8, -1))                 # constant along columns
-    assert torch.all(grid[0, 1:] > grid[0, :-1])                        # increasing
+    assert torch.allclose(grid, grid[:1].expand(8, -1))  # constant along columns
+    assert torch.all(grid[0, 1:] > grid[0, :-1])  # increasing
     torch.testing.assert_close(grid[0] + grid[0].flip(0), torch.full((8,), 3.0))  # symmetric around 1.5
 
 

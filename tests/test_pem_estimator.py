@@ -3,6 +3,7 @@
 The official checkpoint cannot be downloaded here, so the network is the official small
 configuration with the golden random weights of pem_small.pt: it proves the data path, not accuracy.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -55,20 +56,22 @@ def test_onboarding_stores_template_points_on_the_object(pem_pipeline, tiny_scen
     from scipy.spatial import cKDTree
 
     from sam6d.geometry.mesh_ops import sample_surface
-    dense, _ = sample_surface(objects[0].vertices, objects[0].faces, 200_000, seed=0)   # ~0.5 mm spacing
+
+    dense, _ = sample_surface(objects[0].vertices, objects[0].faces, 200_000, seed=0)  # ~0.5 mm spacing
     gap = cKDTree(dense).query(ex["dense_po"])[0]
     assert np.percentile(gap, 95) < 0.0015
     # FPS spreads the points over the object: its extent is covered
     span = ex["dense_po"].max(0) - ex["dense_po"].min(0)
     full = objects[0].vertices.max(0) - objects[0].vertices.min(0)
     assert (span > 0.9 * full).all()
-    again = pem_pipeline.onboard(objects[0], cache_dir=tmp_path)     # from the cache
+    again = pem_pipeline.onboard(objects[0], cache_dir=tmp_path)  # from the cache
     assert np.array_equal(again.extras[EXTRA_KEY]["dense_fo"], ex["dense_fo"].astype(np.float32))
     # the per-frame memo key is computed once, survives the cache and equals the one computed on demand
     from sam6d.pose.pem.estimator import _object_key
+
     assert str(again.extras[EXTRA_KEY]["key"]) == ex["key"] == _object_key(tpl, ex)
     est = pem_pipeline.pose_estimator
-    del ex["key"]                                        # an older cache: computed as before
+    del ex["key"]  # an older cache: computed as before
     assert est._object(again) is est._object(tpl)
 
 
@@ -109,13 +112,14 @@ def test_too_few_valid_pixels_gives_no_pose(small_net, tiny_scene, pem_pipeline)
     tpl = pem_pipeline.onboard(objects[0])
     obs = Observation(img.rgb, img.depth, img.K)
     tiny = np.zeros(img.depth.shape, bool)
-    tiny[100:104, 100:104] = True                       # 16 px < the 32 the official code needs
+    tiny[100:104, 100:104] = True  # 16 px < the 32 the official code needs
     est = PemPoseEstimator(model=small_net)
     assert est.estimate_object(obs, [tiny], tpl) == []
 
 
 def test_bfloat16_precision_casts_only_matmul_weights_and_runs(small_net, tiny_scene, pem_pipeline):
     import copy
+
     objects, img = tiny_scene
     net = copy.deepcopy(small_net)
     est = PemPoseEstimator(PemEstimatorConfig(precision="bfloat16"), model=net)

@@ -1,4 +1,5 @@
 """PEM feature extractor: official key layout, pyramid rule, pixel shuffle, and parity with pem_small.pt."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -17,10 +18,16 @@ PREFIX = "feature_extraction."
 
 def small_encoder_from(pem_small) -> ViTEncoder:
     cfg, vit = pem_small["config"]["model"]["feature_extraction"], pem_small["config"]["vit_overrides"]
-    enc = ViTEncoder(vit_depth=vit["depth"], vit_heads=vit["num_heads"], embed_dim=cfg["embed_dim"],
-                     out_dim=cfg["out_dim"], patch_size=vit["patch_size"], img_size=vit["img_size"],
-                     use_pyramid_feat=cfg["use_pyramid_feat"])
-    state = {k[len(PREFIX):]: v for k, v in pem_small["state_dict"].items() if k.startswith(PREFIX)}
+    enc = ViTEncoder(
+        vit_depth=vit["depth"],
+        vit_heads=vit["num_heads"],
+        embed_dim=cfg["embed_dim"],
+        out_dim=cfg["out_dim"],
+        patch_size=vit["patch_size"],
+        img_size=vit["img_size"],
+        use_pyramid_feat=cfg["use_pyramid_feat"],
+    )
+    state = {k[len(PREFIX) :]: v for k, v in pem_small["state_dict"].items() if k.startswith(PREFIX)}
     enc.load_state_dict(state, strict=True)
     return enc.eval()
 
@@ -41,7 +48,7 @@ def test_default_keys_and_shapes_match_official():
             official[key] = tuple(int(s) for s in shape.strip("()").split(",") if s.strip())
     assert len(official) == 154
     assert ours == official
-    assert list(ours) == list(official)   # same order too
+    assert list(ours) == list(official)  # same order too
     assert sum(v.numel() for v in enc.state_dict().values()) == 99_154_664
 
 
@@ -85,7 +92,7 @@ def test_dense_fm_parity(enc, pem_small):
     torch.testing.assert_close(pf, pem_small["dense_fm"], atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("dense_fraction", [0.0, 1.1])   # always the whole map / always only touched cells
+@pytest.mark.parametrize("dense_fraction", [0.0, 1.1])  # always the whole map / always only touched cells
 def test_features_at_equals_full_upsampling(monkeypatch, dense_fraction):
     """Features at chosen pixels equal the full map upsampled then gathered, on both paths, borders included."""
     monkeypatch.setattr(fe_module, "_DENSE_CELL_FRACTION", dense_fraction)
@@ -96,8 +103,8 @@ def test_features_at_equals_full_upsampling(monkeypatch, dense_fraction):
     choose = torch.stack([torch.cat([border, torch.randint(0, 224 * 224, (500,), generator=g)]) for _ in range(2)])
     dense = torch.arange(0, 224 * 224, 3).repeat(2, 1)
     with torch.no_grad():
-        full = enc.feature_map(rgb).flatten(2).transpose(1, 2)              # (2, 224², 5)
-        image = torch.tensor([1, 0, 1])                                     # any image order, repeats allowed
+        full = enc.feature_map(rgb).flatten(2).transpose(1, 2)  # (2, 224², 5)
+        image = torch.tensor([1, 0, 1])  # any image order, repeats allowed
         some = enc.rgb_net.features_at(rgb, image, torch.tensor([5, 5, 224 * 224 - 1]))
         none = enc.rgb_net.features_at(rgb, image[:0], image[:0])
         for pix in (choose, dense):
@@ -144,8 +151,8 @@ def test_object_features_progress_bar(enc, capsys):
         assert "template features" in capsys.readouterr().err
     assert po.shape == (1, 16, 3) and fo.shape == (1, 16, 32)
     flat = pts.reshape(-1, 3)
-    assert torch.equal(po[0, 0], flat[0])                              # FPS starts at point 0
-    assert all(any(torch.equal(p, q) for q in flat) for p in po[0])    # every output is an input point
+    assert torch.equal(po[0, 0], flat[0])  # FPS starts at point 0
+    assert all(any(torch.equal(p, q) for q in flat) for p in po[0])  # every output is an input point
 
 
 def test_bad_inputs(enc):

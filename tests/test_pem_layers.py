@@ -1,4 +1,5 @@
 """PEM attention/embedding layers: golden geometric embedding (vectors README §2.5) and hand-made references."""
+
 from __future__ import annotations
 
 import math
@@ -26,20 +27,20 @@ def _official_keys(prefix: str) -> dict[str, tuple[int, ...]]:
     for line in KEYS_TSV.read_text().splitlines():
         name, shape, _ = line.split("\t")
         if name.startswith(prefix):
-            out[name[len(prefix):]] = tuple(int(s) for s in shape.strip("()").split(",") if s.strip())
+            out[name[len(prefix) :]] = tuple(int(s) for s in shape.strip("()").split(",") if s.strip())
     return out
 
 
 def _geo(pem_small) -> GeometricStructureEmbedding:
     g = GeometricStructureEmbedding(32, 0.2, 15, 3, "max")
-    sd = {k[len("geo_embedding."):]: v for k, v in pem_small["state_dict"].items() if k.startswith("geo_embedding.")}
+    sd = {k[len("geo_embedding.") :]: v for k, v in pem_small["state_dict"].items() if k.startswith("geo_embedding.")}
     g.load_state_dict(sd, strict=True)
     return g.eval()
 
 
 def test_sinusoidal_embedding_interleaved():
     emb = SinusoidalPositionalEmbedding(8)
-    assert torch.allclose(emb.div_term, torch.tensor([1.0, 10000 ** -0.25, 10000 ** -0.5, 10000 ** -0.75]))
+    assert torch.allclose(emb.div_term, torch.tensor([1.0, 10000**-0.25, 10000**-0.5, 10000**-0.75]))
     x = torch.tensor([0.0, 2.0])
     out = emb(x)
     assert out.shape == (2, 8)
@@ -90,7 +91,7 @@ def test_geometric_embedding_chunking_is_exact(pem_small):
         whole = GeometricStructureEmbedding(32, row_chunk_elems=1 << 30)
         whole.load_state_dict(g.state_dict())
         a = whole(pts)
-        g.row_chunk_elems = 1   # one anchor row per chunk
+        g.row_chunk_elems = 1  # one anchor row per chunk
         b = g(pts)
     torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
 
@@ -113,7 +114,7 @@ def _naive_mha(mod, q_in, k_in, v_in, emb=None):
     v = mod.proj_v(v_in).view(v_in.shape[0], -1, h, c // h).transpose(1, 2)
     scores = torch.einsum("bhnc,bhmc->bhnm", q, k.expand(b, -1, -1, -1))
     if emb is not None:
-        p = mod.proj_p(emb).view(*emb.shape[:3], h, c // h).permute(0, 3, 1, 2, 4)   # (B,h,N,M,c)
+        p = mod.proj_p(emb).view(*emb.shape[:3], h, c // h).permute(0, 3, 1, 2, 4)  # (B,h,N,M,c)
         scores = scores + torch.einsum("bhnc,bhnmc->bhnm", q, p.expand(b, -1, -1, -1, -1))
     attn = torch.softmax(scores / math.sqrt(c // h), dim=-1)
     return torch.matmul(attn, v.expand(b, -1, -1, -1)).transpose(1, 2).reshape(b, n, c)
@@ -123,8 +124,8 @@ def test_mha_and_rpe_match_naive_formula_with_broadcast():
     torch.manual_seed(0)
     mha, rpe = MultiHeadAttention(32, 4), RPEMultiHeadAttention(32, 4)
     x = torch.randn(3, 11, 32)
-    mem = torch.randn(1, 7, 32)          # batch 1 memory broadcasts against batch 3 queries
-    emb = torch.randn(1, 11, 7, 32)      # batch 1 embedding
+    mem = torch.randn(1, 7, 32)  # batch 1 memory broadcasts against batch 3 queries
+    emb = torch.randn(1, 11, 7, 32)  # batch 1 embedding
     with torch.no_grad():
         torch.testing.assert_close(mha(x, mem, mem), _naive_mha(mha, x, mem, mem), atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(rpe(x, mem, mem, emb), _naive_mha(rpe, x, mem, mem, emb), atol=1e-5, rtol=1e-5)
@@ -138,20 +139,20 @@ def _naive_linear_attention(mod, q_in, kv_in):
     for x in (mod.proj_q(q_in), mod.proj_k(kv_in)):
         x = (torch.relu(x) + 1e-6) / s
         nrm = x.norm(dim=-1, keepdim=True)
-        x = x ** 3
+        x = x**3
         outs.append(x / x.norm(dim=-1, keepdim=True) * nrm)
     q, k = outs
     v = mod.proj_v(kv_in)
     h, c = mod.num_heads, q.shape[-1] // mod.num_heads
     res = []
     for i in range(h):
-        qi, ki, vi = (t[..., i * c:(i + 1) * c] for t in (q, k, v))
+        qi, ki, vi = (t[..., i * c : (i + 1) * c] for t in (q, k, v))
         w = torch.einsum("bnc,bmc->bnm", qi, ki.expand(qi.shape[0], -1, -1))
         res.append(torch.matmul(w, vi.expand(qi.shape[0], -1, -1)) / (w.sum(-1, keepdim=True) + 1e-6))
     return torch.cat(res, -1)
 
 
-@pytest.mark.parametrize("n,m", [(40, 6), (3, 50)])   # kv-first and qk-first branches
+@pytest.mark.parametrize("n,m", [(40, 6), (3, 50)])  # kv-first and qk-first branches
 def test_linear_attention_matches_formula(n, m):
     torch.manual_seed(1)
     mod = LinearAttention(16, 4, focusing_factor=3)
@@ -171,7 +172,7 @@ def test_geometric_transformer_sequential_cross_and_broadcast():
         s0 = gt.layers[0](f0, f0, e0)
         s1 = gt.layers[0](f1, f1, e1)
         c0 = gt.layers[1](s0, s1)
-        c1 = gt.layers[1](s1, c0)        # sequential: uses the updated f0
+        c1 = gt.layers[1](s1, c0)  # sequential: uses the updated f0
         torch.testing.assert_close(a0, c0)
         torch.testing.assert_close(a1, c1)
         b0, b1 = gt(f0, e0, f1.expand(2, -1, -1), e1.expand(2, -1, -1, -1))
@@ -180,12 +181,12 @@ def test_geometric_transformer_sequential_cross_and_broadcast():
 
 
 def test_sdpt_official_sparse_offset():
-    dense = torch.arange(6.0).view(1, 6, 1).expand(1, 6, 4)       # token t has value t; token 0 = bg
+    dense = torch.arange(6.0).view(1, 6, 1).expand(1, 6, 4)  # token t has value t; token 0 = bg
     idx = torch.tensor([[0, 3, 1]])
     off = SparseToDenseTransformer(4, 2, official_sparse_offset=True).sample(dense, idx)
     fix = SparseToDenseTransformer(4, 2, official_sparse_offset=False).sample(dense, idx)
-    assert off[0, :, 0].tolist() == [0, 0, 3, 1]      # [bg, bg, point 2, point 0]
-    assert fix[0, :, 0].tolist() == [0, 1, 4, 2]      # [bg, point 0, point 3, point 1]
+    assert off[0, :, 0].tolist() == [0, 0, 3, 1]  # [bg, bg, point 2, point 0]
+    assert fix[0, :, 0].tolist() == [0, 1, 4, 2]  # [bg, point 0, point 3, point 1]
 
 
 def test_sdpt_forward_shapes_broadcast_and_keys():

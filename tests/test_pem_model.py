@@ -1,4 +1,5 @@
 """PEM network: key identity with the official checkpoint, stage-by-stage parity with pem_small (vectors README §2)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -31,8 +32,14 @@ def obj(small, pem_small):
 def official_forward(small, pem_small):
     """The official call: the input dict with the object tensors repeated per instance."""
     d = pem_small
-    batch = {"pts": d["in_pts"], "rgb": d["in_rgb"], "rgb_choose": d["in_rgb_choose"], "model": d["in_model"],
-             "dense_po": d["in_dense_po"], "dense_fo": d["in_dense_fo"]}
+    batch = {
+        "pts": d["in_pts"],
+        "rgb": d["in_rgb"],
+        "rgb_choose": d["in_rgb_choose"],
+        "model": d["in_model"],
+        "dense_po": d["in_dense_po"],
+        "dense_fo": d["in_dense_fo"],
+    }
     with torch.no_grad():
         return small(batch, uniforms=d["coarse_uniforms"], return_details=True)
 
@@ -40,7 +47,7 @@ def official_forward(small, pem_small):
 def test_default_state_dict_matches_official_keys():
     rows = [line.split("\t") for line in KEYS_TSV.read_text().splitlines()]
     want = [(k, tuple(int(s) for s in shape.strip("()").split(",") if s.strip())) for k, shape, _ in rows]
-    with torch.device("meta"):      # names and shapes only: skip the 100M-parameter init
+    with torch.device("meta"):  # names and shapes only: skip the 100M-parameter init
         model = build_pem()
     got = [(k, tuple(v.shape)) for k, v in model.state_dict().items()]
     assert len(got) == 462
@@ -62,12 +69,16 @@ def test_from_official_reads_small_config(pem_small):
 
 def _base_model_cfg() -> dict:
     match = dict(nblock=3, input_dim=256, hidden_dim=256, out_dim=256, temp=0.1, sim_type="cosine", normalize_feat=True)
-    return {"coarse_npoint": 196, "fine_npoint": 2048,
-            "feature_extraction": dict(vit_type="vit_base", up_type="linear", embed_dim=768, out_dim=256,
-                                       use_pyramid_feat=True, pretrained=True),
-            "geo_embedding": dict(sigma_d=0.2, sigma_a=15, angle_k=3, reduction_a="max", hidden_dim=256),
-            "coarse_point_matching": dict(match, nproposal1=6000, nproposal2=300),
-            "fine_point_matching": dict(match, pe_radius1=0.1, pe_radius2=0.2, focusing_factor=3)}
+    return {
+        "coarse_npoint": 196,
+        "fine_npoint": 2048,
+        "feature_extraction": dict(
+            vit_type="vit_base", up_type="linear", embed_dim=768, out_dim=256, use_pyramid_feat=True, pretrained=True
+        ),
+        "geo_embedding": dict(sigma_d=0.2, sigma_a=15, angle_k=3, reduction_a="max", hidden_dim=256),
+        "coarse_point_matching": dict(match, nproposal1=6000, nproposal2=300),
+        "fine_point_matching": dict(match, pe_radius1=0.1, pe_radius2=0.2, focusing_factor=3),
+    }
 
 
 def test_prepare_object_matches_official(obj, pem_small):
@@ -101,7 +112,7 @@ def test_coarse_stage_given_stored_sparse_sets_and_sample_idx(small, obj, observ
     assert torch.equal(obj.sparse_po, d["sparse_po"][:1]) and torch.equal(obj.sparse_fo, d["sparse_fo"][:1])
     assert torch.equal(torch.cat([torch.full((2, 1, 3), 100.0), observed.sparse_pm], 1), d["geo_m_points"])
     model_n = d["in_model"][:1] / (obj.radius[:, None, None] + 1e-6)
-    with torch.no_grad():   # the inverse-CDF draws are bit-fragile (README pitfall 2): inject them
+    with torch.no_grad():  # the inverse-CDF draws are bit-fragile (README pitfall 2): inject them
         logits, pose = small.coarse(observed, obj, model_n, sample_idx=d["coarse_sample_idx"], return_details=True)
     _close(logits, d["coarse_logits"], 1e-4)
     assert torch.equal(pose.details["w1"], d["coarse_w1"]) and torch.equal(pose.details["w2"], d["coarse_w2"])
@@ -154,8 +165,15 @@ def test_forward_end_to_end_official_inputs(official_forward, pem_small):
 def test_estimate_with_broadcast_object_equals_repeated(small, obj, official_forward, pem_small):
     d = pem_small
     with torch.no_grad():
-        out = small.estimate(d["in_pts"], d["in_rgb"], d["in_rgb_choose"], d["in_model"][:1], obj,
-                             uniforms=d["coarse_uniforms"], return_details=True)
+        out = small.estimate(
+            d["in_pts"],
+            d["in_rgb"],
+            d["in_rgb_choose"],
+            d["in_model"][:1],
+            obj,
+            uniforms=d["coarse_uniforms"],
+            return_details=True,
+        )
     assert obj.batch == 1
     for key in ("coarse_logits", "init_R", "init_t", "pred_R", "pred_t", "pred_pose_score"):
         _close(out[key], official_forward[key], 1e-5)
@@ -165,16 +183,18 @@ def test_estimate_with_broadcast_object_equals_repeated(small, obj, official_for
 def test_degenerate_observed_points_give_finite_pose(small, obj, pem_small):
     d = pem_small
     g = torch.Generator().manual_seed(0)
-    same = d["in_pts"][:1, :1].expand(1, 2048, 3)                                   # one distinct point
-    few = d["in_pts"][:1, torch.randint(0, 50, (2048,), generator=g)]              # 50 < 196 distinct points
+    same = d["in_pts"][:1, :1].expand(1, 2048, 3)  # one distinct point
+    few = d["in_pts"][:1, torch.randint(0, 50, (2048,), generator=g)]  # 50 < 196 distinct points
     with torch.no_grad():
-        out = small.estimate(torch.cat([same, few]), d["in_rgb"], d["in_rgb_choose"], d["in_model"][:1], obj,
-                             generator=g)
+        out = small.estimate(
+            torch.cat([same, few]), d["in_rgb"], d["in_rgb_choose"], d["in_model"][:1], obj, generator=g
+        )
     for key in ("pred_R", "pred_t", "pred_pose_score", "init_R", "init_t"):
         assert torch.isfinite(out[key]).all(), key
     assert ((out["pred_pose_score"] >= 0) & (out["pred_pose_score"] <= 1)).all()
-    torch.testing.assert_close(out["pred_R"] @ out["pred_R"].transpose(1, 2), torch.eye(3).expand(2, 3, 3),
-                               atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        out["pred_R"] @ out["pred_R"].transpose(1, 2), torch.eye(3).expand(2, 3, 3), atol=1e-4, rtol=0
+    )
 
 
 def test_bad_inputs_raise_input_error(small, obj, pem_small):

@@ -1,4 +1,5 @@
 """PEM point ops against the official pointnet2 semantics (vectors/pem_ops.pt) and hand-made cases."""
+
 from __future__ import annotations
 
 import pytest
@@ -11,8 +12,10 @@ from sam6d.pose.pem.ops import ball_query, furthest_point_sample, gather_points,
 
 # ---- golden vectors ---------------------------------------------------------------------------
 
-@pytest.mark.parametrize("case", ["fps0_uniform", "fps1_gauss_metres", "fps2_shell", "fps3_m_equals_N",
-                                  "fps4_camera_frame_offset"])
+
+@pytest.mark.parametrize(
+    "case", ["fps0_uniform", "fps1_gauss_metres", "fps2_shell", "fps3_m_equals_N", "fps4_camera_frame_offset"]
+)
 def test_fps_matches_official(pem_ops, case):
     c = pem_ops["fps"][case]
     idx = furthest_point_sample(c["xyz"], c["npoint"])
@@ -20,8 +23,9 @@ def test_fps_matches_official(pem_ops, case):
     assert torch.equal(idx, c["idx"].long())
 
 
-@pytest.mark.parametrize("case", ["bq_centres_r0.1_ns32", "bq_centres_r0.2_ns64",
-                                  "bq_self_r0.1_ns32", "bq_self_r0.2_ns64"])
+@pytest.mark.parametrize(
+    "case", ["bq_centres_r0.1_ns32", "bq_centres_r0.2_ns64", "bq_self_r0.1_ns32", "bq_self_r0.2_ns64"]
+)
 def test_ball_query_matches_official(pem_ops, case):
     c = pem_ops["ball_query"][case]
     idx = ball_query(c["new_xyz"], c["xyz"], c["radius"], c["nsample"])
@@ -36,8 +40,8 @@ def test_ball_query_matches_official(pem_ops, case):
 def test_ball_query_covers_empty_single_and_overflowing_balls(pem_ops):
     c = pem_ops["ball_query"]["bq_centres_r0.2_ns64"]
     idx = ball_query(c["new_xyz"], c["xyz"], c["radius"], c["nsample"])
-    assert (idx[:, 64:68] == 0).all()                       # far-away centres: no neighbour
-    assert (c["n_inside"] > c["nsample"]).sum() == 39        # overflowing balls are exercised
+    assert (idx[:, 64:68] == 0).all()  # far-away centres: no neighbour
+    assert (c["n_inside"] > c["nsample"]).sum() == 39  # overflowing balls are exercised
 
 
 def test_pairwise_sq_distance_matches_official_expansion(pem_ops):
@@ -51,6 +55,7 @@ def test_pairwise_sq_distance_matches_official_expansion(pem_ops):
 
 
 # ---- hand-made cases --------------------------------------------------------------------------
+
 
 def test_fps_known_order_on_a_line():
     xyz = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [10, 0, 0]]])
@@ -85,7 +90,7 @@ def _template_like(g, views=6, per_view=3000):
     side = torch.randint(0, 3, (len(pts),), generator=g)
     rows = torch.arange(len(pts))
     pts[rows, side] = torch.sign(pts[rows, side]) * torch.tensor([0.08, 0.05, 0.03])[side]
-    pts[per_view:2 * per_view] = pts[:per_view]                     # a view repeated exactly: ties
+    pts[per_view : 2 * per_view] = pts[:per_view]  # a view repeated exactly: ties
     return pts
 
 
@@ -94,7 +99,7 @@ def test_blocked_fps_equals_reference_loop(monkeypatch):
     g = torch.Generator().manual_seed(3)
     lattice = torch.stack(torch.meshgrid(*[torch.arange(28.0)] * 3, indexing="ij"), -1).reshape(-1, 3) * 0.01
     flat = torch.rand(20000, 3, generator=g)
-    flat[:, 2] = 0.25                                               # zero extent along z
+    flat[:, 2] = 0.25  # zero extent along z
     clouds = {
         "template_like": (_template_like(g), 2048),
         "lattice_with_ties": (lattice[torch.randperm(len(lattice), generator=g)], 1500),
@@ -106,7 +111,7 @@ def test_blocked_fps_equals_reference_loop(monkeypatch):
         assert len(xyz) >= ops._FPS_BLOCKED_MIN_POINTS, name
         ours = furthest_point_sample(xyz[None], npoint)
         assert torch.equal(ours, _dense_fps(xyz[None], npoint, monkeypatch)), name
-    few = torch.rand(40, 3, generator=g)                           # npoint > N: the tail repeats index 0
+    few = torch.rand(40, 3, generator=g)  # npoint > N: the tail repeats index 0
     blocked = torch.from_numpy(furthest_point_sample_blocked(few.numpy(), 60))
     assert torch.equal(blocked, _dense_fps(few[None], 60, monkeypatch)[0])
     assert blocked[40:].eq(0).all()
@@ -133,17 +138,18 @@ def test_ball_query_empty_padding_and_strict_radius():
     idx = ball_query(centres, xyz, 0.5, 6)
     # point 2 lies exactly at r (0.25 == 0.25 in float32): not inside; pad with the first hit (1)
     assert idx[0, 0].tolist() == [1, 3, 4, 1, 1, 1]
-    assert idx[0, 1].tolist() == [0] * 6                     # empty ball -> zeros
-    assert ball_query(centres, xyz, 0.5, 2)[0, 0].tolist() == [1, 3]   # first nsample in index order
+    assert idx[0, 1].tolist() == [0] * 6  # empty ball -> zeros
+    assert ball_query(centres, xyz, 0.5, 2)[0, 0].tolist() == [1, 3]  # first nsample in index order
 
 
 def test_ball_query_nsample_larger_than_n_and_chunking(monkeypatch):
     import sam6d.pose.pem.ops as ops
+
     g = torch.Generator().manual_seed(1)
     xyz = torch.rand(2, 40, 3, generator=g)
     full = ball_query(xyz, xyz, 0.3, 64)
     assert full.shape == (2, 40, 64)
-    monkeypatch.setattr(ops, "_BALL_QUERY_CHUNK_ELEMENTS", 100)   # force chunks of one centre
+    monkeypatch.setattr(ops, "_BALL_QUERY_CHUNK_ELEMENTS", 100)  # force chunks of one centre
     assert torch.equal(ops.ball_query(xyz, xyz, 0.3, 64), full)
     # brute force reference
     d = ((xyz[:, :, None] - xyz[:, None]) ** 2).sum(-1) < torch.tensor(0.09, dtype=torch.float32)
@@ -157,8 +163,8 @@ def test_query_and_group_channels():
     xyz = torch.tensor([[[0.0, 0, 0], [0.05, 0, 0], [1, 1, 1]]])
     g = query_and_group(xyz, xyz, 0.1, 2)
     assert g.shape == (1, 6, 3, 2)
-    assert torch.allclose(g[0, :, 0, 1], torch.tensor([0.05, 0, 0, 0.05, 0, 0]))   # centre 0, nbr 1
-    assert torch.allclose(g[0, :, 2, 0], torch.tensor([0.0, 0, 0, 1, 1, 1]))       # centre 2 alone
+    assert torch.allclose(g[0, :, 0, 1], torch.tensor([0.05, 0, 0, 0.05, 0, 0]))  # centre 0, nbr 1
+    assert torch.allclose(g[0, :, 2, 0], torch.tensor([0.0, 0, 0, 1, 1, 1]))  # centre 2 alone
 
 
 def test_gather_points():
@@ -171,5 +177,6 @@ def test_ops_on_cuda_match_cpu(pem_ops):
     c = pem_ops["fps"]["fps2_shell"]
     assert torch.equal(furthest_point_sample(c["xyz"].cuda(), c["npoint"]).cpu(), c["idx"].long())
     c = pem_ops["ball_query"]["bq_self_r0.2_ns64"]
-    assert torch.equal(ball_query(c["new_xyz"].cuda(), c["xyz"].cuda(), c["radius"], c["nsample"]).cpu(),
-                       c["idx"].long())
+    assert torch.equal(
+        ball_query(c["new_xyz"].cuda(), c["xyz"].cuda(), c["radius"], c["nsample"]).cpu(), c["idx"].long()
+    )

@@ -1,5 +1,6 @@
 """PEM data preparation (sam6d.pose.pem.preprocess): official get_bbox / get_resize_rgb_choose,
 observed instances and templates, on hand-made inputs with known answers and the golden vectors."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -20,26 +21,30 @@ from sam6d.types import ObjectModel, ObjectTemplates, Observation
 
 MEAN = np.array([0.485, 0.456, 0.406])
 STD = np.array([0.229, 0.224, 0.225])
-BG = (-MEAN / STD).astype(np.float32)          # a masked-out pixel after normalisation
+BG = (-MEAN / STD).astype(np.float32)  # a masked-out pixel after normalisation
 
 
 def _mask(shape, rows, cols):
     m = np.zeros(shape, bool)
-    m[rows[0]:rows[1], cols[0]:cols[1]] = True
+    m[rows[0] : rows[1], cols[0] : cols[1]] = True
     return m
 
 
 # ----------------------------------------------------------------------------------------- bbox
 
-@pytest.mark.parametrize("shape, rows, cols, expected", [
-    ((10, 10), (2, 6), (3, 9), (1, 7, 3, 9)),        # 4x6 extent: side 6, centre (4, 6)
-    ((10, 10), (2, 5), (2, 7), (1, 5, 2, 6)),        # odd 3x5 extent: side 4, loses column 6
-    ((20, 30), (0, 10), (26, 30), (0, 10, 20, 30)),  # overflows right by 3 -> shifted left
-    ((10, 10), (0, 2), (0, 8), (0, 8, 0, 8)),        # overflows top by 3 -> shifted down
-    ((6, 20), (0, 6), (2, 16), (0, 6, 6, 12)),       # extent 14 > min(H, W) = 6 -> side 6
-    ((7, 7), (0, 7), (0, 7), (0, 6, 0, 6)),          # full odd image: side 6, starts at 0
-    ((10, 10), (4, 5), (4, 5), (3, 5, 3, 5)),        # single pixel: half-side 1 (official: empty)
-])
+
+@pytest.mark.parametrize(
+    "shape, rows, cols, expected",
+    [
+        ((10, 10), (2, 6), (3, 9), (1, 7, 3, 9)),  # 4x6 extent: side 6, centre (4, 6)
+        ((10, 10), (2, 5), (2, 7), (1, 5, 2, 6)),  # odd 3x5 extent: side 4, loses column 6
+        ((20, 30), (0, 10), (26, 30), (0, 10, 20, 30)),  # overflows right by 3 -> shifted left
+        ((10, 10), (0, 2), (0, 8), (0, 8, 0, 8)),  # overflows top by 3 -> shifted down
+        ((6, 20), (0, 6), (2, 16), (0, 6, 6, 12)),  # extent 14 > min(H, W) = 6 -> side 6
+        ((7, 7), (0, 7), (0, 7), (0, 6, 0, 6)),  # full odd image: side 6, starts at 0
+        ((10, 10), (4, 5), (4, 5), (3, 5, 3, 5)),  # single pixel: half-side 1 (official: empty)
+    ],
+)
 def test_square_bbox_hand_cases(shape, rows, cols, expected):
     assert square_bbox(_mask(shape, rows, cols)) == expected
 
@@ -65,8 +70,9 @@ def test_square_bbox_empty_mask():
 
 # ------------------------------------------------------------------------------- resize_choose
 
+
 def test_resize_choose_hand_points():
-    bbox = (10, 20, 5, 25)                            # h = 10, w = 20 -> ratios 22.4, 11.2
+    bbox = (10, 20, 5, 25)  # h = 10, w = 20 -> ratios 22.4, 11.2
     rc = np.array([[0, 0], [9, 19], [5, 10], [1, 1], [3, 7]])
     choose = rc[:, 0] * 20 + rc[:, 1]
     expected = [0, 201 * 224 + 212, 112 * 224 + 112, 22 * 224 + 11, 67 * 224 + 78]
@@ -104,8 +110,10 @@ def test_golden_bbox_and_choose_consistency(pem_small):
 def test_golden_crops_are_uint8_resized(pem_small):
     """Official crops are resized in uint8, so un-normalised values sit on the 1/255 grid."""
     for x in (pem_small["in_rgb"], pem_small["tem_rgb"][:, 0]):
-        q = (x * torch.tensor(STD, dtype=torch.float32).view(3, 1, 1)
-             + torch.tensor(MEAN, dtype=torch.float32).view(3, 1, 1)) * 255
+        q = (
+            x * torch.tensor(STD, dtype=torch.float32).view(3, 1, 1)
+            + torch.tensor(MEAN, dtype=torch.float32).view(3, 1, 1)
+        ) * 255
         assert (q - q.round()).abs().max() < 1e-4
 
 
@@ -113,7 +121,7 @@ def test_golden_crops_are_uint8_resized(pem_small):
 
 H, W = 48, 64
 K = np.array([[100.0, 0, 30.25], [0, 110.0, 22.75], [0, 0, 1]])
-COLOUR = (200, 100, 50)                               # RGB inside the mask
+COLOUR = (200, 100, 50)  # RGB inside the mask
 
 
 def _plane_obs(holes=(), outliers=()):
@@ -138,8 +146,8 @@ def test_instance_points_bbox_and_choose_exact():
     obs, mask, depth = _plane_obs(holes, outliers)
     inst = prepare_instance(obs, mask, 0.1, generator=torch.Generator().manual_seed(0), img_size=24)
     assert isinstance(inst, PemInstance)
-    assert inst.bbox == (8, 32, 20, 44)                # 20x24 extent -> side 24 about (20, 32)
-    assert inst.n_valid_pixels == 480 - len(holes)     # outliers have depth, so they count
+    assert inst.bbox == (8, 32, 20, 44)  # 20x24 extent -> side 24 about (20, 32)
+    assert inst.n_valid_pixels == 480 - len(holes)  # outliers have depth, so they count
     assert inst.pts.shape == (2048, 3) and inst.pts.dtype == torch.float32
     assert inst.rgb.shape == (3, 24, 24) and inst.rgb_choose.dtype == torch.int64
     # img_size = crop side -> rgb_choose is the flat crop index, so each point's pixel is known
@@ -161,7 +169,7 @@ def test_instance_rgb_is_bgr_normalised_and_masked():
     assert inst.rgb.shape == (3, 224, 224)
     bgr = np.array(COLOUR[::-1]) / 255
     np.testing.assert_allclose(inst.rgb[:, 60, 112].numpy(), (bgr - MEAN) / STD, atol=1e-6)
-    np.testing.assert_allclose(inst.rgb[:, 0, 112].numpy(), BG, atol=1e-6)   # crop rows 8, 9: no mask
+    np.testing.assert_allclose(inst.rgb[:, 0, 112].numpy(), BG, atol=1e-6)  # crop rows 8, 9: no mask
     # at crop size the resize is the identity: the depth hole is masked out, its neighbour is not
     crop = prepare_instance(obs, mask, 0.1, generator=torch.Generator().manual_seed(0), img_size=24).rgb
     np.testing.assert_allclose(crop[:, 20 - 8, 30 - 20].numpy(), BG, atol=1e-6)
@@ -183,7 +191,7 @@ def test_instance_sampling_determinism_and_without_replacement():
     c = prepare_instance(obs, mask, 0.1, generator=torch.Generator().manual_seed(8), n_points=100)
     assert torch.equal(a.pts, b.pts) and torch.equal(a.rgb_choose, b.rgb_choose)
     assert not torch.equal(a.pts, c.pts)
-    assert len(torch.unique(a.pts, dim=0)) == 100       # 480 > 100 pixels: no repeats
+    assert len(torch.unique(a.pts, dim=0)) == 100  # 480 > 100 pixels: no repeats
 
 
 def test_instance_none_cases():
@@ -193,7 +201,7 @@ def test_instance_none_cases():
     assert prepare_instance(obs, _mask((H, W), (12, 15), (22, 33)), 0.1, generator=g) is not None  # 33 px
     zero = Observation(rgb=obs.rgb, depth=np.where(mask, 0, obs.depth).astype(np.float32), K=K)
     assert prepare_instance(zero, mask, 0.1, generator=g) is None
-    assert prepare_instance(obs, mask, 1e-4, generator=g) is None        # every point is an outlier
+    assert prepare_instance(obs, mask, 1e-4, generator=g) is None  # every point is an outlier
     with pytest.raises(InputError, match="shape"):
         prepare_instance(obs, mask[:10], 0.1, generator=g)
     with pytest.raises(InputError, match="model_radius"):
@@ -213,10 +221,14 @@ def test_stack_instances():
 
 # ----------------------------------------------------------------------------------- templates
 
+
 def _hand_templates(empty_view: int | None = None) -> ObjectTemplates:
     """2 views of 96x96: view 0 an 80x80 square (6400 px > 5000), view 1 a 30x21 block."""
-    obj = ObjectModel(vertices=np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]], np.float32),
-                      faces=np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]), n_points=16)
+    obj = ObjectModel(
+        vertices=np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]], np.float32),
+        faces=np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]),
+        n_points=16,
+    )
     V, S = 2, 96
     mask = np.stack([_mask((S, S), (8, 88), (10, 90)), _mask((S, S), (40, 70), (5, 26))])
     if empty_view is not None:
@@ -227,9 +239,17 @@ def _hand_templates(empty_view: int | None = None) -> ObjectTemplates:
     rgb = np.zeros((V, S, S, 3), np.uint8)
     rgb[0][mask[0]] = (250, 0, 0)
     rgb[1][mask[1]] = (0, 0, 250)
-    return ObjectTemplates(object=obj, rotations=np.tile(np.eye(3), (V, 1, 1)), translations=np.zeros((V, 3)),
-                           K=K, rgb=rgb, mask=mask, xyz=xyz, depth=np.zeros((V, S, S), np.float32),
-                           boxes=np.zeros((V, 4), np.float32))
+    return ObjectTemplates(
+        object=obj,
+        rotations=np.tile(np.eye(3), (V, 1, 1)),
+        translations=np.zeros((V, 3)),
+        K=K,
+        rgb=rgb,
+        mask=mask,
+        xyz=xyz,
+        depth=np.zeros((V, S, S), np.float32),
+        boxes=np.zeros((V, 4), np.float32),
+    )
 
 
 def test_prepare_templates_hand_made():
@@ -238,7 +258,7 @@ def test_prepare_templates_hand_made():
     assert tem_rgb.shape == (2, 3, 224, 224) and tem_rgb.dtype == torch.float32
     assert tem_pts.shape == (2, 5000, 3) and tem_pts.dtype == torch.float32
     assert tem_choose.shape == (2, 5000) and tem_choose.dtype == torch.int64
-    for v, bbox in enumerate([(8, 88, 10, 90), (40, 70, 0, 30)]):   # view 1: 30x21 -> side 30, x from 0
+    for v, bbox in enumerate([(8, 88, 10, 90), (40, 70, 0, 30)]):  # view 1: 30x21 -> side 30, x from 0
         assert square_bbox(tpl.mask[v]) == bbox
         pts = tem_pts[v].double().numpy()
         r, c = np.round(pts[:, 0] * 1e3).astype(int), np.round(pts[:, 1] * 1e3).astype(int)
@@ -247,12 +267,12 @@ def test_prepare_templates_hand_made():
         y1, y2, x1, x2 = bbox
         choose = (r - y1) * (x2 - x1) + (c - x1)
         np.testing.assert_array_equal(resize_choose(choose, bbox), tem_choose[v].numpy())
-    assert len(torch.unique(tem_pts[0], dim=0)) == 5000            # 6400 px: without replacement
-    assert len(torch.unique(tem_pts[1], dim=0)) == 630             # 630 px: with replacement, all hit
+    assert len(torch.unique(tem_pts[0], dim=0)) == 5000  # 6400 px: without replacement
+    assert len(torch.unique(tem_pts[1], dim=0)) == 630  # 630 px: with replacement, all hit
     # BGR: red RGB (250, 0, 0) arrives in channel 2, blue in channel 0
     np.testing.assert_allclose(tem_rgb[0, :, 112, 112].numpy(), (np.array([0, 0, 250]) / 255 - MEAN) / STD, atol=1e-6)
     np.testing.assert_allclose(tem_rgb[1, :, 112, 112].numpy(), (np.array([250, 0, 0]) / 255 - MEAN) / STD, atol=1e-6)
-    np.testing.assert_allclose(tem_rgb[1, :, 112, 223].numpy(), BG, atol=1e-6)   # crop cols 26..29 are empty
+    np.testing.assert_allclose(tem_rgb[1, :, 112, 223].numpy(), BG, atol=1e-6)  # crop cols 26..29 are empty
     again = prepare_templates(tpl, generator=torch.Generator().manual_seed(3))
     other = prepare_templates(tpl, generator=torch.Generator().manual_seed(4))
     assert torch.equal(again[1], tem_pts) and torch.equal(again[2], tem_choose)
@@ -268,6 +288,7 @@ def test_prepare_templates_rendered(renderer):
     """Real 42-view templates (rendered at 128 px to stay fast)."""
     from sam6d.data import procedural
     from sam6d.onboarding.templates import OnboardingConfig, render_templates
+
     tpl = render_templates(procedural.toolbox(1), renderer, OnboardingConfig(image_size=128, focal=711.1 / 4))
     tem_rgb, tem_pts, tem_choose = prepare_templates(tpl, generator=torch.Generator().manual_seed(0))
     V = tpl.n_views

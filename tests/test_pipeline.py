@@ -1,4 +1,5 @@
 """End to end: onboarding cache, the builtin pipeline on a tiny scene, the CLI, clear errors."""
+
 import json
 
 import numpy as np
@@ -42,10 +43,12 @@ def test_pipeline_finds_and_poses_every_instance(tiny_scene, tiny_templates, bui
 
 def test_empty_table_gives_an_empty_valid_result(tiny_scene, tiny_templates, builtin_model, renderer):
     from sam6d.data import procedural
+
     _, img = tiny_scene
     table = procedural.table()
     from sam6d.geometry.transforms import look_at_rotation
     from sam6d.render import render_views
+
     eye = np.array([0.3, 0.0, 0.5])
     Rwc = look_at_rotation(-eye, up=[0, 0, 1])
     out = render_views(renderer, table, Rwc.T[None], (-Rwc.T @ eye)[None], img.K, 320, 240)
@@ -61,12 +64,13 @@ def test_onboarding_cache_round_trip_and_key(tmp_path, tiny_scene, builtin_model
     b = builtin_model.onboard(objects[0], cache_dir=tmp_path)
     assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.mask, b.mask)
     assert np.allclose(a.descriptors.global_.numpy(), b.descriptors.global_.numpy())
-    assert np.abs(a.xyz - b.xyz).max() < 1e-4          # float16 storage of metres
+    assert np.abs(a.xyz - b.xyz).max() < 1e-4  # float16 storage of metres
     assert set(b.extras) == set(a.extras)
-    moved = ObjectModel(objects[0].vertices * 1.01, objects[0].faces, vertex_colors=objects[0].vertex_colors,
-                        label=objects[0].label)
+    moved = ObjectModel(
+        objects[0].vertices * 1.01, objects[0].faces, vertex_colors=objects[0].vertex_colors, label=objects[0].label
+    )
     builtin_model.onboard(moved, cache_dir=tmp_path)
-    assert len(list(tmp_path.glob("*.npz"))) == 2      # a changed mesh never reuses the cache
+    assert len(list(tmp_path.glob("*.npz"))) == 2  # a changed mesh never reuses the cache
 
 
 def test_templates_match_the_official_views(tiny_templates):
@@ -98,6 +102,7 @@ def _write_inputs(tmp_path, img, objects):
     from sam6d.io.camera import write_camera
     from sam6d.io.images import write_depth_png, write_rgb
     from sam6d.io.mesh import save_mesh_ply
+
     write_rgb(tmp_path / "rgb.png", img.rgb)
     write_depth_png(tmp_path / "depth.png", img.depth, depth_scale=0.1)
     write_camera(tmp_path / "camera.json", img.K, depth_scale=0.1)
@@ -109,15 +114,35 @@ def test_cli_run_writes_every_output(tmp_path, tiny_scene, capsys):
     objects, img = tiny_scene
     _write_inputs(tmp_path, img, objects)
     out = tmp_path / "out"
-    rc = cli_main(["run", "--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"),
-                   "--camera", str(tmp_path / "camera.json"), "--mesh", str(tmp_path / "toolbox.ply"),
-                   "--mesh", str(tmp_path / "bracket.ply"), "--out", str(out)])
+    rc = cli_main(
+        [
+            "run",
+            "--rgb",
+            str(tmp_path / "rgb.png"),
+            "--depth",
+            str(tmp_path / "depth.png"),
+            "--camera",
+            str(tmp_path / "camera.json"),
+            "--mesh",
+            str(tmp_path / "toolbox.ply"),
+            "--mesh",
+            str(tmp_path / "bracket.ply"),
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
-    for name in ["detection_ism.json", "detection_pem.json", "detections_coco.json", "sam6d_custom-test.csv",
-                 "vis_ism.png", "vis_pem.png"]:
+    for name in [
+        "detection_ism.json",
+        "detection_pem.json",
+        "detections_coco.json",
+        "sam6d_custom-test.csv",
+        "vis_ism.png",
+        "vis_pem.png",
+    ]:
         assert (out / name).stat().st_size > 0, name
     pem = json.loads((out / "detection_pem.json").read_text())
-    assert len(pem) >= 2 and all(len(r["t"]) == 3 and r["t"][2] > 300 for r in pem)   # mm
+    assert len(pem) >= 2 and all(len(r["t"]) == 3 and r["t"][2] > 300 for r in pem)  # mm
     rows = (out / "sam6d_custom-test.csv").read_text().splitlines()
     assert rows[0] == "scene_id,im_id,obj_id,score,R,t,time" and len(rows) == len(pem) + 1
 
@@ -126,15 +151,39 @@ def test_cli_reports_bad_input_with_exit_code_2(tmp_path, tiny_scene, capsys):
     objects, img = tiny_scene
     _write_inputs(tmp_path, img, objects)
     (tmp_path / "camera.json").write_text(json.dumps({"cam_K": [0, 0, 0, 0, 0, 0, 0, 0, 1], "depth_scale": 1.0}))
-    rc = cli_main(["run", "--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"),
-                   "--camera", str(tmp_path / "camera.json"), "--mesh", str(tmp_path / "toolbox.ply"),
-                   "--out", str(tmp_path / "out")])
+    rc = cli_main(
+        [
+            "run",
+            "--rgb",
+            str(tmp_path / "rgb.png"),
+            "--depth",
+            str(tmp_path / "depth.png"),
+            "--camera",
+            str(tmp_path / "camera.json"),
+            "--mesh",
+            str(tmp_path / "toolbox.ply"),
+            "--out",
+            str(tmp_path / "out"),
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "error" in err and "K" in err
     assert not (tmp_path / "out" / "detection_pem.json").exists()
-    rc = cli_main(["run", "--rgb", str(tmp_path / "missing.png"), "--depth", str(tmp_path / "depth.png"),
-                   "--camera", str(tmp_path / "camera.json"), "--mesh", str(tmp_path / "toolbox.ply"),
-                   "--out", str(tmp_path / "out")])
+    rc = cli_main(
+        [
+            "run",
+            "--rgb",
+            str(tmp_path / "missing.png"),
+            "--depth",
+            str(tmp_path / "depth.png"),
+            "--camera",
+            str(tmp_path / "camera.json"),
+            "--mesh",
+            str(tmp_path / "toolbox.ply"),
+            "--out",
+            str(tmp_path / "out"),
+        ]
+    )
     assert rc == 2 and "missing.png" in capsys.readouterr().err
 
 
@@ -146,4 +195,5 @@ def test_component_key_rule():
 
     class Keyed(Plain):
         cache_key = "custom"
+
     assert component_key(Plain()) == "x:(1, 2)" and component_key(Keyed()) == "custom"

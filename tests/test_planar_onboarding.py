@@ -1,5 +1,6 @@
 """Planar meshes (one triangle, a card) onboard: the views that would see them exactly edge-on are
 tilted a few degrees, and every template view then shows the object with a consistent pose."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,14 +13,18 @@ from sam6d.types import ObjectModel
 
 
 def _model(mesh, label):
-    return ObjectModel(vertices=np.asarray(mesh.vertices, np.float32), faces=np.asarray(mesh.faces, np.int64),
-                       object_id=1, label=label)
+    return ObjectModel(
+        vertices=np.asarray(mesh.vertices, np.float32), faces=np.asarray(mesh.faces, np.int64), object_id=1, label=label
+    )
 
 
-@pytest.mark.parametrize("label,mesh", [
-    ("triangle", trimesh.Trimesh([[0, 0, 0], [0.1, 0, 0], [0, 0.08, 0]], [[0, 1, 2]], process=False)),
-    ("card", trimesh.creation.box((0.085, 0.054, 0.0))),
-])
+@pytest.mark.parametrize(
+    "label,mesh",
+    [
+        ("triangle", trimesh.Trimesh([[0, 0, 0], [0.1, 0, 0], [0, 0.08, 0]], [[0, 1, 2]], process=False)),
+        ("card", trimesh.creation.box((0.085, 0.054, 0.0))),
+    ],
+)
 def test_planar_mesh_onboards_with_every_view_visible(renderer, label, mesh):
     obj = _model(mesh, label)
     tpl = render_templates(obj, renderer, OnboardingConfig())
@@ -28,7 +33,7 @@ def test_planar_mesh_onboards_with_every_view_visible(renderer, label, mesh):
     angle = np.degrees(np.arccos(np.clip((np.einsum("vij,vij->v", tpl.rotations, ref) - 1) / 2, -1, 1)))
     tilted = angle > 1e-3
     assert 1 <= tilted.sum() < 42 and (angle[tilted] <= TILT_DEG[-1] + 1e-3).all()
-    for v in np.nonzero(tilted)[0]:                   # stored pose = the pose the view was rendered with
+    for v in np.nonzero(tilted)[0]:  # stored pose = the pose the view was rendered with
         R, t = tpl.rotations[v].astype(np.float64), tpl.translations[v].astype(np.float64)
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-5)
         m = tpl.mask[v]

@@ -1,4 +1,5 @@
 """Built-in pose stage: ICP convergence, nearest-point grid, hypothesis NMS, estimator on rendered depth."""
+
 import numpy as np
 import torch
 
@@ -28,6 +29,7 @@ def test_grid_lookup_is_nearest_for_points_near_the_surface(tiny_scene):
     objects, _ = tiny_scene
     obj = objects[0]
     from sam6d.geometry.mesh_ops import sample_surface_colored
+
     pts, nrm, col = sample_surface_colored(obj, 3000, seed=0)
     grid = ModelPointGrid.build(pts, nrm, col, obj.diameter, resolution=64)
     rng = np.random.default_rng(1)
@@ -46,6 +48,7 @@ def test_icp_converges_from_a_perturbed_pose(renderer, tiny_scene):
     obs = Observation(img.rgb, img.depth, img.K)
     mask = _gt_mask(renderer, obj, g, img.K, 320, 240) & (obs.depth > 0)
     from sam6d.pose.builtin import BuiltinPoseConfig
+
     pts, _ = observed_points(obs, mask, obj.diameter, BuiltinPoseConfig())
     grid_tpl = type("T", (), {"extras": {}, "object": obj})()
     grid = prepare_pose_grid(grid_tpl)
@@ -55,7 +58,7 @@ def test_icp_converges_from_a_perturbed_pose(renderer, tiny_scene):
     o = torch.from_numpy(pts)[torch.randperm(len(pts), generator=torch.Generator().manual_seed(0))[:800]]
     R, t = icp_point_to_plane(R0, t0, o, grid, obj.diameter, IcpSchedule(iterations=20, start=0.2, end=0.01))
     assert float(rotation_angle_deg(R[0].numpy(), g.R)) < 0.5
-    assert np.linalg.norm(t[0].numpy() - g.t) < 0.006   # sliding along the visible planes is weakly observed
+    assert np.linalg.norm(t[0].numpy() - g.t) < 0.006  # sliding along the visible planes is weakly observed
 
 
 def test_diverse_top_skips_near_duplicates():
@@ -64,8 +67,8 @@ def test_diverse_top_skips_near_duplicates():
     t = torch.tensor([[0, 0, 1.0], [0, 0, 1.001], [0, 0, 1.0], [0.5, 0, 1.0]])
     score = torch.tensor([0.9, 0.8, 0.7, 0.6])
     keep = diverse_top(R, t, score, 3, min_deg=10, min_trans=0.01)
-    assert keep.tolist() == [0, 2, 3]          # 1 duplicates 0
-    if torch.cuda.is_available():             # hypotheses on the GPU: same choice, on their device
+    assert keep.tolist() == [0, 2, 3]  # 1 duplicates 0
+    if torch.cuda.is_available():  # hypotheses on the GPU: same choice, on their device
         on_gpu = diverse_top(R.cuda(), t.cuda(), score.cuda(), 3, min_deg=10, min_trans=0.01)
         assert on_gpu.device.type == "cuda" and on_gpu.tolist() == [0, 2, 3]
 
@@ -86,8 +89,9 @@ def test_estimator_recovers_pose_from_a_true_mask(renderer, tiny_scene, tiny_tem
     est = BuiltinPoseEstimator()
     for obj, g, tpl in zip(objects, img.gt, tiny_templates):
         mask = _gt_mask(renderer, obj, g, img.K, 320, 240)
-        R, t, score = est.estimate_one(obs, mask, tpl, torch.from_numpy(obs.depth),
-                                       torch.from_numpy(obs.K.astype(np.float32)))
+        R, t, score = est.estimate_one(
+            obs, mask, tpl, torch.from_numpy(obs.depth), torch.from_numpy(obs.K.astype(np.float32))
+        )
         assert mssd(R, t, g.R, g.t, obj.points) < 0.05 * obj.diameter, obj.label
         assert 0.3 < score <= 1.0
 
@@ -97,10 +101,16 @@ def test_estimator_gives_no_pose_for_empty_or_tiny_masks(tiny_scene, tiny_templa
     obs = Observation(img.rgb, img.depth, img.K)
     H, W = obs.depth.shape
     masks = np.zeros((2, H, W), bool)
-    masks[1, 10:13, 10:13] = True                       # 9 pixels < min_points
+    masks[1, 10:13, 10:13] = True  # 9 pixels < min_points
     det = Detections.empty(H, W)
-    det = Detections(np.array([1, 1]), masks, np.zeros((2, 4), np.float32), *(np.ones(2, np.float32),) * 5,
-                     np.zeros(2, np.int64), np.arange(2))
+    det = Detections(
+        np.array([1, 1]),
+        masks,
+        np.zeros((2, 4), np.float32),
+        *(np.ones(2, np.float32),) * 5,
+        np.zeros(2, np.int64),
+        np.arange(2),
+    )
     poses = BuiltinPoseEstimator()(obs, det, {1: tiny_templates[0]})
     assert len(poses) == 0 and poses.R.shape == (0, 3, 3)
 
@@ -111,9 +121,17 @@ def test_refiner_improves_a_perturbed_pose(renderer, tiny_scene, tiny_templates)
     obs = Observation(img.rgb, img.depth, img.K)
     mask = _gt_mask(renderer, obj, g, img.K, 320, 240)
     from sam6d.types import PoseEstimates
+
     R0 = rotation_about_axis([1, 0, 0], np.radians(5)) @ g.R
-    poses = PoseEstimates(np.array([1]), R0[None].astype(np.float32), (g.t + [0.006, 0, 0])[None].astype(np.float32),
-                          np.array([0.5], np.float32), np.array([0.5], np.float32), np.array([0]), mask[None])
+    poses = PoseEstimates(
+        np.array([1]),
+        R0[None].astype(np.float32),
+        (g.t + [0.006, 0, 0])[None].astype(np.float32),
+        np.array([0.5], np.float32),
+        np.array([0.5], np.float32),
+        np.array([0]),
+        mask[None],
+    )
     out = DepthIcpRefiner()(obs, poses, {1: tpl})
     before = mssd(poses.R[0], poses.t[0], g.R, g.t, obj.points)
     after = mssd(out.R[0], out.t[0], g.R, g.t, obj.points)

@@ -1,4 +1,5 @@
 """Point-pair-feature hypotheses: feature / alpha maths, the model table, scene clouds, voting."""
+
 import io
 import math
 
@@ -45,10 +46,10 @@ def test_feature_is_invariant_under_rigid_motion():
     R, t = _random_pose(rng)
     g = pair_features(p1 @ R.T + t, n1 @ R.T, p2 @ R.T + t, n2 @ R.T)
     assert np.abs(f - g).max() < 1e-5
-    model = PpfModel.build(np.zeros((0, 3)), np.zeros((0, 3)), 0.2)     # only the quantisation settings
+    model = PpfModel.build(np.zeros((0, 3)), np.zeros((0, 3)), 0.2)  # only the quantisation settings
     k1, frac = _quantise(f, model)
     k2, _ = _quantise(g, model)
-    safe = ((frac > 1e-3) & (frac < 1 - 1e-3)).all(1)     # not on a bin edge (round-off may cross it)
+    safe = ((frac > 1e-3) & (frac < 1 - 1e-3)).all(1)  # not on a bin edge (round-off may cross it)
     assert safe.sum() > 45
     assert np.array_equal(k1[safe], k2[safe])
     # the key is mixed-radix over (distance bin, three angle bins)
@@ -74,7 +75,7 @@ def test_alpha_difference_recovers_rotation_about_the_normal_and_the_pose():
     G = point_frames(n1)
     a0 = pair_alpha(G, p1, p2)[0]
     for theta in (0.4, -1.3, 2.9):
-        Rn = rotation_about_axis(n1[0], theta)            # spin the second point about the first's normal
+        Rn = rotation_about_axis(n1[0], theta)  # spin the second point about the first's normal
         a1 = pair_alpha(G, p1, p1 + (p2 - p1) @ Rn.T)[0]
         assert math.remainder(a1 - a0 - theta, 2 * math.pi) == pytest.approx(0, abs=1e-5)
     # a rigidly moved pair: R = G_s^T Rx(alpha_s - alpha_m) G_m and t = s1 - R m1 give the motion back
@@ -83,18 +84,24 @@ def test_alpha_difference_recovers_rotation_about_the_normal_and_the_pose():
     Gs = point_frames(sn)
     alpha = pair_alpha(Gs, s1, s2) - pair_alpha(G, p1, p2)
     R_est = Gs[0].T.astype(np.float64) @ _rot_x(alpha)[0] @ G[0]
-    assert rotation_angle_deg(R_est, R) < 0.05             # float32 frames
+    assert rotation_angle_deg(R_est, R) < 0.05  # float32 frames
     assert np.allclose(s1[0] - R_est @ p1[0], t, atol=1e-5)
 
 
 def test_clustering_merges_nearby_poses_and_sums_votes():
     base = rotation_about_axis([1, 1, 0], 0.8)
-    R = np.stack([base, rotation_about_axis([0, 0, 1], math.radians(6)) @ base,
-                  rotation_about_axis([0, 0, 1], math.radians(90)) @ base, base])
+    R = np.stack(
+        [
+            base,
+            rotation_about_axis([0, 0, 1], math.radians(6)) @ base,
+            rotation_about_axis([0, 0, 1], math.radians(90)) @ base,
+            base,
+        ]
+    )
     t = np.array([[0, 0, 0.5], [0.002, 0, 0.5], [0, 0, 0.5], [0.05, 0, 0.5]])
     votes = np.array([30.0, 10.0, 25.0, 5.0])
     Rc, tc, score = _cluster(R, t, votes, PpfConfig(cluster_rot_deg=15, cluster_trans=0.1), diameter=0.1)
-    assert np.array_equal(score, [40.0, 25.0, 5.0])             # by score; the 5 cm-away pose stays apart
+    assert np.array_equal(score, [40.0, 25.0, 5.0])  # by score; the 5 cm-away pose stays apart
     # vote-weighted mean rotation: 6 deg * 10 / 40 from the first pose; mean translation
     assert rotation_angle_deg(Rc[0], base) == pytest.approx(1.5, abs=0.05)
     assert np.allclose(tc[0], [0.001, 0, 0.5])
@@ -122,22 +129,23 @@ def test_scene_cloud_of_a_tilted_plane():
     depth = (0.7 * n[2] / (ray @ n)).astype(np.float32)
     voxel = 0.01
     p, nr = scene_cloud(depth, K, voxel)
-    assert np.abs((p - [0, 0, 0.7]) @ n).max() < 1e-3               # on the plane
+    assert np.abs((p - [0, 0, 0.7]) @ n).max() < 1e-3  # on the plane
     assert np.degrees(np.arccos(np.clip(nr @ n, -1, 1))).max() < 1.0  # correct, camera-facing normals
     # surface area seen by each pixel: z^2 cos(ray angle) / (fx fy |cos(incidence)|)
     r = np.linalg.norm(ray, axis=-1)
-    area = float((depth ** 2 / r / (K[0, 0] * K[1, 1]) / np.abs(ray @ n / r)).sum())
+    area = float((depth**2 / r / (K[0, 0] * K[1, 1]) / np.abs(ray @ n / r)).sum())
     # one point per voxel holding samples: between area / voxel^2 (measured 0.9 of it, the 2-pixel
     # border is dropped) and the count of voxels the plane crosses, area * |n|_1 / voxel^2
-    assert 0.8 * area / voxel ** 2 < len(p) < area * np.abs(n).sum() / voxel ** 2
+    assert 0.8 * area / voxel**2 < len(p) < area * np.abs(n).sum() / voxel**2
     clouds = SceneClouds(depth, K)
-    assert clouds.get(0.0100) is clouds.get(0.0102)                     # similar voxel sizes share one cloud
+    assert clouds.get(0.0100) is clouds.get(0.0102)  # similar voxel sizes share one cloud
     assert clouds.get(0.02)[0].shape[0] < len(p) / 2
 
 
 def _render_scene(renderer, target, with_target: bool = True, seed: int = 0):
     """Table + two distractors (+ the upright target); returns (depth, R_gt, t_gt, visible mask)."""
     from sam6d.data import procedural
+
     rng = np.random.default_rng(seed)
     table = procedural.table(seed=seed)
     clutter = [procedural.distractor(rng, 100 + k) for k in range(2)]
@@ -160,6 +168,7 @@ def _render_scene(renderer, target, with_target: bool = True, seed: int = 0):
 @pytest.fixture(scope="module")
 def toolbox_case(renderer):
     from sam6d.data import procedural
+
     obj = procedural.toolbox(1)
     pts, nrm = sample_surface(obj.vertices, obj.faces, 20000, seed=0)
     model = PpfModel.build(pts, nrm, obj.diameter, PpfConfig())
@@ -184,6 +193,7 @@ def _run(model, depth, region, config=PpfConfig()):
 @pytest.mark.parametrize("noise", [0.0, 0.001])
 def test_hypotheses_find_the_rendered_object(toolbox_case, noise):
     from sam6d.data.demo_scene import noisy_depth
+
     obj, model, depth, _, R_gt, t_gt, visible = toolbox_case
     if noise:
         depth = noisy_depth(depth, np.random.default_rng(5), noise, 0.01)
@@ -230,12 +240,27 @@ def test_degenerate_inputs_give_empty_arrays(toolbox_case):
     checks = [
         ppf_hypotheses(model, np.zeros((0, 3)), np.zeros((0, 3)), cfg),
         ppf_hypotheses(model, np.array([[0, 0, 0.5]]), np.array([[0, 0, -1.0]]), cfg),
-        ppf_hypotheses(model, np.array([[0, 0, 0.5], [0, 0.01, 0.5]]), np.array([[0, 0, -1.0]] * 2), cfg,
-                       ref_mask=np.zeros(2, bool)),
-        ppf_hypotheses(model, np.array([[0, 0, 0.5], [0, 0.01, 0.5]]), np.array([[0, 0, -1.0]] * 2), cfg,
-                       ref_mask=np.ones(2, bool), pair_mask=np.zeros(2, bool)),
-        ppf_hypotheses(PpfModel.build(np.zeros((1, 3)), np.array([[0, 0, 1.0]]), 0.1), np.zeros((5, 3)),
-                       np.tile([0, 0, -1.0], (5, 1)), cfg),
+        ppf_hypotheses(
+            model,
+            np.array([[0, 0, 0.5], [0, 0.01, 0.5]]),
+            np.array([[0, 0, -1.0]] * 2),
+            cfg,
+            ref_mask=np.zeros(2, bool),
+        ),
+        ppf_hypotheses(
+            model,
+            np.array([[0, 0, 0.5], [0, 0.01, 0.5]]),
+            np.array([[0, 0, -1.0]] * 2),
+            cfg,
+            ref_mask=np.ones(2, bool),
+            pair_mask=np.zeros(2, bool),
+        ),
+        ppf_hypotheses(
+            PpfModel.build(np.zeros((1, 3)), np.array([[0, 0, 1.0]]), 0.1),
+            np.zeros((5, 3)),
+            np.tile([0, 0, -1.0], (5, 1)),
+            cfg,
+        ),
     ]
     for R, t, v in checks:
         assert R.shape == (0, 3, 3) and t.shape == (0, 3) and v.shape == (0,)

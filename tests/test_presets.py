@@ -1,4 +1,5 @@
 """Presets of the paper's pipeline and free mixing of stages: each stage names the weights it needs."""
+
 import numpy as np
 import pytest
 import torch
@@ -20,16 +21,19 @@ def test_paper_presets_use_sam_or_fastsam_dinov2_and_the_pem():
     for name, seg in (("sam6d-sam", "sam"), ("sam6d-fastsam", "fastsam")):
         cfg = PRESETS[name]
         assert (cfg.segmenter.name, cfg.descriptor.name, cfg.pose.name) == (seg, "dinov2", "sam6d")
-        assert cfg.detection_threshold == 0.2       # the official ISM -> PEM threshold
+        assert cfg.detection_threshold == 0.2  # the official ISM -> PEM threshold
 
 
-@pytest.mark.parametrize("stage,name,needs", [
-    ("segmenter", "sam", "sam_vit_h_4b8939.pth"),
-    ("segmenter", "sam-vit-b", "sam_vit_b_01ec64.pth"),
-    ("descriptor", "dinov2", "dinov2_vitl14_pretrain.pth"),
-    ("descriptor", "dinov2-vits14", "dinov2_vits14_pretrain.pth"),
-    ("pose", "sam6d", "sam-6d-pem-base.pth"),
-])
+@pytest.mark.parametrize(
+    "stage,name,needs",
+    [
+        ("segmenter", "sam", "sam_vit_h_4b8939.pth"),
+        ("segmenter", "sam-vit-b", "sam_vit_b_01ec64.pth"),
+        ("descriptor", "dinov2", "dinov2_vitl14_pretrain.pth"),
+        ("descriptor", "dinov2-vits14", "dinov2_vits14_pretrain.pth"),
+        ("pose", "sam6d", "sam-6d-pem-base.pth"),
+    ],
+)
 def test_each_stage_names_the_file_it_needs(empty_weights, stage, name, needs):
     with pytest.raises(WeightsMissing) as err:
         SAM6D.from_preset("builtin", **{stage: name})
@@ -52,6 +56,7 @@ def test_unknown_stage_names_list_what_exists():
 def test_builtin_segmenter_with_dinov2_descriptor_runs(empty_weights, tiny_scene):
     """Mixing: built-in proposals matched with DINOv2 ViT-S/14 (random weights in the official layout)."""
     from sam6d.description.dinov2 import official_layout
+
     gen = torch.Generator().manual_seed(0)
     sd = {k: torch.randn(shape, generator=gen) * 0.02 for k, shape in official_layout("vits14").items()}
     torch.save(sd, empty_weights / "dinov2_vits14_pretrain.pth")
@@ -61,6 +66,6 @@ def test_builtin_segmenter_with_dinov2_descriptor_runs(empty_weights, tiny_scene
     templates = [model.onboard(objects[0])]
     assert templates[0].descriptors.patches.shape[1:] == (256, 384)
     res = model.run(Observation(img.rgb, img.depth, img.K), templates)
-    assert 0 < len(res.detections) <= len(res.proposals)        # proposals over the semantic threshold 0.2
+    assert 0 < len(res.detections) <= len(res.proposals)  # proposals over the semantic threshold 0.2
     assert ((res.detections.scores >= 0) & (res.detections.scores <= 1)).all()
     assert np.isin(res.poses.object_ids, [objects[0].object_id]).all()

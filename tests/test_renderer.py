@@ -1,4 +1,5 @@
 """Renderers: exact depth and pixel coverage, xyz consistency, occlusion, colour, backend agreement."""
+
 import numpy as np
 import pytest
 import torch
@@ -97,8 +98,12 @@ def test_pixel_centre_convention(renderer, cx, cy):
 
 def test_two_model_occlusion(renderer):
     back = quad(2.0, label="wall")
-    box = ObjectModel(trimesh.creation.box((0.1, 0.1, 0.1)).vertices, trimesh.creation.box((0.1, 0.1, 0.1)).faces,
-                      n_points=64, label="box")
+    box = ObjectModel(
+        trimesh.creation.box((0.1, 0.1, 0.1)).vertices,
+        trimesh.creation.box((0.1, 0.1, 0.1)).faces,
+        n_points=64,
+        label="box",
+    )
     K, W, H = K_of(100.0, 31.5, 31.5), 64, 64
     R = np.stack([np.eye(3), rot_x(0.3)])[None]
     t = np.array([[[0, 0, 2.0], [0.0, 0.0, 1.0]]])
@@ -128,8 +133,12 @@ def test_vertex_colour_texture_and_lighting(renderer):
     tex[:8, :8], tex[:8, 8:], tex[8:, :8], tex[8:, 8:] = [255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 0]
     out = render_views(renderer, quad(0.1, texture=tex), eye, t, K, 64, 64, light_dir=np.array([0, 0, 1.0]))
     # image top-left shows the texture's top-left quadrant, and so on
-    for (r, c), colour in {(25, 25): [255, 0, 0], (25, 38): [0, 255, 0], (38, 25): [0, 0, 255],
-                           (38, 38): [255, 255, 0]}.items():
+    for (r, c), colour in {
+        (25, 25): [255, 0, 0],
+        (25, 38): [0, 255, 0],
+        (38, 25): [0, 0, 255],
+        (38, 38): [255, 255, 0],
+    }.items():
         assert np.abs(out.rgb[0, r, c].astype(int) - colour).max() <= 2
 
 
@@ -137,8 +146,11 @@ def test_backends_agree():
     gl, th = _moderngl(), make_renderer("torch")
     mesh = trimesh.creation.capsule(height=0.06, radius=0.03, count=[24, 24])
     obj = ObjectModel(mesh.vertices, mesh.faces, n_points=64)
-    floor = ObjectModel(np.array([[-3, 0, -3], [3, 0, -3], [3, 0, 3], [-3, 0, 3]], np.float32),
-                        np.array([[0, 1, 2], [0, 2, 3]]), n_points=16)   # plane through the camera: near clipping
+    floor = ObjectModel(
+        np.array([[-3, 0, -3], [3, 0, -3], [3, 0, 3], [-3, 0, 3]], np.float32),
+        np.array([[0, 1, 2], [0, 2, 3]]),
+        n_points=16,
+    )  # plane through the camera: near clipping
     rng = np.random.default_rng(0)
     V = 4
     R = np.stack([[rot_x(a), np.eye(3)] for a in rng.uniform(0, np.pi, V)])
@@ -174,11 +186,19 @@ def test_flat_faces_shade_uniformly(renderer):
     box = trimesh.creation.box((0.1, 0.1, 0.1))
     cube = ObjectModel(box.vertices, box.faces, n_points=64)
     R = rot_x(0.5)
-    out = render_views(renderer, cube, R[None], np.array([[0, 0, 0.6]]), K_of(150.0, 31.5, 31.5), 64, 64,
-                       light_dir=np.array([0.3, 0.5, 1.0]))
+    out = render_views(
+        renderer,
+        cube,
+        R[None],
+        np.array([[0, 0, 0.6]]),
+        K_of(150.0, 31.5, 31.5),
+        64,
+        64,
+        light_dir=np.array([0.3, 0.5, 1.0]),
+    )
     assert out.mask[0].sum() > 400
     shades = np.unique(out.rgb[0][out.mask[0]][:, 0])
-    assert len(shades) == 2 and shades.min() > 90   # two visible faces, each one uniform grey
+    assert len(shades) == 2 and shades.min() > 90  # two visible faces, each one uniform grey
 
 
 def test_auto_falls_back_to_torch_without_egl(monkeypatch):
@@ -186,6 +206,7 @@ def test_auto_falls_back_to_torch_without_egl(monkeypatch):
 
     def broken(*args, **kwargs):
         raise RuntimeError("eglGetDisplay failed")
+
     monkeypatch.setattr(moderngl, "create_standalone_context", broken)
     r = make_renderer("moderngl")
     with pytest.raises(RendererUnavailable, match="libegl1 libgl1-mesa-dri.*torch"):
@@ -199,14 +220,15 @@ def test_framebuffer_cache_is_bounded():
     r._max_fbos = 3
     first = None
     for k, size in enumerate(range(8, 20)):
-        out = render_views(r, quad(5.0), np.eye(3)[None], np.array([[0, 0, 1.0]]), K_of(100.0, 4.0, 4.0),
-                           size, size + 1)
+        out = render_views(
+            r, quad(5.0), np.eye(3)[None], np.array([[0, 0, 1.0]]), K_of(100.0, 4.0, 4.0), size, size + 1
+        )
         assert out.mask.shape == (1, size + 1, size) and out.mask.all()
         if k == 0:
             first = r._fbos[(size, size + 1)][0]
         assert len(r._fbos) <= 3
     assert list(r._fbos) == [(17, 18), (18, 19), (19, 20)]
-    assert type(first.mglo).__name__ == "InvalidObject"   # dropped framebuffers are released
+    assert type(first.mglo).__name__ == "InvalidObject"  # dropped framebuffers are released
     out = render_views(r, quad(5.0), np.eye(3)[None], np.array([[0, 0, 1.0]]), K_of(100.0, 4.0, 4.0), 8, 9)
     assert out.mask.all() and list(r._fbos)[-1] == (8, 9) and len(r._fbos) == 3
 
@@ -225,8 +247,9 @@ def test_scale_invariance(renderer, scale):
     mesh = trimesh.creation.capsule(height=0.1, radius=0.05, count=[12, 12])
     R, t, K = rot_x(1.1), np.array([0.01, -0.02, 0.4]), K_of(120.0, 31.5, 31.5)
     ref = render_views(renderer, ObjectModel(mesh.vertices, mesh.faces, n_points=16), R[None], t[None], K, 64, 64)
-    out = render_views(renderer, ObjectModel(mesh.vertices * scale, mesh.faces, n_points=16), R[None],
-                       t[None] * scale, K, 64, 64)
+    out = render_views(
+        renderer, ObjectModel(mesh.vertices * scale, mesh.faces, n_points=16), R[None], t[None] * scale, K, 64, 64
+    )
     assert (out.mask == ref.mask).mean() > 0.998 and ref.mask.sum() > 500
     both = out.mask & ref.mask
     assert np.abs(out.depth[both] / scale - ref.depth[both]).max() < 1e-5
@@ -237,11 +260,14 @@ def test_rendering_first_then_importing_triton_does_not_crash():
     """triton's LLVM loaded after Mesa's llvmpipe segfaulted the process (timm/torchvision import it)."""
     import subprocess
     import sys
-    code = ("from sam6d.render import make_renderer\n"
-            "r = make_renderer('auto'); r.name\n"
-            "import torch._dynamo\n"
-            "import importlib.util\n"
-            "if importlib.util.find_spec('triton'): import triton\n"
-            "print('alive')\n")
+
+    code = (
+        "from sam6d.render import make_renderer\n"
+        "r = make_renderer('auto'); r.name\n"
+        "import torch._dynamo\n"
+        "import importlib.util\n"
+        "if importlib.util.find_spec('triton'): import triton\n"
+        "print('alive')\n"
+    )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and "alive" in res.stdout, res.stderr[-2000:]

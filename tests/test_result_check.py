@@ -1,4 +1,5 @@
 """`sam6d score` rejects unusable result rows as the BOP toolkit's check does, naming the CSV lines."""
+
 from __future__ import annotations
 
 import warnings
@@ -12,8 +13,18 @@ from sam6d.eval.result_check import check_result_rows
 
 def _rows(n=4):
     Rz = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
-    return [{"scene_id": 1, "im_id": i, "obj_id": 1 + i % 2, "score": 0.9, "R": Rz if i % 2 else np.eye(3),
-             "t": np.array([0.01 * i, -0.02, 0.8]), "time": 1.0} for i in range(n)]
+    return [
+        {
+            "scene_id": 1,
+            "im_id": i,
+            "obj_id": 1 + i % 2,
+            "score": 0.9,
+            "R": Rz if i % 2 else np.eye(3),
+            "t": np.array([0.01 * i, -0.02, 0.8]),
+            "time": 1.0,
+        }
+        for i in range(n)
+    ]
 
 
 def _check(rows, **kw):
@@ -27,18 +38,21 @@ def test_good_rows_pass_silently():
         _check([])
 
 
-@pytest.mark.parametrize("field,value,msg", [
-    ("R", np.full((3, 3), np.nan), "line 4 have NaN or infinite values"),
-    ("score", float("nan"), "line 4 have NaN or infinite values"),
-    ("t", np.array([0.0, np.inf, 1.0]), "line 4 have NaN or infinite values"),
-    ("R", 2 * np.eye(3), r"R of line 4 is not orthonormal \(scaled or not a rotation\)"),
-    ("R", np.ones((3, 3)), r"R of line 4 is not orthonormal"),
-    ("R", np.diag([1.0, 1, -1]), r"R of line 4 is a reflection \(det -1\)"),
-    ("obj_id", 7, r"line 4 have object ids 7 that the dataset has no model for \(objects: 1, 2\)"),
-])
+@pytest.mark.parametrize(
+    "field,value,msg",
+    [
+        ("R", np.full((3, 3), np.nan), "line 4 have NaN or infinite values"),
+        ("score", float("nan"), "line 4 have NaN or infinite values"),
+        ("t", np.array([0.0, np.inf, 1.0]), "line 4 have NaN or infinite values"),
+        ("R", 2 * np.eye(3), r"R of line 4 is not orthonormal \(scaled or not a rotation\)"),
+        ("R", np.ones((3, 3)), r"R of line 4 is not orthonormal"),
+        ("R", np.diag([1.0, 1, -1]), r"R of line 4 is a reflection \(det -1\)"),
+        ("obj_id", 7, r"line 4 have object ids 7 that the dataset has no model for \(objects: 1, 2\)"),
+    ],
+)
 def test_bad_row_is_named_by_its_csv_line(field, value, msg):
     rows = _rows()
-    rows[2][field] = value                                      # row 2 = CSV line 4 (header is line 1)
+    rows[2][field] = value  # row 2 = CSV line 4 (header is line 1)
     with pytest.raises(InputError, match=msg):
         _check(rows)
 
@@ -46,9 +60,10 @@ def test_bad_row_is_named_by_its_csv_line(field, value, msg):
 def test_translations_in_metres_are_caught():
     rows = _rows()
     for r in rows:
-        r["t"] = r["t"] / 1000.0                                # metres written where BOP wants mm
-    with pytest.raises(InputError,
-                       match="t looks like metres; the BOP19 CSV stores t in millimetres: multiply t by 1000"):
+        r["t"] = r["t"] / 1000.0  # metres written where BOP wants mm
+    with pytest.raises(
+        InputError, match="t looks like metres; the BOP19 CSV stores t in millimetres: multiply t by 1000"
+    ):
         _check(rows)
 
 
@@ -64,6 +79,7 @@ def test_cli_score_prints_one_line_for_a_bad_csv(tmp_path, capsys):
     from sam6d.cli import main
     from sam6d.data.demo_scene import DemoSceneConfig, make_demo_images, write_bop_scene
     from sam6d.io.bop import write_bop_results_csv
+
     cfg = DemoSceneConfig(n_images=1, width=120, height=90, fx=110.0, fy=110.0, seed=3)
     objects, images = make_demo_images(cfg)
     write_bop_scene(tmp_path / "tiny", objects, images)

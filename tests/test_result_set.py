@@ -1,6 +1,7 @@
 """All-or-nothing results: `sam6d run` swaps in a whole set of files or leaves the previous one;
 an unwritable --out fails before any work; Ctrl-C prints one line and exits 130; a killed cache
 write leaves no *.tmp behind for good."""
+
 from __future__ import annotations
 
 import errno
@@ -31,6 +32,7 @@ def run_inputs(tmp_path_factory, tiny_scene):
     from sam6d.io.camera import write_camera
     from sam6d.io.images import write_depth_png, write_rgb
     from sam6d.io.mesh import save_mesh_ply
+
     objects, img = tiny_scene
     d = tmp_path_factory.mktemp("inputs")
     write_rgb(d / "rgb.png", img.rgb)
@@ -41,8 +43,19 @@ def run_inputs(tmp_path_factory, tiny_scene):
 
 
 def _argv(d, out):
-    return ["run", "--rgb", str(d / "rgb.png"), "--depth", str(d / "depth.png"), "--camera", str(d / "camera.json"),
-            "--mesh", str(d / "toolbox.ply"), "--out", str(out)]
+    return [
+        "run",
+        "--rgb",
+        str(d / "rgb.png"),
+        "--depth",
+        str(d / "depth.png"),
+        "--camera",
+        str(d / "camera.json"),
+        "--mesh",
+        str(d / "toolbox.ply"),
+        "--out",
+        str(out),
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +68,7 @@ def first_run(run_inputs, tmp_path_factory):
     def spy(self, obs, templates):
         seen["res"] = real(self, obs, templates)
         return seen["res"]
+
     SAM6D.run = spy
     try:
         assert cli_main(_argv(run_inputs, out)) == 0
@@ -66,6 +80,7 @@ def first_run(run_inputs, tmp_path_factory):
 def _replay(monkeypatch, res, tag: float = 0.0):
     """Later runs reuse the first result (with a different time, so the files differ)."""
     from dataclasses import replace
+
     new = replace(res, timings={**res.timings, "tag": tag})
     monkeypatch.setattr(SAM6D, "run", lambda self, obs, templates: new)
 
@@ -77,20 +92,22 @@ def test_first_run_writes_the_set_and_keeps_the_cache(first_run):
 
 
 @pytest.mark.parametrize("k", range(len(RUN_FILES)))
-def test_a_write_failing_part_way_leaves_the_previous_complete_set(first_run, run_inputs, monkeypatch, capsys,
-                                                                   fail_write_at, k):
+def test_a_write_failing_part_way_leaves_the_previous_complete_set(
+    first_run, run_inputs, monkeypatch, capsys, fail_write_at, k
+):
     out, res = first_run
     before = _snapshot(out)
     _replay(monkeypatch, res, tag=1.0 + k)
-    fail_write_at(k, KeyboardInterrupt(), also=[images])            # Ctrl-C (or a kill) during the k-th file
+    fail_write_at(k, KeyboardInterrupt(), also=[images])  # Ctrl-C (or a kill) during the k-th file
     assert cli_main(_argv(run_inputs, out)) == 130
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"sam6d run: interrupted; nothing written to {out} (its previous results, if any, are intact)"]
     assert _snapshot(out) == before and _leftovers(out.parent) == []
 
 
-def test_a_full_disk_leaves_the_previous_set_and_says_so_in_one_line(first_run, run_inputs, monkeypatch, capsys,
-                                                                     fail_write_at):
+def test_a_full_disk_leaves_the_previous_set_and_says_so_in_one_line(
+    first_run, run_inputs, monkeypatch, capsys, fail_write_at
+):
     out, res = first_run
     before = _snapshot(out)
     _replay(monkeypatch, res, tag=9.0)
@@ -105,34 +122,37 @@ def test_a_successful_rerun_replaces_the_whole_set(first_run, run_inputs, monkey
     out, res = first_run
     before = _snapshot(out)
     _replay(monkeypatch, res, tag=123.0)
-    (out / "notes.txt").write_text("mine")                    # other files in --out are kept
+    (out / "notes.txt").write_text("mine")  # other files in --out are kept
     assert cli_main(_argv(run_inputs, out)) == 0
     after = _snapshot(out)
-    assert after["notes.txt"] == b"mine" and {k for k in after if k.startswith("cache")} == \
-        {k for k in before if k.startswith("cache")}
+    assert after["notes.txt"] == b"mine" and {k for k in after if k.startswith("cache")} == {
+        k for k in before if k.startswith("cache")
+    }
     changed = {n for n in RUN_FILES if after[n] != before[n]}
-    assert {"detection_pem.json", "detections_coco.json", "sam6d_custom-test.csv"} <= changed   # the new time
+    assert {"detection_pem.json", "detections_coco.json", "sam6d_custom-test.csv"} <= changed  # the new time
     assert _leftovers(out.parent) == []
 
 
 def test_unwritable_or_file_out_fails_before_any_work(run_inputs, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(SAM6D, "from_preset", lambda *a, **k: pytest.fail("built a model before checking --out"))
     (tmp_path / "afile").write_text("x")
-    for out, msg in ((tmp_path / "afile", "is an existing file, not a folder"),
-                     (tmp_path / "afile" / "sub", "which is a file")):
+    for out, msg in (
+        (tmp_path / "afile", "is an existing file, not a folder"),
+        (tmp_path / "afile" / "sub", "which is a file"),
+    ):
         assert cli_main(_argv(run_inputs, out)) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and msg in err[0], err
     ro = tmp_path / "ro"
     ro.mkdir()
-    monkeypatch.setattr(os, "access", lambda p, mode: os.fspath(p) != os.fspath(ro))   # root ignores chmod
+    monkeypatch.setattr(os, "access", lambda p, mode: os.fspath(p) != os.fspath(ro))  # root ignores chmod
     with pytest.raises(InputError, match="is not writable; choose another --out"):
         check_output_dir(ro / "out")
 
 
 def test_staging_of_a_killed_run_is_removed_by_the_next(tmp_path):
     out = tmp_path / "out"
-    dead = tmp_path / f".out.sam6d-{2 ** 22 + 17}-abc.tmp"     # no such pid
+    dead = tmp_path / f".out.sam6d-{2**22 + 17}-abc.tmp"  # no such pid
     live = tmp_path / f".out.sam6d-{os.getpid()}-abc.tmp"
     dead.mkdir()
     live.mkdir()
@@ -146,7 +166,7 @@ def test_cache_folder_drops_tmp_files_of_killed_writes(tmp_path):
     cache = tmp_path / "cache"
     cache.mkdir()
     old = cache / ".obj-1234.npz.x1y2.tmp"
-    fresh = cache / ".obj-5678.npz.a1b2.tmp"                     # a write in progress elsewhere
+    fresh = cache / ".obj-5678.npz.a1b2.tmp"  # a write in progress elsewhere
     old.write_bytes(b"partial")
     fresh.write_bytes(b"partial")
     os.utime(old, (time.time() - 3600, time.time() - 3600))

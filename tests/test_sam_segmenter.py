@@ -4,6 +4,7 @@ Default tests load random weights written in the official vit_b layout (keys/sam
 and run the full segmenter with a tiny SAM built from segment-anything's own modules (the vit_b
 image encoder alone takes 15-30 s per image on two CPU cores); the vit_b forward is ``slow``.
 """
+
 from __future__ import annotations
 
 import subprocess
@@ -55,7 +56,7 @@ def _observation(h: int = H, w: int = W) -> Observation:
     rgb[20:70, 15:60] = (220, 40, 30)
     rgb[60:110, 90:150] = (30, 200, 60)
     yy, xx = np.mgrid[:h, :w]
-    rgb[(yy - 35) ** 2 + (xx - 115) ** 2 < 18 ** 2] = (40, 60, 230)
+    rgb[(yy - 35) ** 2 + (xx - 115) ** 2 < 18**2] = (40, 60, 230)
     K = np.array([[150.0, 0, (w - 1) / 2], [0, 150.0, (h - 1) / 2], [0, 0, 1]])
     return Observation(rgb, np.full((h, w), 0.6, np.float32), K)
 
@@ -65,15 +66,33 @@ def _tiny_sam(seed: int = 0) -> Sam:
     torch.manual_seed(seed)
     dim = 32
     return Sam(
-        image_encoder=ImageEncoderViT(img_size=256, patch_size=16, embed_dim=48, depth=2, num_heads=2, mlp_ratio=2,
-                                      out_chans=dim, qkv_bias=True, norm_layer=partial(torch.nn.LayerNorm, eps=1e-6),
-                                      use_rel_pos=True, window_size=4, global_attn_indexes=(1,)),
-        prompt_encoder=PromptEncoder(embed_dim=dim, image_embedding_size=(16, 16), input_image_size=(256, 256),
-                                     mask_in_chans=8),
-        mask_decoder=MaskDecoder(num_multimask_outputs=3, transformer_dim=dim,
-                                 transformer=TwoWayTransformer(depth=1, embedding_dim=dim, mlp_dim=64, num_heads=2),
-                                 iou_head_depth=2, iou_head_hidden_dim=32),
-        pixel_mean=[123.675, 116.28, 103.53], pixel_std=[58.395, 57.12, 57.375]).eval()
+        image_encoder=ImageEncoderViT(
+            img_size=256,
+            patch_size=16,
+            embed_dim=48,
+            depth=2,
+            num_heads=2,
+            mlp_ratio=2,
+            out_chans=dim,
+            qkv_bias=True,
+            norm_layer=partial(torch.nn.LayerNorm, eps=1e-6),
+            use_rel_pos=True,
+            window_size=4,
+            global_attn_indexes=(1,),
+        ),
+        prompt_encoder=PromptEncoder(
+            embed_dim=dim, image_embedding_size=(16, 16), input_image_size=(256, 256), mask_in_chans=8
+        ),
+        mask_decoder=MaskDecoder(
+            num_multimask_outputs=3,
+            transformer_dim=dim,
+            transformer=TwoWayTransformer(depth=1, embedding_dim=dim, mlp_dim=64, num_heads=2),
+            iou_head_depth=2,
+            iou_head_hidden_dim=32,
+        ),
+        pixel_mean=[123.675, 116.28, 103.53],
+        pixel_std=[58.395, 57.12, 57.375],
+    ).eval()
 
 
 @pytest.fixture(scope="module")
@@ -152,8 +171,14 @@ def test_missing_and_unreadable_weights(tmp_path):
 
 
 def test_config_validation():
-    for kw in ({"model_type": "vit_x"}, {"precision": "int8"}, {"pred_iou_thresh": 1.5},
-               {"points_per_side": 0}, {"score": "area"}, {"min_mask_area": 0}):
+    for kw in (
+        {"model_type": "vit_x"},
+        {"precision": "int8"},
+        {"pred_iou_thresh": 1.5},
+        {"points_per_side": 0},
+        {"score": "area"},
+        {"min_mask_area": 0},
+    ):
         with pytest.raises(InputError):
             SamSegmenterConfig(**kw)
 
@@ -170,7 +195,7 @@ def test_missing_package_and_lazy_import(monkeypatch):
 # ---------------------------------------------------------------- resizing
 def test_resize_is_the_official_one():
     rgb = np.random.default_rng(0).integers(0, 255, (333, 1000, 3), np.uint8)
-    assert resize_for_sam(rgb, 640).shape == (213, 640, 3)          # int(640 * 333 / 1000)
+    assert resize_for_sam(rgb, 640).shape == (213, 640, 3)  # int(640 * 333 / 1000)
     assert resize_for_sam(rgb[:, :640], 640) is not None
     assert resize_for_sam(rgb[:, :640], 640).shape == (333, 640, 3)
     assert resize_for_sam(rgb, None) is rgb
@@ -179,7 +204,7 @@ def test_resize_is_the_official_one():
 def test_masks_come_back_binary_at_full_size():
     m = np.zeros((2, 480, 640), bool)
     m[0, 100:300, 200:420] = True
-    m[1, 0:2, 0:2] = True                                            # a quarter of one small pixel: gone
+    m[1, 0:2, 0:2] = True  # a quarter of one small pixel: gone
     small = masks_to_size(m, 120, 160)
     assert small.dtype == bool and small.shape == (2, 120, 160)
     assert small[0].sum() == 50 * 55 and not small[1].any()
@@ -196,7 +221,7 @@ def _check_proposals(p: Proposals, h: int = H, w: int = W) -> None:
     assert p.boxes.dtype == np.float32 and p.boxes.shape == (len(p), 4)
     assert p.scores.dtype == np.float32 and p.scores.shape == (len(p),)
     assert (p.masks.reshape(len(p), -1).sum(1) >= 4).all()
-    np.testing.assert_array_equal(p.boxes, mask_boxes(p.masks))     # tight, exclusive max
+    np.testing.assert_array_equal(p.boxes, mask_boxes(p.masks))  # tight, exclusive max
     assert (p.boxes[:, :2] >= 0).all() and (p.boxes[:, 2] <= w).all() and (p.boxes[:, 3] <= h).all()
     assert (p.boxes[:, 2:] > p.boxes[:, :2]).all()
     assert ((p.scores >= 0) & (p.scores <= 1)).all() and (np.diff(p.scores) <= 0).all()
@@ -204,14 +229,15 @@ def _check_proposals(p: Proposals, h: int = H, w: int = W) -> None:
 
 @pytest.mark.parametrize("precision", ["float32", "bfloat16"])
 def test_segmenter_end_to_end(precision):
-    cfg = SamSegmenterConfig(model_type="vit_b", points_per_side=3, pred_iou_thresh=0.0,
-                             stability_score_thresh=0.0, precision=precision)
+    cfg = SamSegmenterConfig(
+        model_type="vit_b", points_per_side=3, pred_iou_thresh=0.0, stability_score_thresh=0.0, precision=precision
+    )
     seg = SamSegmenter(cfg, model=_tiny_sam())
     seen = []
     generate = seg.generator.generate
     seg.generator.generate = lambda im: seen.append(im.shape) or generate(im)
     p = seg(_observation())
-    assert seen == [(480, 640, 3)]                                    # SAM saw the 640-wide image
+    assert seen == [(480, 640, 3)]  # SAM saw the 640-wide image
     _check_proposals(p)
     if precision == "bfloat16":
         x = torch.zeros(1, 3, 256, 256)
@@ -219,26 +245,32 @@ def test_segmenter_end_to_end(precision):
 
 
 def test_stability_scores_and_full_size_observation():
-    cfg = SamSegmenterConfig(model_type="vit_b", points_per_side=3, pred_iou_thresh=0.0,
-                             stability_score_thresh=0.0, score="stability_score")
+    cfg = SamSegmenterConfig(
+        model_type="vit_b", points_per_side=3, pred_iou_thresh=0.0, stability_score_thresh=0.0, score="stability_score"
+    )
     p = SamSegmenter(cfg, model=_tiny_sam())(_observation(240, 320))
     _check_proposals(p, 240, 320)
 
 
 def test_amg_records_become_full_size_proposals():
     """The AMG's 640x480 records -> 160x120 proposals: re-binarised, empty/tiny dropped, clipped, sorted."""
+
     def record(y0, y1, x0, x1, iou):
         m = np.zeros((480, 640), bool)
         m[y0:y1, x0:x1] = True
         return {"segmentation": m, "predicted_iou": iou, "stability_score": 0.9}
 
-    records = [record(40, 200, 80, 240, 0.90), record(0, 0, 0, 0, 0.99), record(0, 4, 0, 4, 0.98),
-               record(240, 480, 320, 640, 1.04)]
+    records = [
+        record(40, 200, 80, 240, 0.90),
+        record(0, 0, 0, 0, 0.99),
+        record(0, 4, 0, 4, 0.98),
+        record(240, 480, 320, 640, 1.04),
+    ]
     seg = SamSegmenter(SamSegmenterConfig(model_type="vit_b", points_per_side=2), model=_tiny_sam())
     seg.generator.generate = lambda im: records if im.shape == (480, 640, 3) else []
     p = seg(_observation())
-    assert len(p) == 2                                               # empty and 1-pixel (< 4) masks dropped
-    np.testing.assert_allclose(p.scores, [1.0, 0.9])                 # IoU head > 1 clipped, best first
+    assert len(p) == 2  # empty and 1-pixel (< 4) masks dropped
+    np.testing.assert_allclose(p.scores, [1.0, 0.9])  # IoU head > 1 clipped, best first
     np.testing.assert_array_equal(p.boxes, [[80, 60, 160, 120], [20, 10, 60, 50]])
     assert p.masks.dtype == bool and p.masks.sum((1, 2)).tolist() == [80 * 60, 40 * 40]
     seg.config = SamSegmenterConfig(model_type="vit_b", min_mask_area=1)
@@ -253,7 +285,7 @@ def test_amg_records_become_full_size_proposals():
 def test_no_proposal_gives_empty():
     model = _tiny_sam()
     head = model.mask_decoder.iou_prediction_head.layers[-1]
-    with torch.no_grad():                                             # every predicted IoU = -10 < 0.88
+    with torch.no_grad():  # every predicted IoU = -10 < 0.88
         head.weight.zero_()
         head.bias.fill_(-10.0)
     p = SamSegmenter(SamSegmenterConfig(model_type="vit_b", points_per_side=2), model=model)(_observation())
@@ -265,8 +297,14 @@ def test_no_proposal_gives_empty():
 @pytest.mark.parametrize("precision", ["float32", "bfloat16"])
 def test_vit_b_from_file_end_to_end(vit_b_file, precision):
     path, _, _ = vit_b_file
-    cfg = SamSegmenterConfig(model_type="vit_b", weights_dir=path.parent, points_per_side=4,
-                             pred_iou_thresh=0.0, stability_score_thresh=0.0, precision=precision)
+    cfg = SamSegmenterConfig(
+        model_type="vit_b",
+        weights_dir=path.parent,
+        points_per_side=4,
+        pred_iou_thresh=0.0,
+        stability_score_thresh=0.0,
+        precision=precision,
+    )
     p = SamSegmenter(cfg)(_observation())
     _check_proposals(p)
 
@@ -277,7 +315,7 @@ def test_precision_wraps_and_unwraps_a_shared_model():
     SamSegmenter(SamSegmenterConfig(model_type="vit_b", precision="bfloat16"), model=model)
     assert model.image_encoder.encoder is encoder
     SamSegmenter(SamSegmenterConfig(model_type="vit_b", precision="float16"), model=model)
-    assert model.image_encoder.encoder is encoder                     # re-wrapped, not nested
+    assert model.image_encoder.encoder is encoder  # re-wrapped, not nested
     SamSegmenter(SamSegmenterConfig(model_type="vit_b"), model=model)
     assert model.image_encoder is encoder
 
@@ -289,13 +327,15 @@ def test_vit_h_from_file_end_to_end(tmp_path):
     assert [(k, tuple(v.shape)) for k, v in sd.items()] == _official_keys("vit_h")
     torch.save(sd, tmp_path / "sam_vit_h_4b8939.pth")
     del sd
-    cfg = SamSegmenterConfig(weights_dir=tmp_path, points_per_side=2, pred_iou_thresh=0.0,
-                             stability_score_thresh=0.0, precision="bfloat16")
+    cfg = SamSegmenterConfig(
+        weights_dir=tmp_path, points_per_side=2, pred_iou_thresh=0.0, stability_score_thresh=0.0, precision="bfloat16"
+    )
     _check_proposals(SamSegmenter(cfg)(_observation()))
 
 
 def test_pixel_stats_are_sams_constants():
     from sam6d.segmentation.sam import _pixel_stats
-    mean, std = _pixel_stats()       # derived from the ImageNet statistics; SAM's build_sam.py values
+
+    mean, std = _pixel_stats()  # derived from the ImageNet statistics; SAM's build_sam.py values
     assert torch.equal(torch.tensor(mean), torch.tensor((123.675, 116.28, 103.53)))
     assert torch.equal(torch.tensor(std), torch.tensor((58.395, 57.12, 57.375)))

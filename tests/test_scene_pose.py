@@ -1,4 +1,5 @@
 """Scene-level pose stage: render-based verification, calibrated confidence, scene interpretation."""
+
 import numpy as np
 import pytest
 
@@ -23,19 +24,20 @@ def _gt(tiny_scene, object_id):
 def test_gt_pose_agrees_and_wrong_poses_do_not(renderer, tiny_scene, frame):
     obj, g = _gt(tiny_scene, 1)
     R = np.stack([g.R, g.R, rotation_about_axis(np.array([1.0, 0.3, 0.0]), np.radians(90)) @ g.R, g.R])
-    t = np.stack([g.t, g.t + [0, 0, -0.05], g.t, g.t + [0.0, 0.0, 0.3]])   # 5 cm closer; turned; far behind
+    t = np.stack([g.t, g.t + [0, 0, -0.05], g.t, g.t + [0.0, 0.0, 0.3]])  # 5 cm closer; turned; far behind
     f = hypothesis_features(render_hypotheses(renderer, obj, R, t, frame), obj.diameter)
     assert f["agree"][0] > 0.95 and f["violation"][0] < 0.03 and f["support"][0] > 0.85
     assert f["edge_depth"][0] > 0.6
-    assert f["violation"][1] > 0.8                     # floating in front of the observed surface
+    assert f["violation"][1] > 0.8  # floating in front of the observed surface
     assert f["agree"][2] < 0.5
-    assert f["occluded"][3] > 0.9 and f["agree"][3] < 0.05   # everything observed is in front of it
-    conf = DEFAULT_CONFIDENCE(f)        # calibrated: ~0.7 is as sure as it gets on the hard synthetic sets
+    assert f["occluded"][3] > 0.9 and f["agree"][3] < 0.05  # everything observed is in front of it
+    conf = DEFAULT_CONFIDENCE(f)  # calibrated: ~0.7 is as sure as it gets on the hard synthetic sets
     assert conf[0] > 0.6 and conf[1:].max() < 0.1
 
 
 def test_crop_maps_back_to_the_full_image(renderer, tiny_scene, frame):
     from sam6d.render import render_views
+
     obj, g = _gt(tiny_scene, 3)
     r = render_hypotheses(renderer, obj, g.R[None], g.t[None], frame, VerifyConfig(crop_px=128))
     full = render_views(renderer, obj, g.R[None], g.t[None], frame.K, frame.shape[1], frame.shape[0]).mask[0]
@@ -48,7 +50,7 @@ def test_crop_maps_back_to_the_full_image(renderer, tiny_scene, frame):
 
 def test_occluders_are_not_evidence(renderer, tiny_scene, frame):
     obj, g = _gt(tiny_scene, 1)
-    r = render_hypotheses(renderer, obj, g.R[None], g.t[None] + [0, 0, 0.1], frame)   # hidden behind the scene
+    r = render_hypotheses(renderer, obj, g.R[None], g.t[None] + [0, 0, 0.1], frame)  # hidden behind the scene
     plain = hypothesis_features(r, obj.diameter)
     occl = r.mask & (r.obs_depth > 0) & (r.obs_depth < r.depth - 0.01)
     excused = hypothesis_features(r, obj.diameter, occluders=occl)
@@ -83,11 +85,13 @@ def test_scene_preset_finds_present_objects_and_not_an_absent_one(tiny_scene, ti
     from sam6d import SAM6D
     from sam6d.testing import mssd_reference as mssd
     from sam6d.types import ObjectModel
+
     objects, image = tiny_scene
     model = SAM6D.from_preset("builtin-scene")
     cube = trimesh.creation.box((0.05, 0.05, 0.05))
-    absent = model.onboard(ObjectModel(np.asarray(cube.vertices, np.float32), np.asarray(cube.faces),
-                                       object_id=9, label="cube"))
+    absent = model.onboard(
+        ObjectModel(np.asarray(cube.vertices, np.float32), np.asarray(cube.faces), object_id=9, label="cube")
+    )
     templates = [model.onboard(o) for o in objects] + [absent]
     res = model.run(Observation(image.rgb, image.depth, image.K), templates)
     assert 9 not in set(res.poses.object_ids.tolist())

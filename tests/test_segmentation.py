@@ -1,4 +1,5 @@
 """Built-in RGB-D segmenter on analytic ray-cast scenes (table at an angle, boxes, cylinders)."""
+
 from __future__ import annotations
 
 from types import SimpleNamespace
@@ -55,12 +56,17 @@ def _hit_cylinder(o, d, centre, radius, height):
     ox, oy = o[0] - centre[0], o[1] - centre[1]
     a = d[:, 0] ** 2 + d[:, 1] ** 2
     b = 2 * (ox * d[:, 0] + oy * d[:, 1])
-    disc = b * b - 4 * a * (ox * ox + oy * oy - radius ** 2)
+    disc = b * b - 4 * a * (ox * ox + oy * oy - radius**2)
     ts = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
     z = o[2] + ts * d[:, 2]
     ts = np.where((disc >= 0) & (ts > 0) & (z >= 0) & (z <= height), ts, np.inf)
-    tc = _hit_plane(o, d, [0, 0, height], np.array([0, 0, 1.0]),
-                    lambda p: (p[:, 0] - centre[0]) ** 2 + (p[:, 1] - centre[1]) ** 2 <= radius ** 2)
+    tc = _hit_plane(
+        o,
+        d,
+        [0, 0, height],
+        np.array([0, 0, 1.0]),
+        lambda p: (p[:, 0] - centre[0]) ** 2 + (p[:, 1] - centre[1]) ** 2 <= radius**2,
+    )
     return np.minimum(ts, tc)
 
 
@@ -71,8 +77,11 @@ def make_scene(objects: list, eye, target, table=True, wall_y=None, seed=0, nois
     surfaces = [_hit_plane(o, d, [0, 0, -0.75], np.array([0, 0, 1.0]))]
     colours = [(90, 90, 95)]
     if table:
-        surfaces.append(_hit_plane(o, d, [0, 0, 0], np.array([0, 0, 1.0]),
-                                   lambda p: (np.abs(p[:, 0]) < 0.5) & (np.abs(p[:, 1]) < 0.4)))
+        surfaces.append(
+            _hit_plane(
+                o, d, [0, 0, 0], np.array([0, 0, 1.0]), lambda p: (np.abs(p[:, 0]) < 0.5) & (np.abs(p[:, 1]) < 0.4)
+            )
+        )
         colours.append((150, 110, 70))
     if wall_y is not None:
         surfaces.append(_hit_plane(o, d, [0, wall_y, 0], np.array([0, -1.0, 0])))
@@ -94,8 +103,9 @@ def make_scene(objects: list, eye, target, table=True, wall_y=None, seed=0, nois
     for cu, cv, r in rng.uniform([40, 40, 3], [W - 40, H - 40, 7], (4, 3)):
         depth[(uu - cu) ** 2 + (vv - cv) ** 2 < r * r] = 0
     masks = [label == n_bg + k for k in range(len(objects))]
-    return SimpleNamespace(rgb=rgb, depth=depth.astype(np.float32), K=K, masks=masks,
-                           table=(label == 1) if table else None)
+    return SimpleNamespace(
+        rgb=rgb, depth=depth.astype(np.float32), K=K, masks=masks, table=(label == 1) if table else None
+    )
 
 
 def realsense_artefacts(depth: np.ndarray, seed: int = 0) -> np.ndarray:
@@ -154,8 +164,10 @@ def table_props(table_scene):
 
 def _recall_report(scene, props, name):
     best = [float(_iou(props.masks, m).max()) if len(props) else 0.0 for m in scene.masks]
-    print(f"\n[{name}] {len(props)} proposals; best IoU per object: {np.round(best, 3).tolist()}; "
-          f"recall@0.5={np.mean(np.array(best) >= 0.5):.2f} recall@0.8={np.mean(np.array(best) >= 0.8):.2f}")
+    print(
+        f"\n[{name}] {len(props)} proposals; best IoU per object: {np.round(best, 3).tolist()}; "
+        f"recall@0.5={np.mean(np.array(best) >= 0.5):.2f} recall@0.8={np.mean(np.array(best) >= 0.8):.2f}"
+    )
     return best
 
 
@@ -210,8 +222,10 @@ def test_empty_table_gives_no_confident_proposal():
 
 
 def test_objects_in_front_of_wall_without_table():
-    objects = [("box", ((-0.08, 0.0), (0.07, 0.07, 0.10), 0.5), (200, 40, 40)),
-               ("cyl", ((0.09, -0.05), 0.04, 0.12), (40, 170, 60))]
+    objects = [
+        ("box", ((-0.08, 0.0), (0.07, 0.07, 0.10), 0.5), (200, 40, 40)),
+        ("cyl", ((0.09, -0.05), 0.04, 0.12), (40, 170, 60)),
+    ]
     scene = make_scene(objects, [0.0, -0.7, 0.12], [0, 0, 0.05], table=False, wall_y=0.35, seed=2)
     props = BuiltinSegmenter()(_observation(scene.rgb, scene.depth, scene.K))
     best = _recall_report(scene, props, "wall scene")

@@ -1,4 +1,5 @@
 """The small shared pieces every backend uses: precision names, weights resolution, mask boxes, state hashes."""
+
 from __future__ import annotations
 
 import contextlib
@@ -26,8 +27,8 @@ def test_precision_names_and_autocast():
 def test_mask_boxes_match_a_per_mask_loop():
     rng = np.random.default_rng(0)
     masks = rng.random((20, 17, 23)) < 0.02
-    masks[3] = False                                              # empty mask -> zeros / -1
-    masks[4, 0, 0] = masks[4, 16, 22] = True                      # touches both borders
+    masks[3] = False  # empty mask -> zeros / -1
+    masks[4, 0, 0] = masks[4, 16, 22] = True  # touches both borders
     ref = np.zeros((20, 4), np.float32)
     for i, m in enumerate(masks):
         ys, xs = np.nonzero(m)
@@ -58,9 +59,11 @@ def test_resolve_weights_and_file_key(tmp_path, monkeypatch):
 def test_state_hash_and_comparison():
     a, b = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
     assert state_hash(a) == state_hash(a.state_dict()) != state_hash(b)
-    report = compare_state_dict({"w": (2, 3), "b": torch.zeros(2), "h": (1,)},
-                                {"w": torch.zeros(3, 2), "b": "text", "x": torch.zeros(1)},
-                                tolerated=lambda k: k == "h")
+    report = compare_state_dict(
+        {"w": (2, 3), "b": torch.zeros(2), "h": (1,)},
+        {"w": torch.zeros(3, 2), "b": "text", "x": torch.zeros(1)},
+        tolerated=lambda k: k == "h",
+    )
     assert not report.ok and report.matched == 0
     assert report.missing == [] and report.unexpected == ["x"] and report.tolerated == ["h"]
     assert report.mismatched == [("w", (2, 3), (3, 2)), ("b", (2,), "str")]

@@ -1,4 +1,5 @@
 """Stage registries, StageSpec settings and a third-party backend that is one file with a decorator."""
+
 from __future__ import annotations
 
 import os
@@ -44,10 +45,24 @@ def build(context, variant, config):
 
 
 def test_registries_hold_every_builtin_backend_and_variant():
-    assert SEGMENTERS.names() == ["builtin", "fastsam", "fastsam-x", "fastsam-s", "sam", "sam-vit-h", "sam-vit-l",
-                                  "sam-vit-b"]
-    assert set(DESCRIPTORS.names()) == {"handcrafted", "dinov2", "dinov2-vitl14", "dinov2-vits14", "dinov2-vitb14",
-                                        "dinov2-vitg14"}
+    assert SEGMENTERS.names() == [
+        "builtin",
+        "fastsam",
+        "fastsam-x",
+        "fastsam-s",
+        "sam",
+        "sam-vit-h",
+        "sam-vit-l",
+        "sam-vit-b",
+    ]
+    assert set(DESCRIPTORS.names()) == {
+        "handcrafted",
+        "dinov2",
+        "dinov2-vitl14",
+        "dinov2-vits14",
+        "dinov2-vitb14",
+        "dinov2-vitg14",
+    }
     assert POSE_ESTIMATORS.names() == ["builtin", "scene", "sam6d"]
     assert REFINERS.names() == ["icp"]
     assert SEGMENTERS.resolve("sam")[1] == "vit-h" and SEGMENTERS.resolve("sam-vit-b")[1] == "vit-b"
@@ -62,24 +77,31 @@ def test_readme_backend_table_is_the_generated_one():
 def test_stage_options_reach_the_stage_config():
     pose = POSE_ESTIMATORS.build(StageSpec("builtin").with_options(**{"fitness.color": "0.25", "model_points": 500}))
     assert pose.config.model_points == 500 and pose.config.fitness.color == 0.25
-    with pytest.raises(InputError,
-                       match="unknown pose estimator option 'nope' for BuiltinPoseConfig; valid: .*model_points"):
+    with pytest.raises(
+        InputError, match="unknown pose estimator option 'nope' for BuiltinPoseConfig; valid: .*model_points"
+    ):
         POSE_ESTIMATORS.build(StageSpec("builtin", (("nope", 1),)))
     with pytest.raises(InputError, match="must be a int like"):
         POSE_ESTIMATORS.build(StageSpec("builtin", (("model_points", "many"),)))
 
 
 def test_settings_reach_every_part_of_the_config(tmp_path):
-    cfg = apply_settings(preset("builtin-segments"), ["pose.model_points=700", "detection_threshold=0.5",
-                                                      "ism.nms_iou=0.25", "refiner=icp", "onboarding.level=0"])
+    cfg = apply_settings(
+        preset("builtin-segments"),
+        ["pose.model_points=700", "detection_threshold=0.5", "ism.nms_iou=0.25", "refiner=icp", "onboarding.level=0"],
+    )
     assert cfg.pose == StageSpec("builtin", (("model_points", 700),))
     assert cfg.detection_threshold == 0.5 and cfg.selection.detection_threshold == 0.5
     assert cfg.ism.nms_iou == 0.25 and cfg.refiner.name == "icp" and cfg.onboarding.level == 0
     assert apply_settings(cfg, ["refiner=none"]).refiner is None
-    assert PRESETS["builtin-segments"].ism.nms_iou is None           # the presets are untouched
-    for bad, msg in (("pose.nope=1", "unknown pose estimator option"), ("nope=1", "unknown setting 'nope'"),
-                     ("pose=ppf9", "unknown pose estimator 'ppf9'"), ("detection_threshold", "KEY=VALUE"),
-                     ("refiner.iterations=3", "no refiner is configured")):
+    assert PRESETS["builtin-segments"].ism.nms_iou is None  # the presets are untouched
+    for bad, msg in (
+        ("pose.nope=1", "unknown pose estimator option"),
+        ("nope=1", "unknown setting 'nope'"),
+        ("pose=ppf9", "unknown pose estimator 'ppf9'"),
+        ("detection_threshold", "KEY=VALUE"),
+        ("refiner.iterations=3", "no refiner is configured"),
+    ):
         with pytest.raises(InputError, match=msg):
             apply_settings(preset("builtin"), [bad])
     (tmp_path / "c.json").write_text('{"detection_threshold": 0.4, "pose": {"name": "builtin", "model_points": 800}}')
@@ -99,6 +121,7 @@ def test_toy_segmenter_plugin_runs_through_the_cli(tmp_path, tiny_scene):
     from sam6d.io.camera import write_camera
     from sam6d.io.images import write_depth_png, write_rgb
     from sam6d.io.mesh import save_mesh_ply
+
     (tmp_path / "toy_near.py").write_text(textwrap.dedent(TOY))
     objects, img = tiny_scene
     rgb, depth, camera, mesh = (tmp_path / n for n in ("rgb.png", "depth.png", "camera.json", "toolbox.ply"))
@@ -108,16 +131,58 @@ def test_toy_segmenter_plugin_runs_through_the_cli(tmp_path, tiny_scene):
     save_mesh_ply(mesh, objects[0], units="mm")
     env = dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "sam6d.cli", "run", "--plugin", "toy_near", "--segmenter", "toy-near",
-           "--preset", "builtin-segments", "--rgb", str(rgb), "--depth", str(depth), "--camera", str(camera),
-           "--mesh", str(mesh), "--out", str(out), "--set", "onboarding.image_size=256"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sam6d.cli",
+        "run",
+        "--plugin",
+        "toy_near",
+        "--segmenter",
+        "toy-near",
+        "--preset",
+        "builtin-segments",
+        "--rgb",
+        str(rgb),
+        "--depth",
+        str(depth),
+        "--camera",
+        str(camera),
+        "--mesh",
+        str(mesh),
+        "--out",
+        str(out),
+        "--set",
+        "onboarding.image_size=256",
+    ]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     n_proposals = int(proc.stdout.split(" proposals")[0].split()[-1])
     assert n_proposals >= 1 and (out / "sam6d_custom-test.csv").exists()
-    proc = subprocess.run([sys.executable, "-m", "sam6d.cli", "run", "--segmenter", "toy-near", "--rgb", str(rgb),
-                           "--depth", str(depth), "--camera", str(camera), "--mesh", str(mesh), "--out", str(out)],
-                          env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sam6d.cli",
+            "run",
+            "--segmenter",
+            "toy-near",
+            "--rgb",
+            str(rgb),
+            "--depth",
+            str(depth),
+            "--camera",
+            str(camera),
+            "--mesh",
+            str(mesh),
+            "--out",
+            str(out),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 2 and "unknown segmenter 'toy-near'" in proc.stderr
 
 
@@ -128,4 +193,5 @@ def test_segmenter_protocol_default_cache_key():
 
         def __call__(self, observation):
             return None
+
     assert S().cache_key == "s:(1, 2)"

@@ -1,4 +1,5 @@
 """Icosphere template viewpoints against SAM-6D's predefined poses (values and order)."""
+
 from pathlib import Path
 
 import numpy as np

@@ -2,6 +2,7 @@
 
 Every transfer goes to a small HTTP server on 127.0.0.1 started here; no other network is used.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -34,8 +35,8 @@ MD5 = hashlib.md5(PAYLOAD).hexdigest()
 
 
 class _Handler(http.server.BaseHTTPRequestHandler):
-    mode = "ok"            # ok | truncate | corrupt | ignore_range
-    log: list              # (path, Range header, bytes sent) per request
+    mode = "ok"  # ok | truncate | corrupt | ignore_range
+    log: list  # (path, Range header, bytes sent) per request
 
     def log_message(self, *args):  # keep pytest output clean
         pass
@@ -50,7 +51,7 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             m = re.fullmatch(r"bytes=(\d+)-", rng)
             start = int(m.group(1))
             if start >= len(PAYLOAD):
-                self.log.append((self.path, rng, 0))   # before replying: the client may check at once
+                self.log.append((self.path, rng, 0))  # before replying: the client may check at once
                 self.send_response(416)
                 self.send_header("Content-Range", f"bytes */{len(PAYLOAD)}")
                 self.end_headers()
@@ -62,10 +63,10 @@ class _Handler(http.server.BaseHTTPRequestHandler):
             self.send_header("Content-Range", f"bytes {start}-{len(PAYLOAD) - 1}/{len(PAYLOAD)}")
         self.end_headers()
         if self.mode == "truncate":
-            body = body[: len(body) // 2]          # announce everything, send half, hang up
+            body = body[: len(body) // 2]  # announce everything, send half, hang up
         elif self.mode == "corrupt":
             body = body[:1000] + bytes([body[1000] ^ 0xFF]) + body[1001:]
-        self.log.append((self.path, rng, len(body)))   # before the body ends: the client may check at once
+        self.log.append((self.path, rng, len(body)))  # before the body ends: the client may check at once
         self.wfile.write(body)
 
 
@@ -105,7 +106,7 @@ def test_full_download_checks_sha256_and_skips_a_verified_file(server, tmp_path)
     assert out == {"test": tmp_path / "ckpt.bin"} and out["test"].read_bytes() == PAYLOAD
     assert not (tmp_path / "ckpt.bin.part").exists()
     assert handler.log == [("/ckpt.bin", None, len(PAYLOAD))]
-    fetch(reg(base), tmp_path)                                   # already there and verified
+    fetch(reg(base), tmp_path)  # already there and verified
     assert len(handler.log) == 1
 
 
@@ -136,7 +137,7 @@ def test_truncated_transfer_errors_keeps_no_final_file_and_resumes(server, tmp_p
     assert "ckpt.bin" in msg and f"expected {len(PAYLOAD)} bytes, got {len(PAYLOAD) // 2}" in msg
     assert not (tmp_path / "ckpt.bin").exists()
     assert (tmp_path / "ckpt.bin.part").stat().st_size == len(PAYLOAD) // 2
-    handler.mode = "ok"                                          # the next try resumes the .part
+    handler.mode = "ok"  # the next try resumes the .part
     fetch(reg(base), tmp_path)
     assert handler.log[-1] == ("/ckpt.bin", f"bytes={len(PAYLOAD) // 2}-", len(PAYLOAD) - len(PAYLOAD) // 2)
     assert (tmp_path / "ckpt.bin").read_bytes() == PAYLOAD
@@ -193,8 +194,12 @@ def test_verify_statuses(tmp_path):
     (tmp_path / "open.bin").write_bytes(b"anything")
     st = verify(directory=tmp_path, registry=files)
     assert {k: v.status for k, v in st.items()} == {
-        "good": "ok", "short": "size mismatch", "bad": "checksum mismatch", "gone": "missing",
-        "open": "unverifiable"}
+        "good": "ok",
+        "short": "size mismatch",
+        "bad": "checksum mismatch",
+        "gone": "missing",
+        "open": "unverifiable",
+    }
     assert "not published" in st["open"].detail and str(len(PAYLOAD) - 1) in st["short"].detail
     assert list(verify(["bad"], tmp_path, registry=files)) == ["bad"]
     with pytest.raises(InputError, match="unknown weights"):
@@ -232,9 +237,15 @@ def test_pem_is_not_downloadable_and_says_how_to_get_it(tmp_path):
 
 
 def test_registry_table_is_complete_and_honest():
-    expected = {"sam_vit_h_4b8939.pth", "sam_vit_l_0b3195.pth", "sam_vit_b_01ec64.pth", "FastSAM-x.pt",
-                "FastSAM-s.pt", "sam-6d-pem-base.pth", "mae_pretrain_vit_base.pth"} | {
-                f"dinov2_vit{v}14_pretrain.pth" for v in "sblg"}
+    expected = {
+        "sam_vit_h_4b8939.pth",
+        "sam_vit_l_0b3195.pth",
+        "sam_vit_b_01ec64.pth",
+        "FastSAM-x.pt",
+        "FastSAM-s.pt",
+        "sam-6d-pem-base.pth",
+        "mae_pretrain_vit_base.pth",
+    } | {f"dinov2_vit{v}14_pretrain.pth" for v in "sblg"}
     assert {e.filename for e in REGISTRY.values()} == expected
     for name, e in REGISTRY.items():
         assert e.name == name
@@ -251,6 +262,7 @@ def test_registry_table_is_complete_and_honest():
 
 def test_cli_list_download_verify(server, tmp_path, monkeypatch, capsys):
     from sam6d.cli import main
+
     _, base = server
     assert main(["weights", "list", "--weights-dir", str(tmp_path)]) == 0
     out = capsys.readouterr().out
@@ -270,7 +282,7 @@ def test_cli_list_download_verify(server, tmp_path, monkeypatch, capsys):
     assert (tmp_path / "ckpt.bin").read_bytes() == PAYLOAD
     assert main(["weights", "verify", "test", "--dir", str(tmp_path)]) == 0
     assert "ok" in capsys.readouterr().out
-    assert main(["weights", "verify", "--dir", str(tmp_path)]) == 0          # missing files are fine here
+    assert main(["weights", "verify", "--dir", str(tmp_path)]) == 0  # missing files are fine here
     assert main(["weights", "verify", "sam-vit-b", "--dir", str(tmp_path)]) == 2
     assert "sam6d weights download sam-vit-b" in capsys.readouterr().err
     (tmp_path / "ckpt.bin").write_bytes(b"x" * len(PAYLOAD))

@@ -8,6 +8,7 @@ Layout written::
         scene_camera.json, scene_gt.json, scene_gt_info.json
     <out>/test_targets_bop19.json (rebuilt from every scene's scene_gt_info.json on disk)
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -34,37 +35,50 @@ class SynthImage:
 
 def gt_info(inst: GroundTruth, depth: np.ndarray) -> dict:
     """scene_gt_info.json record: pixel counts, visible fraction and boxes of one instance."""
-    assert inst.mask is not None and inst.mask_visib is not None    # synthesised instances carry their masks
+    assert inst.mask is not None and inst.mask_visib is not None  # synthesised instances carry their masks
     n_all = int(inst.mask.sum())
     n_vis = int(inst.mask_visib.sum())
-    return {"bbox_obj": mask_bbox_xywh(inst.mask), "bbox_visib": mask_bbox_xywh(inst.mask_visib),
-            "px_count_all": n_all, "px_count_valid": int((inst.mask & (depth > 0)).sum()),
-            "px_count_visib": n_vis, "visib_fract": float(n_vis / n_all) if n_all else 0.0}
+    return {
+        "bbox_obj": mask_bbox_xywh(inst.mask),
+        "bbox_visib": mask_bbox_xywh(inst.mask_visib),
+        "px_count_all": n_all,
+        "px_count_valid": int((inst.mask & (depth > 0)).sum()),
+        "px_count_visib": n_vis,
+        "visib_fract": float(n_vis / n_all) if n_all else 0.0,
+    }
 
 
 def write_models(out_dir: str | Path, objects: list[ObjectModel]) -> Path:
     """models/obj_XXXXXX.ply (mm) and models_info.json; returns the models folder."""
     from ..io.atomic import atomic_write_json
     from ..io.mesh import save_mesh_ply
+
     models = Path(out_dir) / "models"
     info = {}
     for o in objects:
         save_mesh_ply(models / f"obj_{o.object_id:06d}.ply", o, units="mm")
         lo, hi = o.vertices.min(0).astype(np.float64) * 1000, o.vertices.max(0).astype(np.float64) * 1000
-        info[str(o.object_id)] = {"diameter": float(o.diameter) * 1000,
-                                  "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
-                                  "size_x": float(hi[0] - lo[0]), "size_y": float(hi[1] - lo[1]),
-                                  "size_z": float(hi[2] - lo[2])}
+        info[str(o.object_id)] = {
+            "diameter": float(o.diameter) * 1000,
+            "min_x": float(lo[0]),
+            "min_y": float(lo[1]),
+            "min_z": float(lo[2]),
+            "size_x": float(hi[0] - lo[0]),
+            "size_y": float(hi[1] - lo[1]),
+            "size_z": float(hi[2] - lo[2]),
+        }
     atomic_write_json(models / "models_info.json", info, indent=1)
     return models
 
 
-def write_scene(out_dir: str | Path, scene_id: int, images: list[SynthImage], depth_scale: float = 0.1,
-                split: str = "test") -> Path:
+def write_scene(
+    out_dir: str | Path, scene_id: int, images: list[SynthImage], depth_scale: float = 0.1, split: str = "test"
+) -> Path:
     """Write one scene's images, masks, cameras and ground truth; returns the scene folder."""
     from ..io.atomic import atomic_save_png, atomic_write_json
     from ..io.camera import write_scene_camera
     from ..io.images import write_depth_png, write_rgb
+
     scene = Path(out_dir) / split / f"{scene_id:06d}"
     cams, gts, infos = {}, {}, {}
     for i, img in enumerate(images):
@@ -73,9 +87,14 @@ def write_scene(out_dir: str | Path, scene_id: int, images: list[SynthImage], de
         # the depth a reader gets back, so that px_count_valid matches the file
         stored = np.round(img.depth.astype(np.float64) * 1000 / depth_scale)
         cams[i] = (img.K, depth_scale)
-        gts[str(i)] = [{"cam_R_m2c": np.asarray(g.R, np.float64).reshape(-1).tolist(),
-                        "cam_t_m2c": (np.asarray(g.t, np.float64) * 1000).tolist(), "obj_id": int(g.obj_id)}
-                       for g in img.instances]
+        gts[str(i)] = [
+            {
+                "cam_R_m2c": np.asarray(g.R, np.float64).reshape(-1).tolist(),
+                "cam_t_m2c": (np.asarray(g.t, np.float64) * 1000).tolist(),
+                "obj_id": int(g.obj_id),
+            }
+            for g in img.instances
+        ]
         infos[str(i)] = [gt_info(g, stored) for g in img.instances]
         for k, g in enumerate(img.instances):
             assert g.mask is not None and g.mask_visib is not None
@@ -92,6 +111,9 @@ def write_targets(out_dir: str | Path, split: str = "test", visib_min: float = V
     image, object) the number of instances with visib_fract >= ``visib_min``. Needs models_info.json."""
     from ..io.atomic import atomic_write_json
     from ..io.bop_dataset import BopDataset
-    targets = [{"im_id": t.im_id, "inst_count": t.inst_count, "obj_id": t.obj_id, "scene_id": t.scene_id}
-               for t in BopDataset(out_dir, split).targets_from_gt(visib_min)]
+
+    targets = [
+        {"im_id": t.im_id, "inst_count": t.inst_count, "obj_id": t.obj_id, "scene_id": t.scene_id}
+        for t in BopDataset(out_dir, split).targets_from_gt(visib_min)
+    ]
     return atomic_write_json(Path(out_dir) / "test_targets_bop19.json", targets, indent=1)

@@ -4,6 +4,7 @@ Objects rest upright on a textured table with a random yaw; distractors are scat
 them; each image has its own layout, camera and light. Depth gets RealSense-like noise, 1 mm
 quantisation and dropouts. Everything is deterministic for a seed.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -23,9 +24,9 @@ class DemoSceneConfig:
     height: int = 480
     fx: float = 572.4
     fy: float = 573.6
-    instances: tuple[int, ...] = (1, 1, 2, 3)      # object ids placed in every image
+    instances: tuple[int, ...] = (1, 1, 2, 3)  # object ids placed in every image
     n_distractors: int = 3
-    depth_noise_m: float = 0.001                  # sigma at 0.7 m, grows with z^2
+    depth_noise_m: float = 0.001  # sigma at 0.7 m, grows with z^2
     dropout: float = 0.01
     seed: int = 0
 
@@ -33,7 +34,7 @@ class DemoSceneConfig:
 @dataclass
 class DemoImage:
     rgb: np.ndarray
-    depth: np.ndarray      # metres, noisy, 1 mm quantised
+    depth: np.ndarray  # metres, noisy, 1 mm quantised
     K: np.ndarray
     gt: list[GroundTruth]
 
@@ -44,8 +45,9 @@ def _place(rng, footprints: list[float], radius: float = 0.2, tries: int = 500) 
     for r in footprints:
         for _ in range(tries):
             p = rng.uniform(-radius, radius, 2)
-            if np.linalg.norm(p) <= radius and all(np.linalg.norm(p - q) > r + rq + 0.005
-                                                   for q, rq in zip(out, footprints)):
+            if np.linalg.norm(p) <= radius and all(
+                np.linalg.norm(p - q) > r + rq + 0.005 for q, rq in zip(out, footprints)
+            ):
                 break
         out.append(p)
     return np.array(out)
@@ -58,16 +60,19 @@ def _upright_pose(model: ObjectModel, xy: np.ndarray, yaw: float) -> tuple[np.nd
     return R, t
 
 
-def make_demo_images(config: DemoSceneConfig = DemoSceneConfig(), renderer=None,
-                     objects: list[ObjectModel] | None = None) -> tuple[list[ObjectModel], list[DemoImage]]:
+def make_demo_images(
+    config: DemoSceneConfig = DemoSceneConfig(), renderer=None, objects: list[ObjectModel] | None = None
+) -> tuple[list[ObjectModel], list[DemoImage]]:
     """Render ``config.n_images`` cluttered images; returns the target objects and the images."""
     from ..render import make_renderer, render_views
+
     renderer = renderer or make_renderer("auto")
     objects = objects or procedural.demo_objects()
     by_id = {o.object_id: o for o in objects}
     rng = np.random.default_rng(config.seed)
-    K = np.array([[config.fx, 0, config.width / 2 - 0.5 + 5.3], [0, config.fy, config.height / 2 - 0.5 - 3.1],
-                  [0, 0, 1]])
+    K = np.array(
+        [[config.fx, 0, config.width / 2 - 0.5 + 5.3], [0, config.fy, config.height / 2 - 0.5 - 3.1], [0, 0, 1]]
+    )
     images = []
     for im in range(config.n_images):
         table = procedural.table(seed=config.seed + im)
@@ -85,14 +90,30 @@ def make_demo_images(config: DemoSceneConfig = DemoSceneConfig(), renderer=None,
         R_cam = np.stack([R_wc.T @ R for R, _ in poses])[None]
         t_cam = np.stack([R_wc.T @ (t - eye) for _, t in poses])[None]
         light = np.array([rng.uniform(-0.5, 0.5), rng.uniform(0.3, 1.0), 1.0])  # travelling down: lit from above
-        scene = renderer.render(models, R_cam, t_cam, K, config.width, config.height,
-                                ambient=rng.uniform(0.35, 0.5), light_dir=light, background=(90, 90, 100))
+        scene = renderer.render(
+            models,
+            R_cam,
+            t_cam,
+            K,
+            config.width,
+            config.height,
+            ambient=rng.uniform(0.35, 0.5),
+            light_dir=light,
+            background=(90, 90, 100),
+        )
         gt = []
         for k, m in enumerate(targets):
             alone = render_views(renderer, m, R_cam[:, k + 1], t_cam[:, k + 1], K, config.width, config.height)
-            gt.append(GroundTruth.from_masks(m.object_id, R_cam[0, k + 1].astype(np.float32),
-                                             t_cam[0, k + 1].astype(np.float32), alone.mask[0].astype(bool),
-                                             scene.instance[0] == k + 1, gt_index=k))
+            gt.append(
+                GroundTruth.from_masks(
+                    m.object_id,
+                    R_cam[0, k + 1].astype(np.float32),
+                    t_cam[0, k + 1].astype(np.float32),
+                    alone.mask[0].astype(bool),
+                    scene.instance[0] == k + 1,
+                    gt_index=k,
+                )
+            )
         rgb = np.clip(scene.rgb[0].astype(np.float32) + rng.normal(0, 2.0, scene.rgb[0].shape), 0, 255).astype(np.uint8)
         depth = noisy_depth(scene.depth[0], rng, config.depth_noise_m, config.dropout)
         images.append(DemoImage(rgb, depth, K, gt))
@@ -113,13 +134,15 @@ def noisy_depth(depth: np.ndarray, rng: np.random.Generator, sigma: float, dropo
     return d.astype(np.float32)
 
 
-def write_bop_scene(out_dir: str | Path, objects: list[ObjectModel], images: list[DemoImage],
-                    scene_id: int = 0) -> Path:
+def write_bop_scene(
+    out_dir: str | Path, objects: list[ObjectModel], images: list[DemoImage], scene_id: int = 0
+) -> Path:
     """Write the images as BOP scene ``scene_id`` (the ``sam6d synth`` writer: masks, gt_info, models, and
     targets of every scene on disk)."""
     from .bop_writer import SynthImage, write_models, write_scene, write_targets
+
     write_models(out_dir, objects)
     frames = [SynthImage(img.rgb, img.depth, img.K, img.gt) for img in images]
-    scene = write_scene(out_dir, scene_id, frames, depth_scale=1.0)    # the demo depth is already 1 mm quantised
+    scene = write_scene(out_dir, scene_id, frames, depth_scale=1.0)  # the demo depth is already 1 mm quantised
     write_targets(out_dir)
     return scene

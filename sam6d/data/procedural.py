@@ -3,6 +3,7 @@
 Every object is built from trimesh primitives, un-welded so that each face carries its own vertex
 colours, and painted with a position-dependent pattern so that no two views look alike.
 """
+
 from __future__ import annotations
 
 from typing import cast
@@ -39,12 +40,14 @@ def _box(extents, center) -> trimesh.Trimesh:
 
 def toolbox(object_id: int = 1) -> ObjectModel:
     """A 12 x 8 x 6 cm box with a side handle; orange with a blue band and a dark lid."""
+
     def body_color(c, n):
         col = np.tile([235, 120, 30], (len(c), 1))
         col[np.abs(c[:, 2] - 0.01) < 0.008] = [40, 70, 200]
         col[c[:, 2] > 0.027] = [50, 50, 50]
         col[(c[:, 0] > 0.03) & (c[:, 1] > 0.0) & (n[:, 2] > 0.9)] = [240, 240, 240]
         return col
+
     body = _paint(_box([0.12, 0.08, 0.06], [0, 0, 0]), body_color)
     handle = _paint(_box([0.03, 0.02, 0.04], [0.075, 0.0, 0.005]), lambda c, n: np.tile([30, 160, 60], (len(c), 1)))
     v, f, c = _stack([body, handle])
@@ -62,6 +65,7 @@ def mug(object_id: int = 2) -> ObjectModel:
         ang = np.arctan2(c[:, 1], c[:, 0])
         col[(np.abs(ang - 1.2) < 0.35) & (c[:, 2] > 0.02)] = [250, 210, 40]
         return col
+
     cup = _paint(cyl, cup_color)
     ring = trimesh.creation.annulus(r_min=0.018, r_max=0.026, height=0.012, sections=24)
     ring.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
@@ -75,13 +79,14 @@ def bracket(object_id: int = 3) -> ObjectModel:
     """An L-shaped bracket 10 x 7 x 7 cm; green and white stripes, purple end caps."""
     a = _box([0.10, 0.05, 0.02], [0.0, 0.0, -0.025])
     b = _box([0.02, 0.05, 0.07], [0.04, 0.0, 0.01])
-    mesh = cast(trimesh.Trimesh, trimesh.util.concatenate([a, b]))      # stub: Geometry
+    mesh = cast(trimesh.Trimesh, trimesh.util.concatenate([a, b]))  # stub: Geometry
 
     def color(c, n):
         stripe = (np.floor((c[:, 0] + c[:, 2]) / 0.015).astype(int) % 2) == 0
         col = np.where(stripe[:, None], [40, 170, 90], [235, 235, 220])
         col[np.abs(n[:, 1]) > 0.9] = [130, 50, 160]
         return col
+
     v, f, c = _paint(mesh, color)
     return ObjectModel(v, f, object_id=object_id, label="bracket", vertex_colors=c)
 

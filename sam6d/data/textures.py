@@ -3,6 +3,7 @@
 Every function takes a seeded generator and returns a periodic (px, px, 3) uint8 image, so it can
 be repeated over a large plane without a visible seam. Nothing is random outside ``rng``.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -14,9 +15,10 @@ def _periodic_noise(rng: np.random.Generator, px: int, cells: int, channels: int
     """(px, px, channels) float32 smooth noise in [0, 1] that tiles: a random cells x cells grid,
     wrapped, upsampled with cubic interpolation."""
     import cv2
+
     grid = rng.random((cells, cells, channels)).astype(np.float32)
     grid = np.concatenate([grid, grid[:3]], 0)
-    grid = np.concatenate([grid, grid[:, :3]], 1)            # wrap so the cubic kernel sees the other side
+    grid = np.concatenate([grid, grid[:, :3]], 1)  # wrap so the cubic kernel sees the other side
     size = px + 3 * px // cells
     big = cv2.resize(grid, (size, size), interpolation=cv2.INTER_CUBIC)
     big = big.reshape(size, size, channels)[:px, :px]
@@ -49,7 +51,7 @@ def fabric(rng: np.random.Generator, px: int = 512) -> np.ndarray:
     band = ((x // check).astype(int) % 2) + ((y // check).astype(int) % 2)
     hue = rng.uniform(60, 220, 3)
     colors = np.stack([hue, 0.55 * hue + 0.45 * hue.mean(), 0.3 * hue + 0.7 * hue.mean() * 1.15])
-    col = np.clip(colors, 0, 255).astype(np.float32)[band]       # a gingham of one muted hue
+    col = np.clip(colors, 0, 255).astype(np.float32)[band]  # a gingham of one muted hue
     fibre = rng.normal(0, 0.06, (px, px)).astype(np.float32)
     img = col * (0.78 + 0.22 * weave + fibre)[..., None]
     return np.clip(img, 0, 255).astype(np.uint8)
@@ -64,7 +66,7 @@ def paper(rng: np.random.Generator, px: int = 512) -> np.ndarray:
     ruled = (y.astype(int) % int(rng.choice([16, 32]))) == 0
     tone = np.where(ruled, tone * 0.85, tone)
     img = tone[..., None] * base
-    for _ in range(int(rng.integers(2, 6))):       # "print": dark rectangles of text-like stripes
+    for _ in range(int(rng.integers(2, 6))):  # "print": dark rectangles of text-like stripes
         x0, y0 = rng.integers(0, px - 64, 2)
         w, h = rng.integers(24, 96), rng.integers(8, 40)
         rows = slice(y0, min(y0 + h, px))

@@ -2,6 +2,7 @@
 
 The ImageNet statistics live here and nowhere else in sam6d; every descriptor backend imports them.
 """
+
 from __future__ import annotations
 
 import math
@@ -11,8 +12,14 @@ import torch.nn.functional as F
 
 from ..errors import InputError
 
-__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "imagenet_normalize", "crop_resize_pad", "crop_resize_pad_masked",
-           "integer_box"]
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "imagenet_normalize",
+    "crop_resize_pad",
+    "crop_resize_pad_masked",
+    "integer_box",
+]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -54,8 +61,10 @@ def _official_one(image: torch.Tensor, size: int) -> torch.Tensor:
         left = max((size - ow) // 2, 0)
         out = F.pad(out, (left, size - ow - left, top, size - oh - top))
     if out.shape[1] != out.shape[2]:
-        raise InputError(f"crop of shape {tuple(out.shape)} is not square after padding; "
-                         "this happens only for degenerate boxes, pass boxes of at least 1x1 px")
+        raise InputError(
+            f"crop of shape {tuple(out.shape)} is not square after padding; "
+            "this happens only for degenerate boxes, pass boxes of at least 1x1 px"
+        )
     out = F.interpolate(out[None], scale_factor=size / out.shape[1], mode="nearest")[0]
     if out.shape[1:] != (size, size):  # float round-off of the scale factor (never for the official sizes)
         out = F.interpolate(out[None], size=(size, size), mode="nearest")[0]
@@ -68,8 +77,7 @@ def _bilinear_one(image: torch.Tensor, size: int) -> torch.Tensor:
     h, w = image.shape[1:]
     s = size / max(h, w)
     nh, nw = max(1, min(size, round(h * s))), max(1, min(size, round(w * s)))
-    out = F.interpolate(image[None], size=(nh, nw), mode="bilinear", align_corners=False,
-                        antialias=s < 1.0)[0]
+    out = F.interpolate(image[None], size=(nh, nw), mode="bilinear", align_corners=False, antialias=s < 1.0)[0]
     top, left = (size - nh) // 2, (size - nw) // 2
     return F.pad(out, (left, size - nw - left, top, size - nh - top))
 
@@ -86,20 +94,22 @@ def crop_resize_pad(images: torch.Tensor, boxes, size: int = 224, mode: str = "n
     return _crops(images, None, boxes, size, mode)[0]
 
 
-def crop_resize_pad_masked(images: torch.Tensor, masks: torch.Tensor, boxes, size: int = 224,
-                           mode: str = "nearest") -> tuple[torch.Tensor, torch.Tensor]:
+def crop_resize_pad_masked(
+    images: torch.Tensor, masks: torch.Tensor, boxes, size: int = 224, mode: str = "nearest"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``crop_resize_pad`` of the images and of masks (N, H, W) float in one pass over the boxes.
 
     Returns crops (N, C, size, size) and mask crops (N, size, size), each exactly what
     ``crop_resize_pad`` gives for it alone.
     """
     crops, mask_crops = _crops(images, masks, boxes, size, mode)
-    assert mask_crops is not None       # masks were given
+    assert mask_crops is not None  # masks were given
     return crops, mask_crops
 
 
-def _crops(images: torch.Tensor, masks: torch.Tensor | None, boxes, size: int,
-           mode: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+def _crops(
+    images: torch.Tensor, masks: torch.Tensor | None, boxes, size: int, mode: str
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Crops of images (N or 1, C, H, W) and, when given, masks (N, H, W) at boxes (N, 4)."""
     if images.ndim != 4:
         raise InputError(f"images must be (N, C, H, W), got shape {tuple(images.shape)}; add a batch dim")

@@ -10,6 +10,7 @@ A descriptor is any callable ``(crops (n,3,S,S) float [0,1], masks (n,S,S) float
 with optional ``device`` attribute; crops are handed to it ``config.chunk`` at a time when it
 has a config with a chunk (else 16).
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -42,12 +43,16 @@ def _chunk(descriptor, chunk: int | None) -> int:
 
 def concat_descriptors(parts: list[Descriptors]) -> Descriptors:
     """Concatenate Descriptors along N."""
-    return Descriptors(torch.cat([p.global_ for p in parts]), torch.cat([p.patches for p in parts]),
-                       torch.cat([p.patch_valid for p in parts]))
+    return Descriptors(
+        torch.cat([p.global_ for p in parts]),
+        torch.cat([p.patches for p in parts]),
+        torch.cat([p.patch_valid for p in parts]),
+    )
 
 
-def prepare_crops(images: torch.Tensor, masks: torch.Tensor, boxes, size: int = 224,
-                  mode: str = "bilinear") -> tuple[torch.Tensor, torch.Tensor]:
+def prepare_crops(
+    images: torch.Tensor, masks: torch.Tensor, boxes, size: int = 224, mode: str = "bilinear"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Masked square crops and their masks.
 
     images (n or 1, 3, H, W) float RGB [0, 1]; masks (n, H, W) bool/float; boxes (n, 4) xyxy.
@@ -81,8 +86,16 @@ def _to_float_rgb(rgb: np.ndarray, device) -> torch.Tensor:
     return t.movedim(-1, -3)
 
 
-def describe_crops(descriptor: Callable[..., Descriptors], rgb: np.ndarray, masks: np.ndarray, boxes=None,
-                   size: int = 224, chunk: int | None = None, mode: str = "bilinear", device=None) -> Descriptors:
+def describe_crops(
+    descriptor: Callable[..., Descriptors],
+    rgb: np.ndarray,
+    masks: np.ndarray,
+    boxes=None,
+    size: int = 224,
+    chunk: int | None = None,
+    mode: str = "bilinear",
+    device=None,
+) -> Descriptors:
     """Describe N proposals of one image.
 
     rgb (H, W, 3) uint8; masks (N, H, W) bool; boxes (N, 4) xyxy exclusive max (None: tight mask
@@ -94,17 +107,24 @@ def describe_crops(descriptor: Callable[..., Descriptors], rgb: np.ndarray, mask
     image = _to_float_rgb(rgb, dev)[None]
     parts = []
     for i in range(0, len(masks), chunk):
-        m = torch.as_tensor(masks[i:i + chunk], device=dev)
-        crops, cm = prepare_crops(image, m, boxes[i:i + chunk], size, mode)
+        m = torch.as_tensor(masks[i : i + chunk], device=dev)
+        crops, cm = prepare_crops(image, m, boxes[i : i + chunk], size, mode)
         parts.append(descriptor(crops, cm))
     if not parts:
         return descriptor(image.new_zeros((0, 3, size, size)), image.new_zeros((0, size, size)))
     return concat_descriptors(parts)
 
 
-def describe_templates(descriptor: Callable[..., Descriptors], templates_rgb: np.ndarray, masks: np.ndarray,
-                       boxes=None, size: int = 224, chunk: int | None = None, mode: str = "bilinear",
-                       device=None) -> Descriptors:
+def describe_templates(
+    descriptor: Callable[..., Descriptors],
+    templates_rgb: np.ndarray,
+    masks: np.ndarray,
+    boxes=None,
+    size: int = 224,
+    chunk: int | None = None,
+    mode: str = "bilinear",
+    device=None,
+) -> Descriptors:
     """Describe V template views with the same preprocessing as ``describe_crops``.
 
     templates_rgb (V, h, w, 3) uint8; masks (V, h, w) bool; boxes (V, 4) xyxy (None: from masks).
@@ -113,9 +133,9 @@ def describe_templates(descriptor: Callable[..., Descriptors], templates_rgb: np
     dev, chunk = _device(descriptor, device), _chunk(descriptor, chunk)
     parts = []
     for i in range(0, len(masks), chunk):
-        images = _to_float_rgb(rgb[i:i + chunk], dev)
-        m = torch.as_tensor(masks[i:i + chunk], device=dev)
-        crops, cm = prepare_crops(images, m, boxes[i:i + chunk], size, mode)
+        images = _to_float_rgb(rgb[i : i + chunk], dev)
+        m = torch.as_tensor(masks[i : i + chunk], device=dev)
+        crops, cm = prepare_crops(images, m, boxes[i : i + chunk], size, mode)
         parts.append(descriptor(crops, cm))
     if not parts:
         z = torch.zeros((0, 3, size, size), device=dev)

@@ -27,6 +27,7 @@ Per crop (``__call__(crops, masks)``, the sam6d descriptor interface):
 
 timm is imported only when a descriptor is built (``pip install sam6d[dinov2]``).
 """
+
 from __future__ import annotations
 
 import math
@@ -47,13 +48,21 @@ from ..types import Descriptors
 from .crops import IMAGENET_MEAN, IMAGENET_STD
 from .patches import normalize_patches, patch_validity
 
-__all__ = ["ARCHS", "Dinov2Arch", "Dinov2Config", "Dinov2Descriptor", "official_layout",
-           "convert_official_state_dict", "interpolate_pos_embed", "load_official_state_dict",
-           "build_dinov2"]
+__all__ = [
+    "ARCHS",
+    "Dinov2Arch",
+    "Dinov2Config",
+    "Dinov2Descriptor",
+    "official_layout",
+    "convert_official_state_dict",
+    "interpolate_pos_embed",
+    "load_official_state_dict",
+    "build_dinov2",
+]
 
 PATCH = 14
-OFFICIAL_GRID = 37          # the released checkpoints: img_size 518 -> 37x37 patch positions
-INTERPOLATE_OFFSET = 0.1    # official ``interpolate_offset``
+OFFICIAL_GRID = 37  # the released checkpoints: img_size 518 -> 37x37 patch positions
+INTERPOLATE_OFFSET = 0.1  # official ``interpolate_offset``
 
 
 @dataclass(frozen=True)
@@ -62,7 +71,7 @@ class Dinov2Arch:
     embed_dim: int
     depth: int
     num_heads: int
-    swiglu: bool = False     # ViT-g: SwiGLU FFN (official ``mlp.w12``/``mlp.w3``)
+    swiglu: bool = False  # ViT-g: SwiGLU FFN (official ``mlp.w12``/``mlp.w3``)
 
     @property
     def ffn_hidden(self) -> int:
@@ -81,15 +90,15 @@ ARCHS: dict[str, Dinov2Arch] = {
 
 @dataclass(frozen=True)
 class Dinov2Config:
-    arch: str = "vitl14"              # vits14 | vitb14 | vitl14 (SAM-6D's) | vitg14
-    weights: str | None = None        # checkpoint path; None = dinov2_<arch>_pretrain.pth in weights_dir
-    weights_dir: str | None = None    # see sam6d.weights.weights_dir
-    precision: str = "float32"        # network autocast dtype: float32 | bfloat16 | float16
-    chunk: int = 16                   # crops per forward pass (official: 16)
+    arch: str = "vitl14"  # vits14 | vitb14 | vitl14 (SAM-6D's) | vitg14
+    weights: str | None = None  # checkpoint path; None = dinov2_<arch>_pretrain.pth in weights_dir
+    weights_dir: str | None = None  # see sam6d.weights.weights_dir
+    precision: str = "float32"  # network autocast dtype: float32 | bfloat16 | float16
+    chunk: int = 16  # crops per forward pass (official: 16)
     device: str = "cpu"
-    img_size: int = 224               # crop side (multiple of 14); pos_embed resampled to img_size/14
-    valid_thresh: float = 0.5         # patch valid when its mean crop-mask value is above this
-    soft_masks: bool = False          # True: normalised crop x soft mask (official, for soft masks);
+    img_size: int = 224  # crop side (multiple of 14); pos_embed resampled to img_size/14
+    valid_thresh: float = 0.5  # patch valid when its mean crop-mask value is above this
+    soft_masks: bool = False  # True: normalised crop x soft mask (official, for soft masks);
     #                                   False: background = crop mask < 0.5 (sam6d's binary masks)
 
 
@@ -105,20 +114,45 @@ def official_layout(arch: str, grid: int = OFFICIAL_GRID) -> dict[str, tuple[int
     a = _arch(arch)
     d, h = a.embed_dim, a.ffn_hidden
     out: dict[str, tuple[int, ...]] = {
-        "cls_token": (1, 1, d), "pos_embed": (1, grid * grid + 1, d), "mask_token": (1, d),
-        "patch_embed.proj.weight": (d, 3, PATCH, PATCH), "patch_embed.proj.bias": (d,)}
+        "cls_token": (1, 1, d),
+        "pos_embed": (1, grid * grid + 1, d),
+        "mask_token": (1, d),
+        "patch_embed.proj.weight": (d, 3, PATCH, PATCH),
+        "patch_embed.proj.bias": (d,),
+    }
     for i in range(a.depth):
         b = f"blocks.{i}."
-        out.update({b + "norm1.weight": (d,), b + "norm1.bias": (d,),
-                    b + "attn.qkv.weight": (3 * d, d), b + "attn.qkv.bias": (3 * d,),
-                    b + "attn.proj.weight": (d, d), b + "attn.proj.bias": (d,),
-                    b + "ls1.gamma": (d,), b + "norm2.weight": (d,), b + "norm2.bias": (d,)})
+        out.update(
+            {
+                b + "norm1.weight": (d,),
+                b + "norm1.bias": (d,),
+                b + "attn.qkv.weight": (3 * d, d),
+                b + "attn.qkv.bias": (3 * d,),
+                b + "attn.proj.weight": (d, d),
+                b + "attn.proj.bias": (d,),
+                b + "ls1.gamma": (d,),
+                b + "norm2.weight": (d,),
+                b + "norm2.bias": (d,),
+            }
+        )
         if a.swiglu:
-            out.update({b + "mlp.w12.weight": (2 * h, d), b + "mlp.w12.bias": (2 * h,),
-                        b + "mlp.w3.weight": (d, h), b + "mlp.w3.bias": (d,)})
+            out.update(
+                {
+                    b + "mlp.w12.weight": (2 * h, d),
+                    b + "mlp.w12.bias": (2 * h,),
+                    b + "mlp.w3.weight": (d, h),
+                    b + "mlp.w3.bias": (d,),
+                }
+            )
         else:
-            out.update({b + "mlp.fc1.weight": (h, d), b + "mlp.fc1.bias": (h,),
-                        b + "mlp.fc2.weight": (d, h), b + "mlp.fc2.bias": (d,)})
+            out.update(
+                {
+                    b + "mlp.fc1.weight": (h, d),
+                    b + "mlp.fc1.bias": (h,),
+                    b + "mlp.fc2.weight": (d, h),
+                    b + "mlp.fc2.bias": (d,),
+                }
+            )
         out[b + "ls2.gamma"] = (d,)
     out.update({"norm.weight": (d,), "norm.bias": (d,)})
     return out
@@ -177,15 +211,19 @@ def load_official_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     ``{'state_dict': ...}`` wrapper is unwrapped) on the CPU, memory-mapped, tensors only."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"DINOv2 checkpoint '{path}' not found; pass an existing file or put "
-                         "dinov2_<arch>_pretrain.pth in the weights directory")
+        raise InputError(
+            f"DINOv2 checkpoint '{path}' not found; pass an existing file or put "
+            "dinov2_<arch>_pretrain.pth in the weights directory"
+        )
     sd = read_checkpoint(path, "DINOv2")
     for wrapper in ("model", "state_dict"):
         if isinstance(sd, dict) and isinstance(sd.get(wrapper), dict) and "cls_token" not in sd:
             sd = sd[wrapper]
     if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
-        raise InputError(f"'{path}' is not a DINOv2 state_dict (expected a dict of tensors such as "
-                         "'cls_token', 'pos_embed', 'blocks.0.attn.qkv.weight')")
+        raise InputError(
+            f"'{path}' is not a DINOv2 state_dict (expected a dict of tensors such as "
+            "'cls_token', 'pos_embed', 'blocks.0.attn.qkv.weight')"
+        )
     return sd
 
 
@@ -208,8 +246,9 @@ def _timm():
     return timm
 
 
-def build_dinov2(arch: str, state_dict: Mapping[str, torch.Tensor], img_size: int = 224,
-                 source: str = "state_dict") -> torch.nn.Module:
+def build_dinov2(
+    arch: str, state_dict: Mapping[str, torch.Tensor], img_size: int = 224, source: str = "state_dict"
+) -> torch.nn.Module:
     """timm DINOv2 ViT for ``img_size`` input with the official ``state_dict`` loaded strictly (CPU,
     float32, eval mode). ``source`` names the file in error messages."""
     a = _arch(arch)
@@ -218,14 +257,17 @@ def build_dinov2(arch: str, state_dict: Mapping[str, torch.Tensor], img_size: in
     timm = _timm()
     grid = img_size // PATCH
     sd = convert_official_state_dict(state_dict, grid)
-    with torch.device("meta"):   # no random init: every tensor comes from the checkpoint
+    with torch.device("meta"):  # no random init: every tensor comes from the checkpoint
         model = timm.create_model(a.timm_name, pretrained=False, img_size=img_size, num_classes=0)
     want = model.state_dict()
     report = compare_state_dict(want, sd)
     if not report.ok:
         guess = _guess_arch(state_dict)
-        hint = (f"; it looks like a DINOv2 {guess} checkpoint: use arch='{guess}'" if guess and guess != arch
-                else "; pass an official dinov2_<arch>_pretrain.pth (facebookresearch/dinov2, without registers)")
+        hint = (
+            f"; it looks like a DINOv2 {guess} checkpoint: use arch='{guess}'"
+            if guess and guess != arch
+            else "; pass an official dinov2_<arch>_pretrain.pth (facebookresearch/dinov2, without registers)"
+        )
         raise InputError(f"{source} does not match DINOv2 {arch} ({report.summary()}){hint}")
     sd = {k: v.to(torch.float32) for k, v in sd.items()}
     model.load_state_dict(sd, strict=True, assign=True)
@@ -246,8 +288,7 @@ class Dinov2Descriptor(Descriptor):
     is done.
     """
 
-    def __init__(self, config: Dinov2Config = Dinov2Config(),
-                 state_dict: Mapping[str, torch.Tensor] | None = None):
+    def __init__(self, config: Dinov2Config = Dinov2Config(), state_dict: Mapping[str, torch.Tensor] | None = None):
         _arch(config.arch)
         check_precision(config.precision)
         if config.chunk < 1:
@@ -257,12 +298,13 @@ class Dinov2Descriptor(Descriptor):
         self.device = torch.device(config.device)
         if state_dict is None:
             from ..weights import file_key, resolve_weights
+
             path = resolve_weights(self.name, config.weights, config.weights_dir)
             state_dict = load_official_state_dict(path)
             self._weights_key: str | None = file_key(path)
             source = f"'{path}'"
         else:
-            self._weights_key = None          # content hash of the loaded model, on first use
+            self._weights_key = None  # content hash of the loaded model, on first use
             source = "the given state_dict"
         # a timm VisionTransformer (timm is imported lazily, so not named in the types here)
         self.model: Any = build_dinov2(config.arch, state_dict, config.img_size, source).to(self.device)
@@ -279,8 +321,10 @@ class Dinov2Descriptor(Descriptor):
         if self._weights_key is None:
             self._weights_key = f"state_dict:{state_hash(self.model)}"
         c = self.config
-        return (f"{self.name}:{self._weights_key}:precision={c.precision}:img_size={c.img_size}:"
-                f"valid_thresh={c.valid_thresh!r}:soft_masks={c.soft_masks}")
+        return (
+            f"{self.name}:{self._weights_key}:precision={c.precision}:img_size={c.img_size}:"
+            f"valid_thresh={c.valid_thresh!r}:soft_masks={c.soft_masks}"
+        )
 
     def normalize(self, crops: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
         """Network input: ImageNet-normalised crops, background exactly 0 in normalised space.
@@ -300,20 +344,24 @@ class Dinov2Descriptor(Descriptor):
     def __call__(self, crops: torch.Tensor, masks: torch.Tensor) -> Descriptors:
         S = self.config.img_size
         if crops.ndim != 4 or crops.shape[1:] != (3, S, S) or masks.shape != (crops.shape[0], S, S):
-            raise InputError(f"crops must be (N, 3, {S}, {S}) RGB in [0, 1] and masks (N, {S}, {S}); got "
-                             f"{tuple(crops.shape)} and {tuple(masks.shape)}; crop with "
-                             "sam6d.description.describe.prepare_crops (size=img_size)")
+            raise InputError(
+                f"crops must be (N, 3, {S}, {S}) RGB in [0, 1] and masks (N, {S}, {S}); got "
+                f"{tuple(crops.shape)} and {tuple(masks.shape)}; crop with "
+                "sam6d.description.describe.prepare_crops (size=img_size)"
+            )
         crops = crops.to(self.device, torch.float32)
         masks = masks.to(self.device, torch.float32)
         n = crops.shape[0]
         if n == 0:
             z = torch.zeros
-            return Descriptors(z((0, self.dim), device=self.device),
-                               z((0, self.n_patches, self.dim), device=self.device),
-                               torch.zeros((0, self.n_patches), dtype=torch.bool, device=self.device))
+            return Descriptors(
+                z((0, self.dim), device=self.device),
+                z((0, self.n_patches, self.dim), device=self.device),
+                torch.zeros((0, self.n_patches), dtype=torch.bool, device=self.device),
+            )
         g, p = [], []
         for i in range(0, n, self.config.chunk):
-            gi, pi = self.tokens(self.normalize(crops[i:i + self.config.chunk], masks[i:i + self.config.chunk]))
+            gi, pi = self.tokens(self.normalize(crops[i : i + self.config.chunk], masks[i : i + self.config.chunk]))
             g.append(gi)
             p.append(pi)
         valid = patch_validity(masks, PATCH, self.config.valid_thresh)
@@ -323,9 +371,20 @@ class Dinov2Descriptor(Descriptor):
         return f"Dinov2Descriptor({self.config!r})"
 
 
-@register_descriptor("dinov2", variants=("vitl14", "vits14", "vitb14", "vitg14"), config=Dinov2Config,
-                     requires="sam6d[dinov2] + DINOv2 checkpoint",
-                     summary="DINOv2 class token and patch tokens through timm (official ISM: ViT-L/14)")
+@register_descriptor(
+    "dinov2",
+    variants=("vitl14", "vits14", "vitb14", "vitg14"),
+    config=Dinov2Config,
+    requires="sam6d[dinov2] + DINOv2 checkpoint",
+    summary="DINOv2 class token and patch tokens through timm (official ISM: ViT-L/14)",
+)
 def _build(context: StageContext, variant: str | None, config: Dinov2Config) -> Dinov2Descriptor:
-    return Dinov2Descriptor(replace(config, arch=str(variant), weights_dir=context.weights_dir,
-                                    precision=context.precision, device=context.device))
+    return Dinov2Descriptor(
+        replace(
+            config,
+            arch=str(variant),
+            weights_dir=context.weights_dir,
+            precision=context.precision,
+            device=context.device,
+        )
+    )

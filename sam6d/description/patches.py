@@ -1,4 +1,5 @@
 """Patch-level helpers shared by the descriptors: which patches a crop mask covers, normalised tokens."""
+
 from __future__ import annotations
 
 import torch

@@ -8,6 +8,7 @@ an estimate is correct when its error < threshold). Recall = matched counted GT 
 the whole dataset; AR_metric = mean recall over thresholds (and over tau for VSD); AR = mean of the
 ARs of the metrics scored. Estimates of images or objects that are not targets are ignored.
 """
+
 from __future__ import annotations
 
 from collections import defaultdict
@@ -21,12 +22,19 @@ from .pose_errors import SymmetricPoints, mspd_matrix, mssd_matrix
 from .symmetry import symmetry_transforms
 from .vsd import VSD_DELTA, VSD_TAUS, image_distance, pixel_offset, render_distance, vsd_from_renders
 
-__all__ = ["score_bop19", "score_image", "greedy_match", "MSSD_THRESHOLDS", "MSPD_THRESHOLDS",
-           "VSD_THETAS", "ALL_METRICS"]
+__all__ = [
+    "score_bop19",
+    "score_image",
+    "greedy_match",
+    "MSSD_THRESHOLDS",
+    "MSPD_THRESHOLDS",
+    "VSD_THETAS",
+    "ALL_METRICS",
+]
 
-MSSD_THRESHOLDS = np.round(np.arange(0.05, 0.501, 0.05), 2)   # x object diameter
-MSPD_THRESHOLDS = np.arange(5.0, 50.01, 5.0)                  # px at a 640-pixel-wide image
-VSD_THETAS = np.round(np.arange(0.05, 0.501, 0.05), 2)        # correctness thresholds on e_VSD
+MSSD_THRESHOLDS = np.round(np.arange(0.05, 0.501, 0.05), 2)  # x object diameter
+MSPD_THRESHOLDS = np.arange(5.0, 50.01, 5.0)  # px at a 640-pixel-wide image
+VSD_THETAS = np.round(np.arange(0.05, 0.501, 0.05), 2)  # correctness thresholds on e_VSD
 ALL_METRICS = ("vsd", "mssd", "mspd")
 _THRESHOLDS = {"mssd": MSSD_THRESHOLDS, "mspd": MSPD_THRESHOLDS, "vsd": VSD_THETAS}
 
@@ -69,9 +77,18 @@ class _ObjectCache:
         return self.dataset.object_model(obj_id)
 
 
-def score_image(dataset, scene_id: int, im_id: int, targets: dict[int, int], ests: dict[int, list[dict]],
-                metrics: Iterable[str], renderer=None, cache: _ObjectCache | None = None,
-                vsd_delta: float = VSD_DELTA, vsd_offset: float = 0.0) -> dict[int, dict]:
+def score_image(
+    dataset,
+    scene_id: int,
+    im_id: int,
+    targets: dict[int, int],
+    ests: dict[int, list[dict]],
+    metrics: Iterable[str],
+    renderer=None,
+    cache: _ObjectCache | None = None,
+    vsd_delta: float = VSD_DELTA,
+    vsd_offset: float = 0.0,
+) -> dict[int, dict]:
     """Counts of one image: {obj_id: {"n_gt": int, "mssd": (10,), "mspd": (10,), "vsd": (10 tau, 10 theta)}}.
 
     VSD renders every estimate and GT pose once (in its own region) and the test distance once."""
@@ -83,7 +100,7 @@ def score_image(dataset, scene_id: int, im_id: int, targets: dict[int, int], est
     for obj_id, n_top in sorted(targets.items()):
         gts = [g for g in img.gt if g.obj_id == obj_id]
         counted = np.array([g.visib_fract is None or g.visib_fract >= VISIB_MIN for g in gts], bool)
-        rows = sorted(ests.get(obj_id, []), key=lambda r: -float(r["score"]))[:max(int(n_top), 0)]
+        rows = sorted(ests.get(obj_id, []), key=lambda r: -float(r["score"]))[: max(int(n_top), 0)]
         rec: dict = {"n_gt": int(counted.sum())}
         if not gts or not rows:
             rec.update({m: np.zeros(_curve_shape(m), int) for m in metrics})
@@ -102,21 +119,35 @@ def score_image(dataset, scene_id: int, im_id: int, targets: dict[int, int], est
             rec["mspd"] = np.array([greedy_match(err, th, counted) for th in MSPD_THRESHOLDS])
         if "vsd" in metrics:
             if dist_test is None:
-                assert depth is not None        # read above whenever "vsd" is asked for
+                assert depth is not None  # read above whenever "vsd" is asked for
                 dist_test = image_distance(depth, img.K)
                 if renderer is None:
                     from ..render import make_renderer
+
                     renderer = make_renderer("auto")
-            err = _vsd_matrix(dist_test, img.K, cache.render_model(obj_id), R_e, t_e, R_g, t_g, diameter,
-                              vsd_delta, renderer, vsd_offset)
-            rec["vsd"] = np.array([[greedy_match(err[:, :, k], th, counted) for th in VSD_THETAS]
-                                   for k in range(len(VSD_TAUS))])
+            err = _vsd_matrix(
+                dist_test,
+                img.K,
+                cache.render_model(obj_id),
+                R_e,
+                t_e,
+                R_g,
+                t_g,
+                diameter,
+                vsd_delta,
+                renderer,
+                vsd_offset,
+            )
+            rec["vsd"] = np.array(
+                [[greedy_match(err[:, :, k], th, counted) for th in VSD_THETAS] for k in range(len(VSD_TAUS))]
+            )
         out[obj_id] = rec
     return out
 
 
-def _vsd_matrix(dist_test: np.ndarray, K, model, R_e, t_e, R_g, t_g, diameter: float, delta: float,
-                renderer, offset: float = 0.0) -> np.ndarray:
+def _vsd_matrix(
+    dist_test: np.ndarray, K, model, R_e, t_e, R_g, t_g, diameter: float, delta: float, renderer, offset: float = 0.0
+) -> np.ndarray:
     """(E, G, tau) VSD errors; each pose rendered once, dist_test (H, W) m of the whole image."""
     if not diameter > 0:
         raise InputError(f"diameter must be > 0 metres, got {diameter}")
@@ -124,8 +155,7 @@ def _vsd_matrix(dist_test: np.ndarray, K, model, R_e, t_e, R_g, t_g, diameter: f
     H, W = dist_test.shape
     est = [render_distance(model, R, t, K, W, H, renderer, offset) for R, t in zip(R_e, t_e)]
     gt = [render_distance(model, R, t, K, W, H, renderer, offset) for R, t in zip(R_g, t_g)]
-    return np.stack([np.stack([vsd_from_renders(dist_test, e, g, diameter, VSD_TAUS, delta) for g in gt])
-                     for e in est])
+    return np.stack([np.stack([vsd_from_renders(dist_test, e, g, diameter, VSD_TAUS, delta) for g in gt]) for e in est])
 
 
 def _check_metrics(metrics) -> tuple[str, ...]:
@@ -145,8 +175,10 @@ def _image_times(results: list[dict], images: set[tuple[int, int]]) -> float:
             continue
         t = float(r.get("time", -1.0))
         if key in per and abs(per[key] - t) > 1e-9:
-            raise InputError(f"scene {key[0]} image {key[1]} has rows with times {per[key]} and {t}; BOP needs "
-                             "one time (whole-image seconds) on every row of an image")
+            raise InputError(
+                f"scene {key[0]} image {key[1]} has rows with times {per[key]} and {t}; BOP needs "
+                "one time (whole-image seconds) on every row of an image"
+            )
         per[key] = t
     if not per:
         return -1.0
@@ -154,9 +186,17 @@ def _image_times(results: list[dict], images: set[tuple[int, int]]) -> float:
     return -1.0 if (vals < 0).any() else float(vals.mean())
 
 
-def score_bop19(dataset, results: list[dict], *, metrics=ALL_METRICS, renderer=None, progress: bool = True,
-                vsd_delta: float = VSD_DELTA, max_sym_disc_step: float = 0.01,
-                vsd_convention: str | None = None) -> dict:
+def score_bop19(
+    dataset,
+    results: list[dict],
+    *,
+    metrics=ALL_METRICS,
+    renderer=None,
+    progress: bool = True,
+    vsd_delta: float = VSD_DELTA,
+    max_sym_disc_step: float = 0.01,
+    vsd_convention: str | None = None,
+) -> dict:
     """BOP19 scores of ``results`` (rows as ``read_bop_results_csv`` returns: R (3,3), t (3,) m) on ``dataset``.
 
     ``vsd_convention`` is where VSD's model renders fall (`vsd.PIXEL_CONVENTIONS`); the default is
@@ -169,10 +209,12 @@ def score_bop19(dataset, results: list[dict], *, metrics=ALL_METRICS, renderer=N
     metrics = _check_metrics(metrics)
     if vsd_convention is None:
         from ..io.bop_dataset import BopDataset
+
         vsd_convention = "bop-toolkit" if isinstance(dataset, BopDataset) else "opencv"
     vsd_offset = pixel_offset(vsd_convention)
     if "vsd" in metrics and renderer is None:
         from ..render import make_renderer
+
         renderer = make_renderer("auto")
     by_image: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
     for t in dataset.targets():
@@ -186,9 +228,11 @@ def score_bop19(dataset, results: list[dict], *, metrics=ALL_METRICS, renderer=N
     cache = _ObjectCache(dataset, max_sym_disc_step)
     totals: dict[int, dict] = {}
     from tqdm import tqdm
+
     for key in tqdm(sorted(by_image), desc="BOP19 scoring", unit="img", disable=not progress):
-        counts = score_image(dataset, key[0], key[1], by_image[key], ests.get(key, {}), metrics, renderer,
-                             cache, vsd_delta, vsd_offset)
+        counts = score_image(
+            dataset, key[0], key[1], by_image[key], ests.get(key, {}), metrics, renderer, cache, vsd_delta, vsd_offset
+        )
         for obj_id, rec in counts.items():
             if obj_id not in totals:
                 totals[obj_id] = {k: np.zeros_like(v) if k != "n_gt" else 0 for k, v in rec.items()}
@@ -212,16 +256,26 @@ def _summarise(totals: dict[int, dict], metrics: tuple[str, ...], avg_time: floa
         ars.append(ar)
         out[f"bop19_average_recall_{m}"] = ar
         if m == "vsd":
-            curves[m] = {"thresholds": _THRESHOLDS[m].tolist(), "recall": recall.mean(0).tolist(),
-                         "taus": VSD_TAUS.tolist(), "recall_grid": recall.tolist()}
+            curves[m] = {
+                "thresholds": _THRESHOLDS[m].tolist(),
+                "recall": recall.mean(0).tolist(),
+                "taus": VSD_TAUS.tolist(),
+                "recall_grid": recall.tolist(),
+            }
         else:
-            curves[m] = {"thresholds": _THRESHOLDS[m].tolist(), "recall": recall.tolist(),
-                         "unit": "x diameter" if m == "mssd" else "px (640-wide image)"}
+            curves[m] = {
+                "thresholds": _THRESHOLDS[m].tolist(),
+                "recall": recall.tolist(),
+                "unit": "x diameter" if m == "mssd" else "px (640-wide image)",
+            }
     out["bop19_average_recall"] = float(np.mean(ars))
     out["bop19_average_time_per_image"] = avg_time
-    out["per_object"] = {int(o): {"n_targets": int(t["n_gt"]),
-                                  **{f"recall_{m}": float(np.mean(t[m]) / t["n_gt"]) if t["n_gt"] else 0.0
-                                     for m in metrics}}
-                         for o, t in sorted(totals.items())}
+    out["per_object"] = {
+        int(o): {
+            "n_targets": int(t["n_gt"]),
+            **{f"recall_{m}": float(np.mean(t[m]) / t["n_gt"]) if t["n_gt"] else 0.0 for m in metrics},
+        }
+        for o, t in sorted(totals.items())
+    }
     out["curves"] = curves
     return out

@@ -5,6 +5,7 @@ target images (BOP22 defaults to amodal boxes; GroundTruth carries only visible 
 visib_fract < 0.1 are marked crowd, so detections of them are neither rewarded nor penalised.
 Image ids are ``scene_id * 1_000_000 + im_id``; category ids are object ids.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -25,6 +26,7 @@ def coco_image_id(scene_id: int, im_id: int) -> int:
 
 def _det_rle(seg: dict) -> dict:
     from pycocotools import mask as mu
+
     if isinstance(seg.get("counts"), list):
         h, w = (int(v) for v in seg["size"])
         seg = mu.frPyObjects(seg, h, w)
@@ -46,8 +48,10 @@ def _gt_annotations(dataset, ann_type: str) -> tuple[list[dict], list[dict]]:
             mask = img.mask_visib(g.gt_index) if ann_type == "segm" else None
             if ann_type == "segm":
                 if mask is None:
-                    raise InputError(f"scene {scene_id} image {im_id} gt {g.gt_index} has no mask_visib file; "
-                                     "segm mAP needs mask_visib/<im>_<gt>.png (use ann_type='bbox')")
+                    raise InputError(
+                        f"scene {scene_id} image {im_id} gt {g.gt_index} has no mask_visib file; "
+                        "segm mAP needs mask_visib/<im>_<gt>.png (use ann_type='bbox')"
+                    )
                 ann["segmentation"] = mask_to_compressed_rle(mask)
                 ann["area"] = float(mask.sum())
                 ann["bbox"] = [float(v) for v in mask_bbox_xywh(mask)] if mask.any() else [0.0, 0.0, 0.0, 0.0]
@@ -56,11 +60,13 @@ def _gt_annotations(dataset, ann_type: str) -> tuple[list[dict], list[dict]]:
                 if box is None:
                     m = img.mask_visib(g.gt_index)
                     if m is None:
-                        raise InputError(f"scene {scene_id} image {im_id} gt {g.gt_index} has neither bbox_visib "
-                                         "(scene_gt_info.json) nor a mask_visib file")
+                        raise InputError(
+                            f"scene {scene_id} image {im_id} gt {g.gt_index} has neither bbox_visib "
+                            "(scene_gt_info.json) nor a mask_visib file"
+                        )
                     box = mask_bbox_xywh(m)
                 box = [float(v) for v in box]
-                if box[2] <= 0 or box[3] <= 0:      # not visible at all: nothing to detect
+                if box[2] <= 0 or box[3] <= 0:  # not visible at all: nothing to detect
                     ann["iscrowd"], box = 1, [0.0, 0.0, 0.0, 0.0]
                 ann["bbox"] = box
                 ann["area"] = box[2] * box[3]
@@ -75,6 +81,7 @@ def score_coco(dataset, detections: list[dict], ann_type: str = "segm") -> dict:
         raise InputError(f"ann_type={ann_type!r}; use 'segm' (masks) or 'bbox' (boxes)")
     from pycocotools.coco import COCO
     from pycocotools.cocoeval import COCOeval
+
     images, anns = _gt_annotations(dataset, ann_type)
     ids = {im["id"] for im in images}
     cats = sorted(set(int(o) for o in dataset.models) | {a["category_id"] for a in anns})
@@ -94,8 +101,12 @@ def score_coco(dataset, detections: list[dict], ann_type: str = "segm") -> dict:
         else:
             r["bbox"] = [float(v) for v in d["bbox"]]
         res.append(r)
-    info = {"ann_type": ann_type, "gt": "modal (mask_visib)" if ann_type == "segm" else "modal (bbox_visib)",
-            "n_images": len(images), "n_detections": len(res)}
+    info = {
+        "ann_type": ann_type,
+        "gt": "modal (mask_visib)" if ann_type == "segm" else "modal (bbox_visib)",
+        "n_images": len(images),
+        "n_detections": len(res),
+    }
     if not res or not anns:
         return {"mAP": 0.0, "AP50": 0.0, "AP75": 0.0, **info}
     gt = COCO()
@@ -107,5 +118,5 @@ def score_coco(dataset, detections: list[dict], ann_type: str = "segm") -> dict:
         ev.evaluate()
         ev.accumulate()
         ev.summarize()
-    s = [max(float(v), 0.0) for v in ev.stats[:3]]   # -1 (no GT) -> 0
+    s = [max(float(v), 0.0) for v in ev.stats[:3]]  # -1 (no GT) -> 0
     return {"mAP": s[0], "AP50": s[1], "AP75": s[2], **info}

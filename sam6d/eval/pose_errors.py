@@ -6,6 +6,7 @@ with p over the model (``models_eval``) vertices and S over ``symmetry_transform
 MSSD is computed in the GT object frame (distances are rotation invariant), so the symmetric point
 sets are shared by all GT instances of an object; MSPD is computed in the camera frame.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,7 +17,7 @@ from .symmetry import split_rt
 
 __all__ = ["SymmetricPoints", "mssd_errors", "mspd_errors", "mssd_matrix", "mspd_matrix"]
 
-_CHUNK = 1 << 22      # elements of the (chunk, S, N) work arrays per step
+_CHUNK = 1 << 22  # elements of the (chunk, S, N) work arrays per step
 
 
 class SymmetricPoints:
@@ -32,7 +33,8 @@ class SymmetricPoints:
         self.R, self.t = split_rt(syms)
         self.points = pts
         self.coords = np.ascontiguousarray(
-            (np.einsum("sij,nj->isn", self.R, pts) + self.t.T[:, :, None]).astype(np.float32))
+            (np.einsum("sij,nj->isn", self.R, pts) + self.t.T[:, :, None]).astype(np.float32)
+        )
 
     @property
     def n_syms(self) -> int:
@@ -59,16 +61,17 @@ def mssd_matrix(R_est, t_est, R_gt, t_gt, sp: SymmetricPoints) -> np.ndarray:
     # estimate in the GT object frame: q = R_gt^T (R_est p + t_est - t_gt), for every (e, g) pair
     A = np.einsum("gji,ejk->egik", R_gt, R_est).reshape(E * G, 3, 3)
     b = np.einsum("gji,egj->egi", R_gt, t_est[:, None] - t_gt[None]).reshape(E * G, 3)
-    q = (np.einsum("mij,nj->imn", A, sp.points) + b.T[:, :, None]).astype(np.float32)   # (3, EG, N)
+    q = (np.einsum("mij,nj->imn", A, sp.points) + b.T[:, :, None]).astype(np.float32)  # (3, EG, N)
     Y = sp.coords
 
     def dsq(a, c):
         out = None
-        for k in range(3):                             # (m, S, N) per coordinate, no (m, S, N, 3) temp
+        for k in range(3):  # (m, S, N) per coordinate, no (m, S, N, 3) temp
             d = q[k, a:c, None, :] - Y[k][None]
             d *= d
             out = d if out is None else out.__iadd__(d)
         return out
+
     return _min_max(dsq, E * G, S, N).reshape(E, G)
 
 
@@ -86,13 +89,13 @@ def mspd_matrix(R_est, t_est, R_gt, t_gt, sp: SymmetricPoints, K: np.ndarray) ->
     pts32 = sp.coords.reshape(3, S * N)
     est_cam = np.einsum("eij,nj->eni", R_est, sp.points) + t_est[:, None]
     pe = est_cam @ K.T
-    est_u = (pe[..., 0] / np.maximum(pe[..., 2], 1e-12)).astype(np.float32)       # (E, N)
+    est_u = (pe[..., 0] / np.maximum(pe[..., 2], 1e-12)).astype(np.float32)  # (E, N)
     est_v = (pe[..., 1] / np.maximum(pe[..., 2], 1e-12)).astype(np.float32)
     out = np.empty((E, G))
     for g in range(G):
-        M = (K @ R_gt[g]).astype(np.float32)                     # pixel_h = K (R_gt y + t_gt)
+        M = (K @ R_gt[g]).astype(np.float32)  # pixel_h = K (R_gt y + t_gt)
         h = M @ pts32
-        h += (K @ t_gt[g]).astype(np.float32)[:, None]           # (3, S N)
+        h += (K @ t_gt[g]).astype(np.float32)[:, None]  # (3, S N)
         z = np.maximum(h[2], 1e-12)
         gu = (h[0] / z).reshape(S, N)
         gv = (h[1] / z).reshape(S, N)
@@ -104,6 +107,7 @@ def mspd_matrix(R_est, t_est, R_gt, t_gt, sp: SymmetricPoints, K: np.ndarray) ->
             dv *= dv
             du += dv
             return du
+
         out[:, g] = _min_max(dsq, E, S, N)
     return out
 

@@ -5,6 +5,7 @@ Errors (InputError naming the rows): NaN/inf in R, t or score; R not orthonormal
 determinant -1 (scaled, all ones, a reflection); an object id without a model; translations that
 look like metres. Warning: estimates for scenes/images that are not targets (they are ignored).
 """
+
 from __future__ import annotations
 
 import warnings
@@ -15,8 +16,8 @@ from ..errors import InputError, name_list
 
 __all__ = ["check_result_rows", "ORTHO_TOL", "METRES_MEDIAN_MM"]
 
-ORTHO_TOL = 1e-3            # max |R^T R - I| (the CSV stores R with ~7 significant digits)
-METRES_MEDIAN_MM = 10.0     # a median |t| below 10 mm: t was written in metres
+ORTHO_TOL = 1e-3  # max |R^T R - I| (the CSV stores R with ~7 significant digits)
+METRES_MEDIAN_MM = 10.0  # a median |t| below 10 mm: t was written in metres
 
 
 def _lines(idx) -> str:
@@ -48,15 +49,23 @@ def check_result_rows(rows: list[dict], object_ids=None, target_images=None, whe
         bad = [i for i, r in enumerate(rows) if int(r["obj_id"]) not in known]
         if bad:
             ids = sorted({int(rows[i]["obj_id"]) for i in bad})
-            raise InputError(f"{where}: {_lines(bad)} have object ids {name_list(ids)} that the dataset has no "
-                             f"model for (objects: {name_list(sorted(known))})")
+            raise InputError(
+                f"{where}: {_lines(bad)} have object ids {name_list(ids)} that the dataset has no "
+                f"model for (objects: {name_list(sorted(known))})"
+            )
     norms = np.linalg.norm(t_mm, axis=1)
     if np.median(norms) < METRES_MEDIAN_MM:
-        raise InputError(f"{where}: the median |t| is {np.median(norms):.3g} mm, so t looks like metres; the BOP19 "
-                         "CSV stores t in millimetres: multiply t by 1000")
+        raise InputError(
+            f"{where}: the median |t| is {np.median(norms):.3g} mm, so t looks like metres; the BOP19 "
+            "CSV stores t in millimetres: multiply t by 1000"
+        )
     if target_images is not None:
         targets = set((int(s), int(i)) for s, i in target_images)
         bad = [i for i, r in enumerate(rows) if (int(r["scene_id"]), int(r["im_id"])) not in targets]
         if bad:
-            warnings.warn(f"{where}: {_lines(bad)} are for scene/image ids that are not targets of the split "
-                          "(ignored when scoring); check the scene and image ids", UserWarning, stacklevel=2)
+            warnings.warn(
+                f"{where}: {_lines(bad)} are for scene/image ids that are not targets of the split "
+                "(ignored when scoring); check the scene and image ids",
+                UserWarning,
+                stacklevel=2,
+            )

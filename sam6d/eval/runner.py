@@ -7,6 +7,7 @@ rows, t in metres, and COCO detection records), so a rerun skips finished images
 pool over scenes needs no coordination. The merged outputs are ``OUT/<method>_<dataset>-<split>.csv``
 (BOP19) and ``OUT/<method>_<dataset>-<split>_detections.json`` (BOP22 COCO).
 """
+
 from __future__ import annotations
 
 import json
@@ -49,7 +50,7 @@ def read_journal(path: Path) -> dict[tuple[int, int], dict]:
             e = json.loads(line)
             done[(int(e["scene_id"]), int(e["im_id"]))] = e
         except (ValueError, KeyError, TypeError):
-            continue   # an interrupted write; that image is redone
+            continue  # an interrupted write; that image is redone
     return done
 
 
@@ -59,7 +60,7 @@ def _append(path: Path, entry: dict) -> None:
         if f.seek(0, os.SEEK_END) > 0:
             f.seek(-1, os.SEEK_END)
             if f.read(1) != b"\n":
-                f.write(b"\n")        # seal a torn line left by an interruption
+                f.write(b"\n")  # seal a torn line left by an interruption
         f.write((json.dumps(entry) + "\n").encode())
         f.flush()
         os.fsync(f.fileno())
@@ -68,13 +69,16 @@ def _append(path: Path, entry: dict) -> None:
 def _check_run_record(out_dir: Path, record: dict) -> None:
     """Refuse to resume a journal made with another preset/method/dataset."""
     from ..io.atomic import atomic_write_json
+
     p = _journal_dir(out_dir) / "run.json"
     if p.is_file():
         old = json.loads(p.read_text())
         diff = {k: (old.get(k), v) for k, v in record.items() if old.get(k) != v}
         if diff:
-            raise InputError(f"'{out_dir}' holds results of another run ({diff}); use a new --out folder or "
-                             f"delete '{_journal_dir(out_dir)}' to start over")
+            raise InputError(
+                f"'{out_dir}' holds results of another run ({diff}); use a new --out folder or "
+                f"delete '{_journal_dir(out_dir)}' to start over"
+            )
     else:
         atomic_write_json(p, record, indent=1)
 
@@ -105,33 +109,47 @@ def _needed(todo: list[tuple[int, int, list[int]]]) -> list[int]:
 
 def _onboard(model, dataset: BopDataset, obj_ids: list[int], cache: Path, progress: bool) -> dict:
     from tqdm import tqdm
-    return {o: model.onboard(dataset.object_model(o), cache_dir=cache)
-            for o in tqdm(obj_ids, desc="onboarding", disable=not progress)}
+
+    return {
+        o: model.onboard(dataset.object_model(o), cache_dir=cache)
+        for o in tqdm(obj_ids, desc="onboarding", disable=not progress)
+    }
 
 
-def _run_image(model, dataset: BopDataset, templates: dict, scene_id: int, im_id: int,
-               obj_ids: list[int]) -> dict:
+def _run_image(model, dataset: BopDataset, templates: dict, scene_id: int, im_id: int, obj_ids: list[int]) -> dict:
     from ..io.results import frame_records
+
     t0 = time.perf_counter()
     obs = dataset.image(scene_id, im_id).observation()
     res = model.run(obs, [templates[o] for o in obj_ids])
-    dt = time.perf_counter() - t0          # whole image: reading + all stages (onboarding excluded)
+    dt = time.perf_counter() - t0  # whole image: reading + all stages (onboarding excluded)
     poses, dets = frame_records(res, scene_id, im_id, dt)
-    rows = [{"obj_id": r["obj_id"], "score": r["score"], "R": r["R"].ravel().tolist(), "t": r["t"].tolist()}
-            for r in poses]
-    return {"v": _JOURNAL_VERSION, "scene_id": scene_id, "im_id": im_id, "time": dt, "poses": rows,
-            "detections": dets}
+    rows = [
+        {"obj_id": r["obj_id"], "score": r["score"], "R": r["R"].ravel().tolist(), "t": r["t"].tolist()} for r in poses
+    ]
+    return {"v": _JOURNAL_VERSION, "scene_id": scene_id, "im_id": im_id, "time": dt, "poses": rows, "detections": dets}
 
 
-def _run_scenes(dataset: BopDataset, out_dir: Path, preset: str, work: dict, progress: bool,
-                model=None, templates: dict | None = None, n_threads: int | None = None,
-                overrides: dict | None = None, settings: list[str] | None = None) -> int:
+def _run_scenes(
+    dataset: BopDataset,
+    out_dir: Path,
+    preset: str,
+    work: dict,
+    progress: bool,
+    model=None,
+    templates: dict | None = None,
+    n_threads: int | None = None,
+    overrides: dict | None = None,
+    settings: list[str] | None = None,
+) -> int:
     """Run the unfinished images of ``work``; returns how many images were run."""
     from tqdm import tqdm
 
     from ..pipeline import SAM6D
+
     if n_threads:
         import torch
+
         torch.set_num_threads(n_threads)
     todo = _todo(out_dir, work)
     if not todo:
@@ -144,18 +162,30 @@ def _run_scenes(dataset: BopDataset, out_dir: Path, preset: str, work: dict, pro
     return len(todo)
 
 
-def _worker(root: str, split: str, split_type: str | None, out_dir: str, preset: str, work: dict,
-            n_threads: int, overrides: dict | None, settings: list[str] | None = None) -> int:
+def _worker(
+    root: str,
+    split: str,
+    split_type: str | None,
+    out_dir: str,
+    preset: str,
+    work: dict,
+    n_threads: int,
+    overrides: dict | None,
+    settings: list[str] | None = None,
+) -> int:
     """Process-pool entry: its own dataset reader, pipeline and journal (one per scene)."""
     ds = BopDataset(root, split, split_type)
-    return _run_scenes(ds, Path(out_dir), preset, work, progress=False, n_threads=n_threads, overrides=overrides,
-                       settings=settings)
+    return _run_scenes(
+        ds, Path(out_dir), preset, work, progress=False, n_threads=n_threads, overrides=overrides, settings=settings
+    )
 
 
-def _merge(dataset: BopDataset, out_dir: Path, work: dict, method: str,
-           write_dir: Path | None = None) -> tuple[Path, Path, int]:
+def _merge(
+    dataset: BopDataset, out_dir: Path, work: dict, method: str, write_dir: Path | None = None
+) -> tuple[Path, Path, int]:
     """The journals of ``out_dir`` -> the BOP19 CSV and COCO JSON in ``write_dir`` (default ``out_dir``)."""
     from ..io.bop import write_bop_results_csv, write_coco_detections
+
     write_dir = out_dir if write_dir is None else write_dir
     rows, dets, n = [], [], 0
     for s in sorted(work):
@@ -165,9 +195,18 @@ def _merge(dataset: BopDataset, out_dir: Path, work: dict, method: str,
                 raise InputError(f"scene {s} image {i} was not processed (a worker failed?); rerun to resume")
             e = done[(s, i)]
             n += 1
-            rows += [{"scene_id": s, "im_id": i, "obj_id": r["obj_id"], "score": r["score"],
-                      "R": np.asarray(r["R"], np.float64).reshape(3, 3), "t": np.asarray(r["t"], np.float64),
-                      "time": e["time"]} for r in e["poses"]]
+            rows += [
+                {
+                    "scene_id": s,
+                    "im_id": i,
+                    "obj_id": r["obj_id"],
+                    "score": r["score"],
+                    "R": np.asarray(r["R"], np.float64).reshape(3, 3),
+                    "t": np.asarray(r["t"], np.float64),
+                    "time": e["time"],
+                }
+                for r in e["poses"]
+            ]
             dets += e["detections"]
     stem = result_name(method, dataset)
     csv = write_bop_results_csv(write_dir / f"{stem}.csv", rows)
@@ -175,11 +214,21 @@ def _merge(dataset: BopDataset, out_dir: Path, work: dict, method: str,
     return csv, det, n
 
 
-def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: str = "builtin",
-                objects: list[int] | None = None, method: str = "sam6d", scenes: list[int] | None = None,
-                workers: int = 1, progress: bool = True, score: bool = True,
-                metrics: tuple[str, ...] = ("vsd", "mssd", "mspd"), overrides: dict | None = None,
-                vsd_convention: str | None = None, settings: list[str] | None = None) -> dict:
+def run_dataset(
+    dataset: BopDataset | str | Path,
+    out_dir: str | Path,
+    preset: str = "builtin",
+    objects: list[int] | None = None,
+    method: str = "sam6d",
+    scenes: list[int] | None = None,
+    workers: int = 1,
+    progress: bool = True,
+    score: bool = True,
+    metrics: tuple[str, ...] = ("vsd", "mssd", "mspd"),
+    overrides: dict | None = None,
+    vsd_convention: str | None = None,
+    settings: list[str] | None = None,
+) -> dict:
     """Onboard the target objects once (cache OUT/cache), run every unfinished target image, merge the
     journals into the BOP19 CSV and COCO JSON, then score them. ``overrides`` are PipelineConfig
     fields (e.g. ``{"device": "cuda"}``), ``settings`` dotted settings (``["pose.keep_per_object=4"]``,
@@ -193,23 +242,34 @@ def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: s
     from tqdm import tqdm
 
     from ..pipeline import SAM6D
+
     ds = dataset if isinstance(dataset, BopDataset) else BopDataset(dataset)
     from ..io.result_set import check_output_dir
+
     out = Path(out_dir)
-    check_output_dir(out)                 # before any work: an unwritable --out fails at once
-    objects, scenes = (list(objects) if objects else None), (list(scenes) if scenes else None)   # empty = all
+    check_output_dir(out)  # before any work: an unwritable --out fails at once
+    objects, scenes = (list(objects) if objects else None), (list(scenes) if scenes else None)  # empty = all
     if objects:
         missing = sorted(set(objects) - set(ds.models))
         if missing:
-            raise InputError(f"objects {missing} are not in {ds.root}/models/models_info.json "
-                             f"(objects: {sorted(ds.models)})")
+            raise InputError(
+                f"objects {missing} are not in {ds.root}/models/models_info.json (objects: {sorted(ds.models)})"
+            )
     view = ds.restrict(objects, scenes)
     work = _work(view)
     if not work:
-        raise InputError(f"no target images in {ds.split_dir} for objects={objects} scenes={scenes}; "
-                         "check --objects / the targets file")
-    record = {"version": _JOURNAL_VERSION, "preset": preset, "method": method, "dataset": str(ds.root),
-              "split": ds.split_dir.name, "overrides": repr(sorted((overrides or {}).items()))}
+        raise InputError(
+            f"no target images in {ds.split_dir} for objects={objects} scenes={scenes}; "
+            "check --objects / the targets file"
+        )
+    record = {
+        "version": _JOURNAL_VERSION,
+        "preset": preset,
+        "method": method,
+        "dataset": str(ds.root),
+        "split": ds.split_dir.name,
+        "overrides": repr(sorted((overrides or {}).items())),
+    }
     if settings:
         record["settings"] = list(settings)
     _check_run_record(out, record)
@@ -218,7 +278,7 @@ def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: s
     n_run = 0
     if todo:
         model = SAM6D.from_preset(preset, settings=settings, **(overrides or {}))
-        templates = _onboard(model, ds, _needed(todo), out / "cache", progress)   # once, before any worker starts
+        templates = _onboard(model, ds, _needed(todo), out / "cache", progress)  # once, before any worker starts
         pending = {s: work[s] for s in sorted({s for s, _, _ in todo})}
         workers = max(1, min(int(workers), len(pending)))
         if workers == 1:
@@ -227,31 +287,56 @@ def run_dataset(dataset: BopDataset | str | Path, out_dir: str | Path, preset: s
         else:
             threads = max(1, (os.cpu_count() or 1) // workers)
             with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-                futs = [pool.submit(_worker, str(ds.root), ds.split, ds.split_type, str(out), preset, {s: items},
-                                    threads, overrides, settings) for s, items in pending.items()]
+                futs = [
+                    pool.submit(
+                        _worker,
+                        str(ds.root),
+                        ds.split,
+                        ds.split_type,
+                        str(out),
+                        preset,
+                        {s: items},
+                        threads,
+                        overrides,
+                        settings,
+                    )
+                    for s, items in pending.items()
+                ]
                 for f in tqdm(futs, desc="scenes", disable=not progress):
                     n_run += f.result()
     run_s = time.perf_counter() - t0
     # the result files (CSV, COCO JSON, scores, report, plots) are swapped in as one set
     from ..io.result_set import staged_output
+
     stem = result_name(method, ds)
-    names = [f"{stem}.csv", f"{stem}_detections.json", "scores.json", "report.md",
-             *(f"recall_{m}.png" for m in ("vsd", "mssd", "mspd"))]
+    names = [
+        f"{stem}.csv",
+        f"{stem}_detections.json",
+        "scores.json",
+        "report.md",
+        *(f"recall_{m}.png" for m in ("vsd", "mssd", "mspd")),
+    ]
     scored: dict = {}
     with staged_output(out, names) as stage:
         csv, det, n = _merge(ds, out, work, method, stage)
         if score:
-            scored = score_and_report(view, csv, det, stage, metrics=metrics, progress=progress,
-                                      vsd_convention=vsd_convention)
-    final = lambda p: out / Path(p).name   # noqa: E731
+            scored = score_and_report(
+                view, csv, det, stage, metrics=metrics, progress=progress, vsd_convention=vsd_convention
+            )
+    final = lambda p: out / Path(p).name  # noqa: E731
     paths = {"csv": final(csv), "detections": final(det), "n_images": n, "n_run": n_run, "seconds": run_s}
     if score:
-        paths.update(scores=final(scored["scores"]), report=final(scored["report"]),
-                     plots=[final(p) for p in scored["plots"]], summary=scored["summary"])
+        paths.update(
+            scores=final(scored["scores"]),
+            report=final(scored["report"]),
+            plots=[final(p) for p in scored["plots"]],
+            summary=scored["summary"],
+        )
     return paths
 
 
 # ---------------------------------------------------------------------------- scoring and report
+
 
 def _coco(ds: BopDataset, det_path: Path | None) -> dict:
     if det_path is None:
@@ -260,12 +345,13 @@ def _coco(ds: BopDataset, det_path: Path | None) -> dict:
 
     from ..io.bop import read_coco_detections
     from .coco_map import score_coco
+
     dets = read_coco_detections(det_path)
     out = {}
     for ann in ("segm", "bbox"):
         try:
             out[ann] = score_coco(ds, dets, ann)
-        except InputError as e:       # e.g. no mask_visib/ for segm: report it, score the boxes
+        except InputError as e:  # e.g. no mask_visib/ for segm: report it, score the boxes
             warnings.warn(f"{ann} mAP skipped: {e}", stacklevel=2)
             out[ann] = {"error": str(e)}
     return out
@@ -278,21 +364,28 @@ def _fmt(v) -> str:
 def _report_md(ds: BopDataset, scores: dict, csv: Path) -> str:
     bop, coco = scores.get("bop19", {}), scores.get("coco", {})
     seg = coco.get("segm", {})
-    lines = [f"# {csv.stem}", "", f"Dataset `{ds.root}` split `{ds.split_dir.name}`, results `{csv.name}`.", "",
-             "| object | AR_VSD | AR_MSSD | AR_MSPD | AR | mAP (segm) |", "|---|---|---|---|---|---|"]
+    lines = [
+        f"# {csv.stem}",
+        "",
+        f"Dataset `{ds.root}` split `{ds.split_dir.name}`, results `{csv.name}`.",
+        "",
+        "| object | AR_VSD | AR_MSSD | AR_MSPD | AR | mAP (segm) |",
+        "|---|---|---|---|---|---|",
+    ]
     for obj, po in sorted((bop.get("per_object") or {}).items(), key=lambda kv: int(kv[0])):
         ars = [po.get(f"recall_{m}") for m in ("vsd", "mssd", "mspd")]
         have = [a for a in ars if a is not None]
         ar = float(np.mean(have)) if have else None
-        lines.append(f"| {obj} | " + " | ".join(_fmt(a) for a in ars) + f" | {_fmt(ar)} | - |")   # mAP: all only
-    lines.append(f"| **all** | {_fmt(bop.get('bop19_average_recall_vsd'))} | "
-                 f"{_fmt(bop.get('bop19_average_recall_mssd'))} | {_fmt(bop.get('bop19_average_recall_mspd'))} | "
-                 f"{_fmt(bop.get('bop19_average_recall'))} | {_fmt(seg.get('mAP'))} |")
+        lines.append(f"| {obj} | " + " | ".join(_fmt(a) for a in ars) + f" | {_fmt(ar)} | - |")  # mAP: all only
+    lines.append(
+        f"| **all** | {_fmt(bop.get('bop19_average_recall_vsd'))} | "
+        f"{_fmt(bop.get('bop19_average_recall_mssd'))} | {_fmt(bop.get('bop19_average_recall_mspd'))} | "
+        f"{_fmt(bop.get('bop19_average_recall'))} | {_fmt(seg.get('mAP'))} |"
+    )
     lines += ["", f"Mean time per image: {_fmt(bop.get('bop19_average_time_per_image'))} s."]
     if coco.get("bbox"):
         b = coco["bbox"]
-        lines.append(f"Box mAP@[.5:.95] {_fmt(b.get('mAP'))}, AP50 {_fmt(b.get('AP50'))}, "
-                     f"AP75 {_fmt(b.get('AP75'))}.")
+        lines.append(f"Box mAP@[.5:.95] {_fmt(b.get('mAP'))}, AP50 {_fmt(b.get('AP50'))}, AP75 {_fmt(b.get('AP75'))}.")
     return "\n".join(lines) + "\n"
 
 
@@ -301,6 +394,7 @@ def _plot_curve(path: Path, title: str, thresholds, recall, xlabel: str) -> Path
     import cv2
 
     from ..io.atomic import atomic_save_png
+
     x = np.asarray(thresholds, np.float64).ravel()
     y = np.asarray(recall, np.float64).ravel()[: len(x)]
     W, H, m = 480, 360, 50
@@ -308,14 +402,13 @@ def _plot_curve(path: Path, title: str, thresholds, recall, xlabel: str) -> Path
     x0, x1 = (float(x.min()), float(x.max())) if len(x) else (0.0, 1.0)
     x1 = x1 if x1 > x0 else x0 + 1.0
     px = lambda v: int(round(m + (v - x0) / (x1 - x0) * (W - 2 * m)))  # noqa: E731
-    py = lambda v: int(round(H - m - v * (H - 2 * m)))                 # noqa: E731
+    py = lambda v: int(round(H - m - v * (H - 2 * m)))  # noqa: E731
     for g in np.linspace(0, 1, 6):
         cv2.line(img, (m, py(g)), (W - m, py(g)), (225, 225, 225), 1)
         cv2.putText(img, f"{g:.1f}", (8, py(g) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.rectangle(img, (m, m), (W - m, H - m), (0, 0, 0), 1)
     for v in (x0, (x0 + x1) / 2, x1):
-        cv2.putText(img, f"{v:.3g}", (px(v) - 12, H - m + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
-                    cv2.LINE_AA)
+        cv2.putText(img, f"{v:.3g}", (px(v) - 12, H - m + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     pts = np.array([(px(a), py(b)) for a, b in zip(x, y)], np.int32)
     if len(pts) > 1:
         cv2.polylines(img, [pts], False, (200, 60, 20), 2, cv2.LINE_AA)
@@ -323,35 +416,56 @@ def _plot_curve(path: Path, title: str, thresholds, recall, xlabel: str) -> Path
         cv2.circle(img, tuple(int(c) for c in p), 3, (200, 60, 20), -1, cv2.LINE_AA)
     cv2.putText(img, title, (m, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, xlabel, (W // 2 - 60, H - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    return atomic_save_png(path, img[:, :, ::-1].copy())   # drawn in BGR, the writer takes RGB
+    return atomic_save_png(path, img[:, :, ::-1].copy())  # drawn in BGR, the writer takes RGB
 
 
 _XLABEL = {"vsd": "theta (VSD correctness)", "mssd": "threshold (x diameter)", "mspd": "threshold (px)"}
 
 
-def score_and_report(dataset: BopDataset | str | Path, csv: str | Path, detections: str | Path | None = None,
-                     out_dir: str | Path | None = None, metrics: tuple[str, ...] = ("vsd", "mssd", "mspd"),
-                     progress: bool = True, vsd_convention: str | None = None) -> dict:
+def score_and_report(
+    dataset: BopDataset | str | Path,
+    csv: str | Path,
+    detections: str | Path | None = None,
+    out_dir: str | Path | None = None,
+    metrics: tuple[str, ...] = ("vsd", "mssd", "mspd"),
+    progress: bool = True,
+    vsd_convention: str | None = None,
+) -> dict:
     """Score a BOP19 CSV (and COCO detections) -> OUT/scores.json, OUT/report.md, OUT/recall_<metric>.png.
     ``vsd_convention``: see `score_bop19` (default: the BOP toolkit's, recorded in scores.json)."""
     from ..io.atomic import atomic_write_json, atomic_write_text
     from ..io.bop import read_bop_results_csv
     from .bop_scoring import score_bop19
+
     ds = dataset if isinstance(dataset, BopDataset) else BopDataset(dataset)
     csv = Path(csv)
     out = Path(out_dir) if out_dir is not None else csv.parent
     from .result_check import check_result_rows
+
     rows = read_bop_results_csv(csv)
     check_result_rows(rows, ds.models, ds.target_images(), where=f"'{csv}'")
     t0 = time.perf_counter()
     bop = score_bop19(ds, rows, metrics=tuple(metrics), progress=progress, vsd_convention=vsd_convention)
-    scores = {"bop19": bop, "coco": _coco(ds, Path(detections) if detections else None),
-              "scoring_seconds": time.perf_counter() - t0}
-    paths: dict[str, Any] = {"scores": atomic_write_json(out / "scores.json", scores, indent=1),
-             "report": atomic_write_text(out / "report.md", _report_md(ds, scores, csv)), "plots": []}
+    scores = {
+        "bop19": bop,
+        "coco": _coco(ds, Path(detections) if detections else None),
+        "scoring_seconds": time.perf_counter() - t0,
+    }
+    paths: dict[str, Any] = {
+        "scores": atomic_write_json(out / "scores.json", scores, indent=1),
+        "report": atomic_write_text(out / "report.md", _report_md(ds, scores, csv)),
+        "plots": [],
+    }
     for m, c in (bop.get("curves") or {}).items():
         if c and "thresholds" in c and "recall" in c:
-            paths["plots"].append(_plot_curve(out / f"recall_{m}.png", f"{m.upper()} recall vs threshold",
-                                              c["thresholds"], c["recall"], _XLABEL.get(m, "threshold")))
+            paths["plots"].append(
+                _plot_curve(
+                    out / f"recall_{m}.png",
+                    f"{m.upper()} recall vs threshold",
+                    c["thresholds"],
+                    c["recall"],
+                    _XLABEL.get(m, "threshold"),
+                )
+            )
     paths["summary"] = scores
     return paths

@@ -7,6 +7,7 @@ n = ceil(pi / max_disc_step): between neighbouring samples a vertex at distance 
 from the axis moves along an arc of r 2 pi / n <= max_disc_step x diameter. The result is every
 product T_cont o T_disc (continuous sample after discrete symmetry), identity first.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -37,7 +38,7 @@ def _continuous(sym: dict, n: int) -> list[np.ndarray]:
     for k in range(n):
         T = np.eye(4)
         T[:3, :3] = rotation_about_axis(axis, 2.0 * np.pi * k / n)
-        T[:3, 3] = offset - T[:3, :3] @ offset     # rotation about the axis through ``offset``
+        T[:3, 3] = offset - T[:3, :3] @ offset  # rotation about the axis through ``offset``
         out.append(T)
     return out
 
@@ -50,8 +51,10 @@ def symmetry_transforms(info: Any, max_disc_step: float = 0.01) -> np.ndarray:
     for k, T in enumerate(getattr(info, "symmetries_discrete", []) or []):
         T = np.asarray(T, np.float64).reshape(4, 4)
         if not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-3):
-            raise InputError(f"object {getattr(info, 'obj_id', '?')}: symmetries_discrete[{k}] is not a "
-                             "rotation (R R^T != I); fix models_info.json")
+            raise InputError(
+                f"object {getattr(info, 'obj_id', '?')}: symmetries_discrete[{k}] is not a "
+                "rotation (R R^T != I); fix models_info.json"
+            )
         if not np.allclose(T, np.eye(4), atol=1e-9):
             disc.append(T)
     conts = getattr(info, "symmetries_continuous", []) or []
@@ -59,7 +62,7 @@ def symmetry_transforms(info: Any, max_disc_step: float = 0.01) -> np.ndarray:
         return np.stack(disc)
     n = continuous_steps(max_disc_step)
     cont = [np.eye(4)]
-    for sym in conts:                        # several continuous symmetries: all compositions
+    for sym in conts:  # several continuous symmetries: all compositions
         cont = [C @ Ck for C in _continuous(sym, n) for Ck in cont]
     out = [C @ D for C in cont for D in disc]
     return np.stack(out)

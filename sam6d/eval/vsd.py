@@ -13,6 +13,7 @@ both renders), so the cost does not grow with the image size. The scorer renders
 its own region (``render_distance``) and compares pairs in the union of the two regions
 (``vsd_from_renders``), which is the region ``vsd_error`` renders the pair in.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -20,14 +21,25 @@ import numpy as np
 from ..errors import InputError
 from ..types import ObjectModel
 
-__all__ = ["vsd_error", "vsd_from_depths", "vsd_from_renders", "render_distance", "image_distance",
-           "depth_to_distance", "visib_mask_gt", "visib_mask_est", "VSD_TAUS", "VSD_DELTA",
-           "PIXEL_CONVENTIONS", "pixel_offset"]
+__all__ = [
+    "vsd_error",
+    "vsd_from_depths",
+    "vsd_from_renders",
+    "render_distance",
+    "image_distance",
+    "depth_to_distance",
+    "visib_mask_gt",
+    "visib_mask_est",
+    "VSD_TAUS",
+    "VSD_DELTA",
+    "PIXEL_CONVENTIONS",
+    "pixel_offset",
+]
 
-Region = tuple[int, int, int, int]   # pixel box [x0, x1) x [y0, y1)
+Region = tuple[int, int, int, int]  # pixel box [x0, x1) x [y0, y1)
 
-VSD_TAUS = np.round(np.arange(0.05, 0.501, 0.05), 2)   # fractions of the diameter
-VSD_DELTA = 0.015                                        # metres (BOP: 15 mm; ITODD 5 mm)
+VSD_TAUS = np.round(np.arange(0.05, 0.501, 0.05), 2)  # fractions of the diameter
+VSD_DELTA = 0.015  # metres (BOP: 15 mm; ITODD 5 mm)
 # Where the model renders fall: "opencv" = pixel centres at integer coordinates (sam6d's renderer);
 # "bop-toolkit" = the BOP toolkit's OpenGL renderer, whose pixel centres sit at +0.5, so its
 # silhouettes lie 0.5 px up-left: rendering with cx, cy - 0.5 reproduces its VSD exactly.
@@ -44,6 +56,7 @@ def pixel_offset(convention: str) -> float:
 def depth_to_distance(depth: np.ndarray, K: np.ndarray, x0: int = 0, y0: int = 0) -> np.ndarray:
     """(H, W) depth (m, z) -> distance along the ray (m); (x0, y0) = offset of the crop in the image."""
     from ..geometry.camera import normalized_coordinates
+
     H, W = depth.shape
     u, v = normalized_coordinates(K, H, W, x0, y0)
     scale = np.sqrt(u[None, :] ** 2 + v[:, None] ** 2 + 1.0)
@@ -61,8 +74,14 @@ def visib_mask_est(dist_test: np.ndarray, dist_est: np.ndarray, visib_gt: np.nda
     return (est & ((dist_est - dist_test <= delta) | (dist_test == 0))) | (visib_gt & est)
 
 
-def vsd_from_depths(dist_test: np.ndarray, dist_est: np.ndarray, dist_gt: np.ndarray, diameter: float,
-                    taus=VSD_TAUS, delta: float = VSD_DELTA) -> np.ndarray:
+def vsd_from_depths(
+    dist_test: np.ndarray,
+    dist_est: np.ndarray,
+    dist_gt: np.ndarray,
+    diameter: float,
+    taus=VSD_TAUS,
+    delta: float = VSD_DELTA,
+) -> np.ndarray:
     """(len(taus),) VSD errors from distance images (m) of the same size."""
     taus = np.asarray(taus, np.float64).reshape(-1)
     v_gt = visib_mask_gt(dist_test, dist_gt, delta)
@@ -77,8 +96,9 @@ def vsd_from_depths(dist_test: np.ndarray, dist_est: np.ndarray, dist_gt: np.nda
     return (costs + n_out) / n_union
 
 
-def _region(model: ObjectModel, Rs: np.ndarray, ts: np.ndarray, K: np.ndarray, W: int, H: int
-            ) -> tuple[int, int, int, int]:
+def _region(
+    model: ObjectModel, Rs: np.ndarray, ts: np.ndarray, K: np.ndarray, W: int, H: int
+) -> tuple[int, int, int, int]:
     """Pixel box [x0, x1) x [y0, y1) holding both projected model bounding boxes (clipped)."""
     lo, hi = model.vertices.min(0).astype(np.float64), model.vertices.max(0).astype(np.float64)
     corners = np.array([[a[0], b[1], c[2]] for a in (lo, hi) for b in (lo, hi) for c in (lo, hi)])
@@ -94,12 +114,14 @@ def _region(model: ObjectModel, Rs: np.ndarray, ts: np.ndarray, K: np.ndarray, W
     return max(x0, 0), min(x1, W), max(y0, 0), min(y1, H)
 
 
-def render_distance_pair(model: ObjectModel, Rs: np.ndarray, ts: np.ndarray, K: np.ndarray, W: int, H: int,
-                         renderer, offset: float = 0.0) -> tuple[tuple[int, int, int, int], np.ndarray | None]:
+def render_distance_pair(
+    model: ObjectModel, Rs: np.ndarray, ts: np.ndarray, K: np.ndarray, W: int, H: int, renderer, offset: float = 0.0
+) -> tuple[tuple[int, int, int, int], np.ndarray | None]:
     """Render the model at V poses in their common region -> (region, (V, h, w) distance images).
     ``offset`` (px) shifts the rendering's principal point up-left (`PIXEL_CONVENTIONS`); the
     depth -> distance conversion keeps the true K, as the BOP toolkit does."""
     from ..render import render_views
+
     x0, x1, y0, y1 = _region(model, Rs, ts, K, W, H)
     if x1 <= x0 or y1 <= y0:
         return (x0, x1, y0, y1), None
@@ -111,11 +133,20 @@ def render_distance_pair(model: ObjectModel, Rs: np.ndarray, ts: np.ndarray, K: 
     return (x0, x1, y0, y1), dist
 
 
-def render_distance(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, W: int, H: int,
-                    renderer, offset: float = 0.0) -> tuple[Region, np.ndarray | None]:
+def render_distance(
+    model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, W: int, H: int, renderer, offset: float = 0.0
+) -> tuple[Region, np.ndarray | None]:
     """Render the model at one pose in its own region -> (region, (h, w) distance image m, None if empty)."""
-    region, dist = render_distance_pair(model, np.asarray(R, np.float64).reshape(1, 3, 3),
-                                        np.asarray(t, np.float64).reshape(1, 3), K, W, H, renderer, offset)
+    region, dist = render_distance_pair(
+        model,
+        np.asarray(R, np.float64).reshape(1, 3, 3),
+        np.asarray(t, np.float64).reshape(1, 3),
+        K,
+        W,
+        H,
+        renderer,
+        offset,
+    )
     return region, None if dist is None else dist[0]
 
 
@@ -133,13 +164,18 @@ def _paste(render: tuple[Region, np.ndarray | None], box: Region) -> np.ndarray:
     x0, x1, y0, y1 = box
     out = np.zeros((y1 - y0, x1 - x0))
     if dist is not None:
-        out[ry0 - y0:ry1 - y0, rx0 - x0:rx1 - x0] = dist
+        out[ry0 - y0 : ry1 - y0, rx0 - x0 : rx1 - x0] = dist
     return out
 
 
-def vsd_from_renders(dist_test: np.ndarray, est: tuple[Region, np.ndarray | None],
-                     gt: tuple[Region, np.ndarray | None], diameter: float, taus=VSD_TAUS,
-                     delta: float = VSD_DELTA) -> np.ndarray:
+def vsd_from_renders(
+    dist_test: np.ndarray,
+    est: tuple[Region, np.ndarray | None],
+    gt: tuple[Region, np.ndarray | None],
+    diameter: float,
+    taus=VSD_TAUS,
+    delta: float = VSD_DELTA,
+) -> np.ndarray:
     """(len(taus),) VSD errors from the image's test distance (H, W) m and two ``render_distance`` results,
     compared in the union of their regions (= the region ``vsd_error`` renders the pair in)."""
     (ex0, ex1, ey0, ey1), (gx0, gx1, gy0, gy1) = est[0], gt[0]
@@ -150,8 +186,19 @@ def vsd_from_renders(dist_test: np.ndarray, est: tuple[Region, np.ndarray | None
     return vsd_from_depths(dist_test[y0:y1, x0:x1], _paste(est, box), _paste(gt, box), diameter, taus, delta)
 
 
-def vsd_error(R_est, t_est, R_gt, t_gt, depth_test: np.ndarray, K: np.ndarray, model: ObjectModel,
-              diameter: float, taus=VSD_TAUS, delta: float = VSD_DELTA, renderer=None) -> np.ndarray:
+def vsd_error(
+    R_est,
+    t_est,
+    R_gt,
+    t_gt,
+    depth_test: np.ndarray,
+    K: np.ndarray,
+    model: ObjectModel,
+    diameter: float,
+    taus=VSD_TAUS,
+    delta: float = VSD_DELTA,
+    renderer=None,
+) -> np.ndarray:
     """(len(taus),) VSD errors of one estimate; depth_test (H, W) m (0 = missing), diameter m."""
     depth_test = np.asarray(depth_test, np.float32)
     if depth_test.ndim != 2:
@@ -160,6 +207,7 @@ def vsd_error(R_est, t_est, R_gt, t_gt, depth_test: np.ndarray, K: np.ndarray, m
         raise InputError(f"diameter must be > 0 metres, got {diameter}")
     if renderer is None:
         from ..render import make_renderer
+
         renderer = make_renderer("auto")
     K = np.asarray(K, np.float64)
     H, W = depth_test.shape

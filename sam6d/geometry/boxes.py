@@ -1,4 +1,5 @@
 """Boxes of binary masks (numpy only): the one place masks become xyxy or BOP/COCO xywh boxes."""
+
 from __future__ import annotations
 
 from typing import cast
@@ -12,7 +13,7 @@ def mask_boxes(masks: np.ndarray) -> np.ndarray:
     out = np.zeros((len(masks), 4), np.float32)
     if masks.size == 0:
         return out
-    rows, cols = cast(np.ndarray, masks.any(2)), cast(np.ndarray, masks.any(1))   # (N, H), (N, W)
+    rows, cols = cast(np.ndarray, masks.any(2)), cast(np.ndarray, masks.any(1))  # (N, H), (N, W)
     found = rows.any(1)
     H, W = masks.shape[1:]
     y0, y1 = rows.argmax(1), H - rows[:, ::-1].argmax(1)

@@ -1,4 +1,5 @@
 """Mesh-level helpers: diameter and seeded surface sampling (numpy, metres)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -14,6 +15,7 @@ def mesh_diameter(vertices: np.ndarray, max_exact: int = 1500) -> float:
     if len(v) > max_exact:
         try:
             from scipy.spatial import ConvexHull
+
             v = v[ConvexHull(v).vertices]
         except Exception:  # degenerate (flat) point sets keep every vertex
             pass
@@ -39,8 +41,7 @@ def face_normals_areas(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndar
     return (cross / np.maximum(norm, 1e-20)[:, None]).astype(np.float32), 0.5 * norm
 
 
-def sample_surface_barycentric(faces_areas: np.ndarray, n: int, seed: int = 0
-                               ) -> tuple[np.ndarray, np.ndarray]:
+def sample_surface_barycentric(faces_areas: np.ndarray, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Area-weighted face indices (n,) and barycentric weights (n, 3), seeded."""
     rng = np.random.default_rng(seed)
     total = faces_areas.sum()
@@ -51,8 +52,7 @@ def sample_surface_barycentric(faces_areas: np.ndarray, n: int, seed: int = 0
     return fi, np.stack([1 - s, s * (1 - r2), s * r2], 1)
 
 
-def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Area-weighted random surface points (n, 3) and their face normals (n, 3), seeded."""
     normals, areas = face_normals_areas(vertices, faces)
     fi, w = sample_surface_barycentric(areas, n, seed)

@@ -1,4 +1,5 @@
 """Rotations and rigid transforms (numpy); the pinhole camera is in ``camera.py``."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -35,6 +36,7 @@ def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
 def pose_batch(R, t, what: str = "poses") -> tuple[np.ndarray, np.ndarray]:
     """One pose (3,3)/(3,) or a batch (N,3,3)/(N,3) -> float64 (N,3,3), (N,3); InputError otherwise."""
     from ..errors import InputError
+
     R = np.asarray(R, np.float64)
     t = np.asarray(t, np.float64)
     if R.ndim == 2:

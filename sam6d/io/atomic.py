@@ -4,6 +4,7 @@ A reader never sees a partial file under the final name, even if the writer cras
 directories are created. New files get the usual permissions (0o666 minus the umask); an existing
 file keeps its mode.
 """
+
 from __future__ import annotations
 
 import io
@@ -15,10 +16,18 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_save_png",
-           "atomic_save_npz", "encode_image", "to_jsonable", "clean_stale_tmp"]
+__all__ = [
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_write_json",
+    "atomic_save_png",
+    "atomic_save_npz",
+    "encode_image",
+    "to_jsonable",
+    "clean_stale_tmp",
+]
 
-STALE_TMP_S = 600.0     # a temporary file untouched this long belongs to a killed writer
+STALE_TMP_S = 600.0  # a temporary file untouched this long belongs to a killed writer
 
 
 def _default_mode() -> int:
@@ -56,6 +65,7 @@ def clean_stale_tmp(folder: str | Path, max_age_s: float = STALE_TMP_S) -> list[
     """Remove the ``.NAME.*.tmp`` files that killed atomic writes left in ``folder`` (older than
     ``max_age_s``, so a write in progress in another process is left alone); returns those removed."""
     import time
+
     removed: list[Path] = []
     folder, now = Path(folder), time.time()
     if not folder.is_dir():
@@ -65,7 +75,7 @@ def clean_stale_tmp(folder: str | Path, max_age_s: float = STALE_TMP_S) -> list[
             if p.is_file() and now - p.stat().st_mtime > max_age_s:
                 p.unlink()
                 removed.append(p)
-        except FileNotFoundError:        # another process cleaned it first
+        except FileNotFoundError:  # another process cleaned it first
             pass
     return removed
 
@@ -95,6 +105,7 @@ def atomic_write_json(path: str | Path, obj: Any, indent: int | None = None) -> 
     text = json.dumps(to_jsonable(obj), indent=indent)
     if str(path).endswith(".gz"):
         import gzip
+
         return atomic_write_bytes(path, gzip.compress(text.encode("utf-8"), mtime=0))
     return atomic_write_text(path, text)
 

@@ -4,6 +4,7 @@ Demo format: ``{"cam_K": [fx, 0, cx, 0, fy, cy, 0, 0, 1], "depth_scale": 1.0}`` 
 BOP format: ``{"0": {"cam_K": [...], "depth_scale": 0.1, ...}, "1": {...}}`` keyed by image id.
 ``depth_scale`` is millimetres per depth-PNG unit (missing -> 1.0, i.e. the PNG holds mm).
 """
+
 from __future__ import annotations
 
 import json
@@ -24,8 +25,10 @@ def parse_K(value, where: str = "K") -> np.ndarray:
     except (TypeError, ValueError) as e:
         raise InputError(f"{where} is not numeric ({e}); give 9 numbers, row-major") from e
     if K.size != 9:
-        raise InputError(f"{where} has {K.size} values (shape {K.shape}); a camera matrix needs 9 "
-                         "(row-major [fx, 0, cx, 0, fy, cy, 0, 0, 1])")
+        raise InputError(
+            f"{where} has {K.size} values (shape {K.shape}); a camera matrix needs 9 "
+            "(row-major [fx, 0, cx, 0, fy, cy, 0, 0, 1])"
+        )
     K = K.reshape(3, 3)
     if not np.isfinite(K).all():
         raise InputError(f"{where} contains NaN or infinite values; fix the camera file")
@@ -40,8 +43,9 @@ def camera_entry(d: dict, where: str) -> tuple[np.ndarray, float]:
     elif all(k in d for k in ("fx", "fy", "cx", "cy")):
         K = parse_K([d["fx"], 0, d["cx"], 0, d["fy"], d["cy"], 0, 0, 1], where)
     else:
-        raise InputError(f"{where} has no 'cam_K'; expected {{\"cam_K\": [fx, 0, cx, 0, fy, cy, 0, 0, 1], "
-                         "\"depth_scale\": 1.0}")
+        raise InputError(
+            f'{where} has no \'cam_K\'; expected {{"cam_K": [fx, 0, cx, 0, fy, cy, 0, 0, 1], "depth_scale": 1.0}}'
+        )
     s = d.get("depth_scale", 1.0)
     try:
         s = float(s)

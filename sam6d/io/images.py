@@ -3,6 +3,7 @@
 RGB comes back as (H, W, 3) uint8 in RGB order. Depth comes back as (H, W) float32 metres with
 0 = missing. A 16-bit depth PNG holds BOP units: ``depth_mm = value * depth_scale``.
 """
+
 from __future__ import annotations
 
 import io
@@ -49,8 +50,9 @@ def _check_complete(data: bytes, path: str | Path, what: str) -> None:
     elif data.startswith(b"\xff\xd8") and b"\xff\xd9" not in data[-4096:]:
         end = "JPEG: no end-of-image marker"
     if end:
-        raise InputError(f"{what} file '{path}' is truncated or corrupt ({end}, {len(data)} bytes); copy or "
-                         "export it again")
+        raise InputError(
+            f"{what} file '{path}' is truncated or corrupt ({end}, {len(data)} bytes); copy or export it again"
+        )
 
 
 def decode_image(path: str | Path, what: str) -> np.ndarray:
@@ -61,11 +63,9 @@ def decode_image(path: str | Path, what: str) -> np.ndarray:
     _check_complete(data, path, what)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if img is None and (data.startswith(_PNG_SIGNATURE) or data.startswith(b"\xff\xd8")):
-        raise InputError(f"{what} file '{path}' is corrupt (the decoder rejected its data); copy or export "
-                         "it again")
+        raise InputError(f"{what} file '{path}' is corrupt (the decoder rejected its data); copy or export it again")
     if img is None:
-        raise InputError(f"cannot decode {what} file '{path}'; it is not a readable image "
-                         "(use .png or .jpg)")
+        raise InputError(f"cannot decode {what} file '{path}'; it is not a readable image (use .png or .jpg)")
     return img
 
 
@@ -76,7 +76,7 @@ def as_rgb_uint8(img: np.ndarray, name: str = "image") -> np.ndarray:
     float is taken as [0, 1].
     """
     img = np.asarray(img)
-    if img.ndim == 3 and img.shape[2] in (1, 2):   # grey or grey+alpha
+    if img.ndim == 3 and img.shape[2] in (1, 2):  # grey or grey+alpha
         img = img[:, :, 0]
     if img.ndim == 2:
         img = np.repeat(img[:, :, None], 3, axis=2)
@@ -97,8 +97,13 @@ def read_rgb(path: str | Path) -> np.ndarray:
     img = decode_image(path, "RGB image")
     if img.dtype == np.uint16 and (img.ndim == 2 or img.shape[2] == 1):
         import warnings
-        warnings.warn(f"RGB image '{path}' is a one-channel 16-bit image, which looks like a depth map; "
-                      "pass the colour image as the RGB input (and this file as depth)", UserWarning, stacklevel=2)
+
+        warnings.warn(
+            f"RGB image '{path}' is a one-channel 16-bit image, which looks like a depth map; "
+            "pass the colour image as the RGB input (and this file as depth)",
+            UserWarning,
+            stacklevel=2,
+        )
     if img.ndim == 3 and img.shape[2] == 3:
         img = img[:, :, ::-1]
     elif img.ndim == 3 and img.shape[2] == 4:
@@ -109,8 +114,10 @@ def read_rgb(path: str | Path) -> np.ndarray:
 def _check_scale(depth_scale: float) -> float:
     s = float(depth_scale)
     if not np.isfinite(s) or s <= 0:
-        raise InputError(f"depth_scale must be a positive number (mm per depth unit), got {depth_scale}; "
-                         "use 1.0 for depth PNGs in millimetres")
+        raise InputError(
+            f"depth_scale must be a positive number (mm per depth unit), got {depth_scale}; "
+            "use 1.0 for depth PNGs in millimetres"
+        )
     return s
 
 
@@ -122,15 +129,16 @@ def _read_exr(path: Path) -> np.ndarray:
         raise InputError(f"cannot read EXR depth '{path}': no EXR reader is installed; {_EXR_HINT}") from e
     _readable(path, "depth")
     names = ("Z", "depth", "Depth", "Y", "R", "V")
-    if hasattr(OpenEXR, "File"):            # OpenEXR >= 3.3
+    if hasattr(OpenEXR, "File"):  # OpenEXR >= 3.3
         with OpenEXR.File(str(path)) as f:
             channels = f.channels()
             key = next((n for n in names if n in channels), next(iter(channels)))
             arr = np.asarray(channels[key].pixels)
-            if arr.ndim == 3:               # packed "RGB"/"RGBA" channel
+            if arr.ndim == 3:  # packed "RGB"/"RGBA" channel
                 arr = arr[:, :, 0]
             return arr.astype(np.float32)
     import Imath  # legacy OpenEXR bindings
+
     f = OpenEXR.InputFile(str(path))
     header = f.header()
     win = header["dataWindow"]
@@ -144,8 +152,10 @@ def _single_channel(img: np.ndarray, path: Path) -> np.ndarray:
     if img.ndim == 3:
         if img.shape[2] == 1 or all(np.array_equal(img[:, :, 0], img[:, :, c]) for c in range(1, img.shape[2])):
             return img[:, :, 0]
-        raise InputError(f"depth '{path}' has {img.shape[2]} different channels; depth must be a "
-                         "single-channel 16-bit PNG (BOP units) or a float .npy in metres")
+        raise InputError(
+            f"depth '{path}' has {img.shape[2]} different channels; depth must be a "
+            "single-channel 16-bit PNG (BOP units) or a float .npy in metres"
+        )
     return img
 
 
@@ -165,16 +175,20 @@ def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
         except Exception as e:
             raise InputError(f"cannot read depth '{p}' as a numpy .npy file ({e}); save it with np.save") from e
         if arr.dtype.kind != "f":
-            raise InputError(f"depth '{p}' is a {arr.dtype} .npy; a .npy depth must hold float metres: "
-                             "save depth_mm.astype(np.float32) / 1000, or write a 16-bit PNG with write_depth_png")
+            raise InputError(
+                f"depth '{p}' is a {arr.dtype} .npy; a .npy depth must hold float metres: "
+                "save depth_mm.astype(np.float32) / 1000, or write a 16-bit PNG with write_depth_png"
+            )
     elif suffix == ".exr":
         arr = _read_exr(p)
     else:
         arr = _single_channel(decode_image(p, "depth"), p)
         if arr.dtype == np.uint8:
-            raise InputError(f"depth '{p}' is an 8-bit image; depth must be a 16-bit PNG in BOP units "
-                             "(value * depth_scale = millimetres) or a float .npy in metres. 8-bit depth "
-                             "(e.g. a visualisation) has lost the metric values; export the raw depth")
+            raise InputError(
+                f"depth '{p}' is an 8-bit image; depth must be a 16-bit PNG in BOP units "
+                "(value * depth_scale = millimetres) or a float .npy in metres. 8-bit depth "
+                "(e.g. a visualisation) has lost the metric values; export the raw depth"
+            )
         if arr.dtype == np.uint16 or arr.dtype.kind in "iu":
             arr = arr.astype(np.float32) * np.float32(scale / 1000.0)
     arr = np.asarray(arr)
@@ -209,7 +223,9 @@ def write_depth_png(path: str | Path, depth_m: np.ndarray, depth_scale: float = 
     if v.max(initial=0) > 65535:
         need = float(d.max()) * 1000.0 / 65535.0
         step = 10.0 ** (np.floor(np.log10(need)) - 3)
-        need = float(np.ceil(need / step) * step)   # 4 significant digits, rounded up
-        raise InputError(f"depth up to {d.max():.3f} m does not fit a 16-bit PNG at depth_scale={scale}; "
-                         f"use depth_scale >= {need:.4g} (coarser steps) or save a float .npy in metres")
+        need = float(np.ceil(need / step) * step)  # 4 significant digits, rounded up
+        raise InputError(
+            f"depth up to {d.max():.3f} m does not fit a 16-bit PNG at depth_scale={scale}; "
+            f"use depth_scale >= {need:.4g} (coarser steps) or save a float .npy in metres"
+        )
     return atomic_save_png(path, v.astype(np.uint16))

@@ -5,6 +5,7 @@ Appearance: vertex colours (ColorVisuals, face colours averaged to vertices) or 
 (TextureVisuals uv + material image). ``uv`` follows trimesh/OpenGL: u right, v **up**, so texel
 row = (1 - v) * (h - 1). A material whose image failed to load falls back to its main colour.
 """
+
 from __future__ import annotations
 
 import logging
@@ -31,7 +32,7 @@ def units_divisor(units: str) -> float:
         return 1000.0
     if u == "m":
         return 1.0
-    raise InputError(f"units={units!r} is not supported; pass units=\"mm\" (BOP/SAM-6D models) or units=\"m\"")
+    raise InputError(f'units={units!r} is not supported; pass units="mm" (BOP/SAM-6D models) or units="m"')
 
 
 def _mtl_maps(obj_path: Path) -> dict[str, str]:
@@ -55,7 +56,7 @@ def _mtl_maps(obj_path: Path) -> dict[str, str]:
             if m.startswith("newmtl"):
                 name = m[6:].strip()
             elif re.match(r"map_Kd\s", m) and name is not None:
-                maps[name] = m.split()[-1]   # options such as "-s 1 1 1" come before the file
+                maps[name] = m.split()[-1]  # options such as "-s 1 1 1" come before the file
     return maps
 
 
@@ -109,7 +110,7 @@ def _fill_missing_images(geoms: list) -> None:
             continue
         color = _main_color(g.visual.material)
         if any(has_image):
-            solid = Image.new("RGB", (8, 8), tuple(int(c) for c in color))   # 8 px: packing pads
+            solid = Image.new("RGB", (8, 8), tuple(int(c) for c in color))  # 8 px: packing pads
             mat = trimesh.visual.material.SimpleMaterial(image=solid)
             g.visual = trimesh.visual.TextureVisuals(uv=np.full((len(g.vertices), 2), 0.5), material=mat)
         else:
@@ -123,12 +124,14 @@ def _load_trimesh(path: Path):
 
     quiet = logging.getLogger("trimesh")
     level = quiet.level
-    quiet.setLevel(logging.CRITICAL)            # our one-line error replaces trimesh's own log noise
+    quiet.setLevel(logging.CRITICAL)  # our one-line error replaces trimesh's own log noise
     try:
         loaded = trimesh.load(str(path), process=False)
     except Exception as e:  # trimesh raises many exception types for bad files
-        raise MeshError(f"cannot read mesh '{path}': the file is truncated or corrupt ({type(e).__name__}: {e}); "
-                        f"export it again as a valid {path.suffix or 'mesh'} file, or {_CONVERT_HINT}") from e
+        raise MeshError(
+            f"cannot read mesh '{path}': the file is truncated or corrupt ({type(e).__name__}: {e}); "
+            f"export it again as a valid {path.suffix or 'mesh'} file, or {_CONVERT_HINT}"
+        ) from e
     finally:
         quiet.setLevel(level)
     geoms = list(loaded.geometry.values()) if isinstance(loaded, trimesh.Scene) else [loaded]
@@ -140,11 +143,13 @@ def _load_trimesh(path: Path):
     meshes = [g for g in geoms if isinstance(g, trimesh.Trimesh) and len(g.faces) > 0]
     if not meshes:
         kind = "a point cloud" if any(len(getattr(g, "vertices", [])) for g in geoms) else "empty"
-        raise MeshError(f"mesh '{path}' has no triangle faces ({kind}); sam6d needs a surface mesh: "
-                        "reconstruct one (e.g. Poisson reconstruction in MeshLab/Open3D) and save it as .ply")
+        raise MeshError(
+            f"mesh '{path}' has no triangle faces ({kind}); sam6d needs a surface mesh: "
+            "reconstruct one (e.g. Poisson reconstruction in MeshLab/Open3D) and save it as .ply"
+        )
     _fill_missing_images(meshes)
     if isinstance(loaded, trimesh.Scene):
-        if len(meshes) < len(geoms):   # drop point clouds / paths before merging
+        if len(meshes) < len(geoms):  # drop point clouds / paths before merging
             for name in [k for k, g in loaded.geometry.items() if all(g is not m for m in meshes)]:
                 loaded.delete_geometry(name)
         mesh = loaded.to_mesh() if hasattr(loaded, "to_mesh") else loaded.dump(concatenate=True)
@@ -165,7 +170,7 @@ def _appearance(mesh) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray 
         if img is not None and uv is not None and len(uv) == len(mesh.vertices):
             if img.mode in ("P", "PA", "L", "LA", "RGBA", "RGB", "CMYK", "YCbCr", "1"):
                 tex = np.asarray(img.convert("RGB"))
-            else:                               # 16-bit / float images
+            else:  # 16-bit / float images
                 tex = as_rgb_uint8(np.asarray(img), name="texture")
             return None, np.asarray(uv, np.float32), tex
         color = getattr(mat, "main_color", None) if mat is not None else None
@@ -177,8 +182,14 @@ def _appearance(mesh) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray 
     return None, None, None
 
 
-def load_mesh(path: str | Path, units: str = "mm", object_id: int = 1, label: str | None = None,
-              n_points: int = 2048, seed: int = 0) -> ObjectModel:
+def load_mesh(
+    path: str | Path,
+    units: str = "mm",
+    object_id: int = 1,
+    label: str | None = None,
+    n_points: int = 2048,
+    seed: int = 0,
+) -> ObjectModel:
     """Load a mesh file as an ObjectModel in metres.
 
     ``units`` is the unit of the file ("mm" or "m"). Colours come from vertex colours or a texture;
@@ -191,9 +202,17 @@ def load_mesh(path: str | Path, units: str = "mm", object_id: int = 1, label: st
     mesh = _load_trimesh(p)
     colors, uv, tex = _appearance(mesh)
     vertices = np.asarray(mesh.vertices, dtype=np.float64) / divisor
-    return ObjectModel(vertices=vertices, faces=np.asarray(mesh.faces), object_id=int(object_id),
-                       label=label if label is not None else p.stem, vertex_colors=colors, uv=uv,
-                       texture=tex, n_points=n_points, seed=seed)
+    return ObjectModel(
+        vertices=vertices,
+        faces=np.asarray(mesh.faces),
+        object_id=int(object_id),
+        label=label if label is not None else p.stem,
+        vertex_colors=colors,
+        uv=uv,
+        texture=tex,
+        n_points=n_points,
+        seed=seed,
+    )
 
 
 def _bake_texture(uv: np.ndarray, texture: np.ndarray) -> np.ndarray:
@@ -216,9 +235,10 @@ def save_mesh_ply(path: str | Path, model: ObjectModel, units: str = "mm", ascii
     divisor = units_divisor(units)
     colors = model.vertex_colors
     if colors is None and model.texture is not None:
-        assert model.uv is not None         # ObjectModel keeps uv and texture together
+        assert model.uv is not None  # ObjectModel keeps uv and texture together
         colors = _bake_texture(model.uv, model.texture)
-    mesh = trimesh.Trimesh(vertices=model.vertices.astype(np.float64) * divisor, faces=model.faces,
-                           vertex_colors=colors, process=False)
+    mesh = trimesh.Trimesh(
+        vertices=model.vertices.astype(np.float64) * divisor, faces=model.faces, vertex_colors=colors, process=False
+    )
     data = mesh.export(file_type="ply", encoding="ascii" if ascii else "binary")
     return atomic_write_bytes(path, data if isinstance(data, bytes) else cast(str, data).encode())  # ply: no dict

@@ -11,6 +11,7 @@ The swap is one ``renameat2(RENAME_EXCHANGE)`` of the two folders where the kern
 else two renames (a moment with no ``out``, never a mixed one). Staging folders of killed runs are
 removed by the next run on the same target.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -33,7 +34,7 @@ _TAG = ".sam6d-"
 def check_output_dir(out: str | Path) -> Path:
     """``out`` as an absolute path after checking that it can be a results folder; InputError if not."""
     out = Path(out).absolute()
-    if out.is_symlink():                  # swap the folder the link points to, keep the link
+    if out.is_symlink():  # swap the folder the link points to, keep the link
         out = out.resolve()
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} is an existing file, not a folder; pass a folder path")
@@ -66,7 +67,7 @@ def clean_stale_staging(out: str | Path) -> list[Path]:
         return removed
     for p in out.parent.glob(f".{out.name}{_TAG}*.tmp"):
         try:
-            pid = int(p.name[len(f".{out.name}{_TAG}"):].split("-")[0])
+            pid = int(p.name[len(f".{out.name}{_TAG}") :].split("-")[0])
         except ValueError:
             continue
         if pid != os.getpid() and not _pid_alive(pid):
@@ -85,7 +86,7 @@ def _exchange(a: Path, b: Path) -> bool:
     if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
         return True
     err = ctypes.get_errno()
-    if err in (22, 38, 95):          # EINVAL, ENOSYS, EOPNOTSUPP: the file system cannot exchange
+    if err in (22, 38, 95):  # EINVAL, ENOSYS, EOPNOTSUPP: the file system cannot exchange
         return False
     raise OSError(err, os.strerror(err), str(a))
 
@@ -114,12 +115,12 @@ def _commit(stage: Path, out: Path, names: set[str]) -> None:
                     os.rename(out / entry, stage / entry)
                     moved.append(entry)
         except BaseException:
-            for entry in moved:                        # put the kept entries back before giving up
+            for entry in moved:  # put the kept entries back before giving up
                 os.rename(stage / entry, out / entry)
             raise
         old = out.parent / f".{out.name}{_TAG}{os.getpid()}-old.tmp"
         if _exchange(stage, out):
-            shutil.rmtree(stage, ignore_errors=True)   # now holds the previous set
+            shutil.rmtree(stage, ignore_errors=True)  # now holds the previous set
             return
         os.rename(out, old)
         os.rename(stage, out)

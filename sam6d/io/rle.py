@@ -4,6 +4,7 @@ Uncompressed RLE: ``{"counts": [n0, n1, ...], "size": [H, W]}`` with runs over t
 column-major (Fortran) order, alternating 0-runs and 1-runs and starting with a 0-run (possibly of
 length 0); this is what SAM-6D writes. Compressed RLE has ``counts`` as a pycocotools string.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -50,6 +51,7 @@ def rle_to_mask(rle: dict) -> np.ndarray:
     counts = rle.get("counts")
     if isinstance(counts, (str, bytes)):
         from pycocotools import mask as mask_utils
+
         enc = {"size": [h, w], "counts": counts.encode("ascii") if isinstance(counts, str) else counts}
         try:
             return mask_utils.decode(enc).astype(bool)
@@ -57,8 +59,10 @@ def rle_to_mask(rle: dict) -> np.ndarray:
             raise InputError(f"cannot decode compressed RLE of size {h}x{w} ({e}); the counts string is corrupt") from e
     c = np.asarray(counts, dtype=np.int64)
     if c.ndim != 1 or (c < 0).any() or int(c.sum()) != h * w:
-        raise InputError(f"RLE counts sum to {int(c.sum()) if c.ndim == 1 else '?'} but size {h}x{w} needs "
-                         f"{h * w}; the segmentation does not match the image size")
+        raise InputError(
+            f"RLE counts sum to {int(c.sum()) if c.ndim == 1 else '?'} but size {h}x{w} needs "
+            f"{h * w}; the segmentation does not match the image size"
+        )
     values = (np.arange(c.size) % 2).astype(bool)
     return np.repeat(values, c).reshape(w, h).T.copy()
 
@@ -66,6 +70,7 @@ def rle_to_mask(rle: dict) -> np.ndarray:
 def mask_to_compressed_rle(mask: np.ndarray) -> dict:
     """(H, W) bool -> compressed COCO RLE with ``counts`` as a str (JSON-ready)."""
     from pycocotools import mask as mask_utils
+
     m = _as_mask(mask)
     enc = mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))
     return {"counts": enc["counts"].decode("ascii"), "size": [int(x) for x in enc["size"]]}

@@ -6,6 +6,7 @@ Every function follows its inputs' device. Values match the official SAM-6D code
 tests/test_ism_scores.py) except two documented fixes: ``box_iou`` is per pair (official returned 0
 for every proposal once one box pair did not overlap) and N = 1 works.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -19,9 +20,19 @@ from ..geometry.camera import backproject
 from ..types import Descriptors, Detections, ObjectTemplates, Observation, Proposals
 
 __all__ = [
-    "IsmScoreConfig", "semantic_scores", "aggregate_top_k",
-    "appearance_scores", "visible_ratios", "depth_translation", "project_points_uv", "project_boxes",
-    "box_iou", "pairwise_box_iou", "pairwise_mask_iou", "final_scores", "nms_per_object",
+    "IsmScoreConfig",
+    "semantic_scores",
+    "aggregate_top_k",
+    "appearance_scores",
+    "visible_ratios",
+    "depth_translation",
+    "project_points_uv",
+    "project_boxes",
+    "box_iou",
+    "pairwise_box_iou",
+    "pairwise_mask_iou",
+    "final_scores",
+    "nms_per_object",
     "score_proposals",
 ]
 
@@ -64,13 +75,14 @@ def aggregate_top_k(scores: torch.Tensor, k: int = 5) -> torch.Tensor:
 
 def _max_sims(a: torch.Tensor, b: torch.Tensor, chunk: int) -> torch.Tensor:
     """(Q, Pa, C), (Q, Pb, C) -> (Q, Pa): max over b's patches of a·b, in chunks of Q."""
-    out = [torch.matmul(a[i:i + chunk], b[i:i + chunk].transpose(1, 2)).max(-1).values
-           for i in range(0, a.shape[0], chunk)]
+    out = [
+        torch.matmul(a[i : i + chunk], b[i : i + chunk].transpose(1, 2)).max(-1).values
+        for i in range(0, a.shape[0], chunk)
+    ]
     return torch.cat(out) if out else a.new_zeros(a.shape[:2])
 
 
-def appearance_scores(query_patches: torch.Tensor, template_patches: torch.Tensor,
-                      chunk: int = 64) -> torch.Tensor:
+def appearance_scores(query_patches: torch.Tensor, template_patches: torch.Tensor, chunk: int = 64) -> torch.Tensor:
     """(Q, P, C) query and (Q, P, C) best-template patches (unit rows or zero) -> (Q,) in [0, 1].
 
     Per query patch the max similarity over template patches, summed and divided by the number of
@@ -81,8 +93,9 @@ def appearance_scores(query_patches: torch.Tensor, template_patches: torch.Tenso
     return (best.sum(-1) / n).clamp(0.0, 1.0)
 
 
-def visible_ratios(query_patches: torch.Tensor, template_patches: torch.Tensor,
-                   thresh: float = 0.5, chunk: int = 64) -> torch.Tensor:
+def visible_ratios(
+    query_patches: torch.Tensor, template_patches: torch.Tensor, thresh: float = 0.5, chunk: int = 64
+) -> torch.Tensor:
     """(Q, P, C), (Q, P, C) -> (Q,): share of template patches whose best query match > thresh,
     over template patches whose best match is non-zero (+1e-6) (official ``compute_visible_ratio``)."""
     best = _max_sims(template_patches, query_patches, chunk)
@@ -90,8 +103,9 @@ def visible_ratios(query_patches: torch.Tensor, template_patches: torch.Tensor,
     return (best > thresh).sum(-1).to(best.dtype) / valid
 
 
-def depth_translation(masks: torch.Tensor, depth: torch.Tensor, K, weight_by_mask: bool = True,
-                      chunk: int = 32) -> torch.Tensor:
+def depth_translation(
+    masks: torch.Tensor, depth: torch.Tensor, K, weight_by_mask: bool = True, chunk: int = 32
+) -> torch.Tensor:
     """Mean back-projected point of each mask (official query translation), (Q,3) float32 metres.
 
     masks (Q, H, W) bool or float in [0, 1]; depth (H, W) metres (0 = missing); K (3, 3).
@@ -113,14 +127,15 @@ def depth_translation(masks: torch.Tensor, depth: torch.Tensor, K, weight_by_mas
         return (sums[:, :3] / (sums[:, 3:] + 1e-8)).float()
     out = []
     for i in range(0, Q, chunk):  # soft: the mask scales the depth (official)
-        m = masks[i:i + chunk].reshape(-1, H * W).double()
+        m = masks[i : i + chunk].reshape(-1, H * W).double()
         count = (m > 0).double() @ basis[:, 3]
         out.append((m @ basis[:, :3]) / (count[:, None] + 1e-8))
     return torch.cat(out).float()
 
 
-def project_points_uv(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K,
-                      width: int, height: int) -> torch.Tensor:
+def project_points_uv(
+    points: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K, width: int, height: int
+) -> torch.Tensor:
     """Official ``project_template_to_image``: pixels (Q, P, 2) int32 of K (R p + t), truncated
     toward zero then clamped to the image; [..., 0] = u (column), [..., 1] = v (row).
 
@@ -137,8 +152,7 @@ def project_points_uv(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K,
     return uv
 
 
-def project_boxes(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K,
-                  width: int, height: int) -> torch.Tensor:
+def project_boxes(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor, K, width: int, height: int) -> torch.Tensor:
     """(Q, 4) int32 (min u, min v, max u, max v) of ``project_points_uv`` (official; max inclusive)."""
     uv = project_points_uv(points, R, t, K, width, height)
     return torch.cat([uv.min(1).values, uv.max(1).values], -1)
@@ -177,8 +191,9 @@ def pairwise_mask_iou(masks: torch.Tensor) -> torch.Tensor:
     return inter / (area[:, None] + area[None] - inter).clamp(min=1e-12)
 
 
-def final_scores(semantic: torch.Tensor, appearance: torch.Tensor, geometric: torch.Tensor,
-                 visible: torch.Tensor) -> torch.Tensor:
+def final_scores(
+    semantic: torch.Tensor, appearance: torch.Tensor, geometric: torch.Tensor, visible: torch.Tensor
+) -> torch.Tensor:
     """(Q,) x4 -> (Q,) ISM score (s_sem + s_appe + r_vis s_geo) / (1 + 1 + r_vis)."""
     return (semantic + appearance + geometric * visible) / (1 + 1 + visible)
 
@@ -197,8 +212,13 @@ def _greedy_nms(iou: torch.Tensor, scores: torch.Tensor, thresh: float) -> torch
     return order[torch.as_tensor(keep, dtype=torch.long, device=scores.device)]
 
 
-def nms_per_object(boxes: torch.Tensor, scores: torch.Tensor, object_ids: torch.Tensor,
-                   iou: float = 0.25, masks: torch.Tensor | None = None) -> torch.Tensor:
+def nms_per_object(
+    boxes: torch.Tensor,
+    scores: torch.Tensor,
+    object_ids: torch.Tensor,
+    iou: float = 0.25,
+    masks: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Greedy NMS within each object id. boxes (N, 4) xyxy, scores (N,), object_ids (N,);
     masks (N, H, W) bool switches to mask IoU. Returns kept indices (K,) int64, descending score."""
     kept: list[torch.Tensor] = []
@@ -222,16 +242,21 @@ def _object_tensors(templates: list[ObjectTemplates], query: Descriptors) -> lis
     for o in templates:
         d = o.descriptors
         if d is None:
-            raise InputError(f"object {o.object_id} ('{o.object.label}') has no template descriptors; "
-                             "onboard it with a descriptor before scoring")
+            raise InputError(
+                f"object {o.object_id} ('{o.object.label}') has no template descriptors; "
+                "onboard it with a descriptor before scoring"
+            )
         if d.global_.shape[1:] != query.global_.shape[1:] or d.patches.shape[1:] != query.patches.shape[1:]:
-            raise InputError(f"object {o.object_id} templates were described with another descriptor "
-                             f"('{o.descriptor_name}', dims {tuple(d.global_.shape[1:])}/{tuple(d.patches.shape[1:])}) "
-                             f"than the proposals ({tuple(query.global_.shape[1:])}/{tuple(query.patches.shape[1:])}); "
-                             "re-onboard the object with the pipeline's descriptor")
+            raise InputError(
+                f"object {o.object_id} templates were described with another descriptor "
+                f"('{o.descriptor_name}', dims {tuple(d.global_.shape[1:])}/{tuple(d.patches.shape[1:])}) "
+                f"than the proposals ({tuple(query.global_.shape[1:])}/{tuple(query.patches.shape[1:])}); "
+                "re-onboard the object with the pipeline's descriptor"
+            )
         if len(d) != o.n_views:
-            raise InputError(f"object {o.object_id} has {len(d)} template descriptors for {o.n_views} views; "
-                             "re-onboard it")
+            raise InputError(
+                f"object {o.object_id} has {len(d)} template descriptors for {o.n_views} views; re-onboard it"
+            )
         if d.global_.device != dev or d.patches.device != dev or d.patch_valid.device != dev:
             d = o.descriptors = d.to(dev)
         out.append(d)
@@ -245,11 +270,16 @@ def size_ok(proposals: Proposals, config: IsmScoreConfig = IsmScoreConfig()) -> 
     b = np.asarray(proposals.boxes, np.float64)
     box_area = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
     mask_area = np.count_nonzero(np.asarray(proposals.masks, bool).reshape(n, H * W), axis=1)
-    return (box_area > config.min_box_fraction ** 2 * H * W) & (mask_area > config.min_mask_fraction * H * W)
+    return (box_area > config.min_box_fraction**2 * H * W) & (mask_area > config.min_mask_fraction * H * W)
 
 
-def score_proposals(observation: Observation, proposals: Proposals, query: Descriptors,
-                    templates: list[ObjectTemplates], config: IsmScoreConfig = IsmScoreConfig()) -> Detections:
+def score_proposals(
+    observation: Observation,
+    proposals: Proposals,
+    query: Descriptors,
+    templates: list[ObjectTemplates],
+    config: IsmScoreConfig = IsmScoreConfig(),
+) -> Detections:
     """Score every proposal against every object's templates and keep the matches
     (Official: ISM/model/detector.py:Instance_Segmentation_Model.test_step).
 
@@ -307,8 +337,9 @@ def score_proposals(observation: Observation, proposals: Proposals, query: Descr
     obj_ids = torch.as_tensor([templates[o].object_id for o in range(len(templates))], device=dev)[obj]
     keep = torch.nonzero(scores >= config.final_score_threshold).flatten()
     if config.nms_iou is not None and len(keep):
-        k2 = nms_per_object(q_boxes[keep], scores[keep], obj_ids[keep], config.nms_iou,
-                            q_masks[keep] if config.nms_on_masks else None)
+        k2 = nms_per_object(
+            q_boxes[keep], scores[keep], obj_ids[keep], config.nms_iou, q_masks[keep] if config.nms_on_masks else None
+        )
         keep = keep[k2]
     else:
         keep = keep[torch.sort(scores[keep], descending=True, stable=True).indices]
@@ -326,7 +357,14 @@ def score_proposals(observation: Observation, proposals: Proposals, query: Descr
     f32 = lambda x: x[keep].float().cpu().numpy()  # noqa: E731
     pidx = idx[keep].cpu().numpy()
     return Detections(
-        object_ids=obj_ids[keep].cpu().numpy().astype(np.int64), masks=np.asarray(proposals.masks, bool)[pidx],
-        boxes=np.asarray(proposals.boxes, np.float32)[pidx], scores=f32(scores), semantic=f32(semantic),
-        appearance=f32(appearance), geometric=f32(geometric), visible_ratio=f32(visible),
-        best_template=best[keep].cpu().numpy().astype(np.int64), proposal_index=pidx.astype(np.int64))
+        object_ids=obj_ids[keep].cpu().numpy().astype(np.int64),
+        masks=np.asarray(proposals.masks, bool)[pidx],
+        boxes=np.asarray(proposals.boxes, np.float32)[pidx],
+        scores=f32(scores),
+        semantic=f32(semantic),
+        appearance=f32(appearance),
+        geometric=f32(geometric),
+        visible_ratio=f32(visible),
+        best_template=best[keep].cpu().numpy().astype(np.int64),
+        proposal_index=pidx.astype(np.int64),
+    )

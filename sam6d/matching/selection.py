@@ -6,6 +6,7 @@ removes object parts and duplicates that box NMS cannot see. Such a detection of
 object scoring nearly as well becomes an alternative segment of the better one (a mug with or
 without its handle), and the pose that best explains the union of the group's masks is kept.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -19,13 +20,13 @@ __all__ = ["SelectionConfig", "select_instance_groups", "best_pose_per_group", "
 
 @dataclass(frozen=True)
 class SelectionConfig:
-    detection_threshold: float = 0.2       # ISM score a detection needs to reach the pose stage
-    max_instances_per_object: int = 8      # best detections per object sent to the pose stage
-    max_overlap: float = 0.3               # a detection mostly inside a better one is not a new instance
-    max_alternatives: int = 1              # ... but may be posed as an alternative segment of it
-    alternative_ratio: float = 0.8         # if it scores at least this x the better one
-    pose_threshold: float = 0.15           # final score a pose needs to be kept
-    duplicate_distance: float = 0.3        # poses of one object closer than this x diameter are merged
+    detection_threshold: float = 0.2  # ISM score a detection needs to reach the pose stage
+    max_instances_per_object: int = 8  # best detections per object sent to the pose stage
+    max_overlap: float = 0.3  # a detection mostly inside a better one is not a new instance
+    max_alternatives: int = 1  # ... but may be posed as an alternative segment of it
+    alternative_ratio: float = 0.8  # if it scores at least this x the better one
+    pose_threshold: float = 0.15  # final score a pose needs to be kept
+    duplicate_distance: float = 0.3  # poses of one object closer than this x diameter are merged
 
 
 def select_instance_groups(det: Detections, cfg: SelectionConfig) -> list[list[int]]:
@@ -52,16 +53,25 @@ def select_instance_groups(det: Detections, cfg: SelectionConfig) -> list[list[i
             continue
         for g in groups:
             p = g[0]
-            if (int(oids[p]) == oid and len(g) <= cfg.max_alternatives and
-                    scores[i] >= cfg.alternative_ratio * scores[p] and
-                    np.count_nonzero(masks[i] & masks[p]) > cfg.max_overlap * min(area, areas[p])):
+            if (
+                int(oids[p]) == oid
+                and len(g) <= cfg.max_alternatives
+                and scores[i] >= cfg.alternative_ratio * scores[p]
+                and np.count_nonzero(masks[i] & masks[p]) > cfg.max_overlap * min(area, areas[p])
+            ):
                 g.append(int(i))
                 break
     return groups
 
 
-def best_pose_per_group(obs: Observation, poses: PoseEstimates, groups: list[list[int]], det: Detections,
-                        templates: dict[int, ObjectTemplates], pose_stage) -> PoseEstimates:
+def best_pose_per_group(
+    obs: Observation,
+    poses: PoseEstimates,
+    groups: list[list[int]],
+    det: Detections,
+    templates: dict[int, ObjectTemplates],
+    pose_stage,
+) -> PoseEstimates:
     """One pose per group: the pose stage's ``select_best`` on the union of the group's masks."""
     keep = []
     for g in groups:
@@ -85,7 +95,10 @@ def filter_poses(poses: PoseEstimates, templates: dict[int, ObjectTemplates], cf
         oid = int(poses.object_ids[i])
         lim = cfg.duplicate_distance * templates[oid].object.diameter
         centre = poses.R[i] @ templates[oid].object.center + poses.t[i]
-        if all(int(poses.object_ids[j]) != oid or
-               np.linalg.norm(poses.R[j] @ templates[oid].object.center + poses.t[j] - centre) > lim for j in kept):
+        if all(
+            int(poses.object_ids[j]) != oid
+            or np.linalg.norm(poses.R[j] @ templates[oid].object.center + poses.t[j] - centre) > lim
+            for j in kept
+        ):
             kept.append(i)
     return poses.select(np.array(kept, dtype=np.int64))

@@ -3,6 +3,7 @@
 The cache key is the mesh content hash plus the onboarding config and the descriptor's name and
 config, so a changed mesh or setting never reuses stale templates.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -24,7 +25,7 @@ CACHE_VERSION = 2
 class OnboardingConfig:
     """Template camera as the official renderer: 512 px, fx 711.1, camera at 4 x the object radius."""
 
-    level: int = 0              # icosphere level: 0/1/2 = 42/162/642 views
+    level: int = 0  # icosphere level: 0/1/2 = 42/162/642 views
     image_size: int = 512
     focal: float = 711.1
     distance_factor: float = 4.0
@@ -46,26 +47,45 @@ def template_camera(model: ObjectModel, config: OnboardingConfig) -> tuple[np.nd
 def render_templates(model: ObjectModel, renderer, config: OnboardingConfig = OnboardingConfig()) -> ObjectTemplates:
     """Render the template views (no descriptors yet)."""
     from ..render import render_views
+
     R, t, K = template_camera(model, config)
     out = render_views(renderer, model, R, t, K, config.image_size, config.image_size)
     empty = np.nonzero(~out.mask.any(axis=(1, 2)))[0]
     if len(empty):
         _tilt_edge_on_views(model, renderer, config, R, t, K, out, empty)
-    return ObjectTemplates(object=model, rotations=R, translations=t, K=K, rgb=out.rgb, mask=out.mask,
-                           xyz=out.xyz, depth=out.depth, boxes=mask_boxes(out.mask))
+    return ObjectTemplates(
+        object=model,
+        rotations=R,
+        translations=t,
+        K=K,
+        rgb=out.rgb,
+        mask=out.mask,
+        xyz=out.xyz,
+        depth=out.depth,
+        boxes=mask_boxes(out.mask),
+    )
 
 
-TILT_DEG = (4.0, 10.0, 25.0)     # tilts tried for a view that sees a planar object edge-on
+TILT_DEG = (4.0, 10.0, 25.0)  # tilts tried for a view that sees a planar object edge-on
 
 
-def _tilt_edge_on_views(model: ObjectModel, renderer, config: OnboardingConfig, R: np.ndarray, t: np.ndarray,
-                        K: np.ndarray, out, views: np.ndarray) -> None:
+def _tilt_edge_on_views(
+    model: ObjectModel,
+    renderer,
+    config: OnboardingConfig,
+    R: np.ndarray,
+    t: np.ndarray,
+    K: np.ndarray,
+    out,
+    views: np.ndarray,
+) -> None:
     """Re-render, in place, the views that see nothing: a planar object (a card, a label, one
     triangle) seen exactly edge-on. Each is tilted by the smallest of `TILT_DEG` about the camera's
     x, then y axis that shows the object; R / t of the view become the tilted pose."""
     from ..errors import MeshError
     from ..geometry.transforms import rotation_about_axis
     from ..render import render_views
+
     centre = model.center.astype(np.float64)
     dist = config.distance_factor * float(np.linalg.norm(model.vertices - centre, axis=1).max())
     for v in views:
@@ -73,8 +93,9 @@ def _tilt_edge_on_views(model: ObjectModel, renderer, config: OnboardingConfig, 
             tilts = [rotation_about_axis(axis, np.radians(deg)) for axis in ([1.0, 0, 0], [0, 1.0, 0])]
             Rs = np.stack([T @ R[v].astype(np.float64) for T in tilts])
             ts = np.array([0.0, 0.0, dist])[None] - Rs @ centre
-            tried = render_views(renderer, model, Rs.astype(np.float32), ts.astype(np.float32), K,
-                                 config.image_size, config.image_size)
+            tried = render_views(
+                renderer, model, Rs.astype(np.float32), ts.astype(np.float32), K, config.image_size, config.image_size
+            )
             seen = np.nonzero(tried.mask.any(axis=(1, 2)))[0]
             if len(seen):
                 k = seen[0]
@@ -83,8 +104,10 @@ def _tilt_edge_on_views(model: ObjectModel, renderer, config: OnboardingConfig, 
                     getattr(out, name)[v] = getattr(tried, name)[k]
                 break
         else:
-            raise MeshError(f"mesh '{model.label}' shows no surface in template view {v}, even tilted by "
-                            f"{TILT_DEG[-1]:g} degrees; check that its faces have a non-zero area")
+            raise MeshError(
+                f"mesh '{model.label}' shows no surface in template view {v}, even tilted by "
+                f"{TILT_DEG[-1]:g} degrees; check that its faces have a non-zero area"
+            )
 
 
 def component_key(component) -> str:
@@ -94,13 +117,22 @@ def component_key(component) -> str:
 
 def cache_key(model: ObjectModel, config: OnboardingConfig, descriptor, extra_key: str = "") -> str:
     """20 hex chars naming the templates of ``model`` under ``config``, ``descriptor`` and ``extra_key``."""
-    text = (f"v{CACHE_VERSION}|{model.content_hash()}|{asdict(config)}|{descriptor.name}|"
-            f"{component_key(descriptor)}|{extra_key}")
+    text = (
+        f"v{CACHE_VERSION}|{model.content_hash()}|{asdict(config)}|{descriptor.name}|"
+        f"{component_key(descriptor)}|{extra_key}"
+    )
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
-def onboard(model: ObjectModel, renderer, descriptor, config: OnboardingConfig = OnboardingConfig(),
-            cache_dir: str | Path | None = None, prepare=(), extra_key: str = "") -> ObjectTemplates:
+def onboard(
+    model: ObjectModel,
+    renderer,
+    descriptor,
+    config: OnboardingConfig = OnboardingConfig(),
+    cache_dir: str | Path | None = None,
+    prepare=(),
+    extra_key: str = "",
+) -> ObjectTemplates:
     """Templates of ``model`` with descriptors, loaded from ``cache_dir`` when present.
 
     ``prepare`` is a sequence of callables run on the templates before caching (e.g. a pose
@@ -109,10 +141,12 @@ def onboard(model: ObjectModel, renderer, descriptor, config: OnboardingConfig =
     """
     from ..checks import check_mesh_units
     from ..description.describe import describe_templates
-    check_mesh_units(model, warn=True)              # before any rendering
+
+    check_mesh_units(model, warn=True)  # before any rendering
     path = None
     if cache_dir is not None:
         from ..io.atomic import clean_stale_tmp
+
         clean_stale_tmp(cache_dir)
         path = Path(cache_dir) / f"{model.label}-{cache_key(model, config, descriptor, extra_key)}.npz"
         if path.exists():
@@ -133,13 +167,27 @@ def onboard(model: ObjectModel, renderer, descriptor, config: OnboardingConfig =
 def save_templates(path: str | Path, tpl: ObjectTemplates) -> None:
     """Write templates atomically as one compressed .npz (xyz/depth stored as float16)."""
     from ..io.atomic import atomic_save_npz
-    arrays = {"rotations": tpl.rotations, "translations": tpl.translations, "K": tpl.K, "rgb": tpl.rgb,
-              "mask": tpl.mask, "xyz": tpl.xyz.astype(np.float16), "depth": tpl.depth.astype(np.float16),
-              "boxes": tpl.boxes, "descriptor_name": np.array(tpl.descriptor_name)}
+
+    arrays = {
+        "rotations": tpl.rotations,
+        "translations": tpl.translations,
+        "K": tpl.K,
+        "rgb": tpl.rgb,
+        "mask": tpl.mask,
+        "xyz": tpl.xyz.astype(np.float16),
+        "depth": tpl.depth.astype(np.float16),
+        "boxes": tpl.boxes,
+        "descriptor_name": np.array(tpl.descriptor_name),
+    }
     if tpl.descriptors is not None:
         d = tpl.descriptors
-        arrays.update({"desc_global": d.global_.cpu().numpy(), "desc_patches": d.patches.cpu().numpy(),
-                       "desc_valid": d.patch_valid.cpu().numpy()})
+        arrays.update(
+            {
+                "desc_global": d.global_.cpu().numpy(),
+                "desc_patches": d.patches.cpu().numpy(),
+                "desc_valid": d.patch_valid.cpu().numpy(),
+            }
+        )
     for name, sub in tpl.extras.items():
         for k, v in sub.items():
             arrays[f"extra/{name}/{k}"] = np.asarray(v)
@@ -148,18 +196,30 @@ def save_templates(path: str | Path, tpl: ObjectTemplates) -> None:
 
 def load_templates(path: str | Path, model: ObjectModel) -> ObjectTemplates:
     import torch
+
     with np.load(path, allow_pickle=False) as z:
         a = {k: z[k] for k in z.files}
     desc = None
     if "desc_global" in a:
-        desc = Descriptors(torch.from_numpy(a["desc_global"]), torch.from_numpy(a["desc_patches"]),
-                           torch.from_numpy(a["desc_valid"]))
+        desc = Descriptors(
+            torch.from_numpy(a["desc_global"]), torch.from_numpy(a["desc_patches"]), torch.from_numpy(a["desc_valid"])
+        )
     extras: dict = {}
     for k, v in a.items():
         if k.startswith("extra/"):
             _, name, key = k.split("/", 2)
             extras.setdefault(name, {})[key] = v
-    return ObjectTemplates(object=model, rotations=a["rotations"], translations=a["translations"], K=a["K"],
-                           rgb=a["rgb"], mask=a["mask"], xyz=a["xyz"].astype(np.float32),
-                           depth=a["depth"].astype(np.float32), boxes=a["boxes"], descriptors=desc,
-                           descriptor_name=str(a["descriptor_name"]), extras=extras)
+    return ObjectTemplates(
+        object=model,
+        rotations=a["rotations"],
+        translations=a["translations"],
+        K=a["K"],
+        rgb=a["rgb"],
+        mask=a["mask"],
+        xyz=a["xyz"].astype(np.float32),
+        depth=a["depth"].astype(np.float32),
+        boxes=a["boxes"],
+        descriptors=desc,
+        descriptor_name=str(a["descriptor_name"]),
+        extras=extras,
+    )

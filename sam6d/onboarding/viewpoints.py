@@ -19,6 +19,7 @@ vertices differ by an ulp and the sort breaks those (near-)ties by rounding nois
 symmetric midpoints (positions still agree to < 1e-7) and record the official order of the few
 affected ties in ``_TIE_ORDER`` (2 pairs at level 1, 14 pairs and one triple at level 2).
 """
+
 from __future__ import annotations
 
 from functools import cache
@@ -31,19 +32,61 @@ __all__ = ["camera_poses", "object_poses", "level_indices_in_level2", "view_dire
 
 N_VIEWS = {0: 42, 1: 162, 2: 642}
 
-_BLENDER_ICO = np.array([
-    [0.0, 0.0, -200.0], [144.72, -105.144, -89.443], [-55.277, -170.128, -89.443],
-    [-178.885, 0.0, -89.443], [-55.277, 170.128, -89.443], [144.72, 105.144, -89.443],
-    [55.277, -170.128, 89.443], [-144.72, -105.144, 89.443], [-144.72, 105.144, 89.443],
-    [55.277, 170.128, 89.443], [178.885, 0.0, 89.443], [0.0, 0.0, 200.0]], np.float32)
+_BLENDER_ICO = np.array(
+    [
+        [0.0, 0.0, -200.0],
+        [144.72, -105.144, -89.443],
+        [-55.277, -170.128, -89.443],
+        [-178.885, 0.0, -89.443],
+        [-55.277, 170.128, -89.443],
+        [144.72, 105.144, -89.443],
+        [55.277, -170.128, 89.443],
+        [-144.72, -105.144, 89.443],
+        [-144.72, 105.144, 89.443],
+        [55.277, 170.128, 89.443],
+        [178.885, 0.0, 89.443],
+        [0.0, 0.0, 200.0],
+    ],
+    np.float32,
+)
 
 # Official order of near-tied views, as {level: {official index: index in our sorted order}}.
 _TIE_ORDER: dict[int, dict[int, int]] = {
     0: {},
     1: {6: 7, 7: 6, 124: 125, 125: 124},
-    2: {16: 17, 17: 16, 18: 19, 19: 18, 31: 32, 32: 31, 36: 37, 37: 36, 51: 52, 52: 51, 61: 62, 62: 61,
-        93: 94, 94: 93, 242: 243, 243: 242, 436: 438, 437: 436, 438: 437, 439: 440, 440: 439,
-        449: 450, 450: 449, 484: 485, 485: 484, 494: 495, 495: 494, 514: 515, 515: 514, 524: 525, 525: 524},
+    2: {
+        16: 17,
+        17: 16,
+        18: 19,
+        19: 18,
+        31: 32,
+        32: 31,
+        36: 37,
+        37: 36,
+        51: 52,
+        52: 51,
+        61: 62,
+        62: 61,
+        93: 94,
+        94: 93,
+        242: 243,
+        243: 242,
+        436: 438,
+        437: 436,
+        438: 437,
+        439: 440,
+        440: 439,
+        449: 450,
+        450: 449,
+        484: 485,
+        485: 484,
+        494: 495,
+        495: 494,
+        514: 515,
+        515: 514,
+        524: 525,
+        525: 524,
+    },
 }
 
 
@@ -57,8 +100,16 @@ def _icosahedron_faces(v: np.ndarray) -> np.ndarray:
     """(20, 3) faces of the 12-vertex icosahedron ``v`` from its edge graph (shortest distances)."""
     d = np.linalg.norm(v[:, None].astype(np.float64) - v[None], axis=-1)
     adj = (d > 0) & (d < d[d > 0].min() * 1.1)
-    return np.array([(i, j, k) for i in range(12) for j in range(i + 1, 12) for k in range(j + 1, 12)
-                     if adj[i, j] and adj[j, k] and adj[i, k]], np.int64)
+    return np.array(
+        [
+            (i, j, k)
+            for i in range(12)
+            for j in range(i + 1, 12)
+            for k in range(j + 1, 12)
+            if adj[i, j] and adj[j, k] and adj[i, k]
+        ],
+        np.int64,
+    )
 
 
 def _subdivide(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -67,7 +118,7 @@ def _subdivide(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     edges, inv = np.unique(e, axis=0, return_inverse=True)
     half = np.float32(0.5)
     mid = (v[edges[:, 0]] * half + v[edges[:, 1]] * half).astype(np.float32)
-    ab, bc, ca = (inv.reshape(3, -1) + len(v))
+    ab, bc, ca = inv.reshape(3, -1) + len(v)
     a, b, c = f.T
     faces = np.concatenate([np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
     return np.concatenate([v, mid]), faces
@@ -82,7 +133,7 @@ def _normalise_c(v: np.ndarray) -> np.ndarray:
 def _normalise_py(v: np.ndarray) -> np.ndarray:
     """The Python loop of the official script: float64 norm, result stored as float32."""
     v64 = v.astype(np.float64)
-    return (v64 / np.sqrt((v64 ** 2).sum(1, keepdims=True))).astype(np.float32)
+    return (v64 / np.sqrt((v64**2).sum(1, keepdims=True))).astype(np.float32)
 
 
 @cache

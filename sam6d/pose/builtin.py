@@ -5,6 +5,7 @@ look along the ray to the observed points and spun in-plane; place each so its c
 surface meets the observed centroid; then a coarse-to-fine pyramid of batched point-to-plane ICP
 and fitness pruning (336 -> 32 -> 8 -> 1 hypotheses by default), batched over the detections of an object.
 """
+
 from __future__ import annotations
 
 import math
@@ -25,8 +26,8 @@ GRID_KEY = "builtin_pose_grid"
 
 @dataclass(frozen=True)
 class PyramidStage:
-    keep: int          # hypotheses kept after this stage
-    points: int        # observed points used
+    keep: int  # hypotheses kept after this stage
+    points: int  # observed points used
     icp: IcpSchedule
 
 
@@ -37,27 +38,30 @@ class BuiltinPoseConfig:
     grid_resolution: int = 64
     min_points: int = 30
     mask_erosion_px: int = 1
-    outlier_radius: float = 0.6       # fraction of the diameter around the median observed point
-    stages: tuple[PyramidStage, ...] = field(default_factory=lambda: (
-        PyramidStage(32, 64, IcpSchedule(iterations=3, start=0.2, end=0.08)),
-        PyramidStage(8, 400, IcpSchedule(iterations=6, start=0.08, end=0.03)),
-        PyramidStage(1, 1500, IcpSchedule(iterations=12, start=0.04, end=0.01)),
-    ))
+    outlier_radius: float = 0.6  # fraction of the diameter around the median observed point
+    stages: tuple[PyramidStage, ...] = field(
+        default_factory=lambda: (
+            PyramidStage(32, 64, IcpSchedule(iterations=3, start=0.2, end=0.08)),
+            PyramidStage(8, 400, IcpSchedule(iterations=6, start=0.08, end=0.03)),
+            PyramidStage(1, 1500, IcpSchedule(iterations=12, start=0.04, end=0.01)),
+        )
+    )
     fitness: FitnessWeights = FitnessWeights()
-    min_fitness: float = 0.4          # give up on a detection whose best hypothesis fits this badly
-    distinct_deg: float = 10.0        # kept hypotheses differ by this rotation ...
-    distinct_trans: float = 0.05      # ... or this translation (x diameter)
+    min_fitness: float = 0.4  # give up on a detection whose best hypothesis fits this badly
+    distinct_deg: float = 10.0  # kept hypotheses differ by this rotation ...
+    distinct_trans: float = 0.05  # ... or this translation (x diameter)
     seed: int = 0
 
 
-def diverse_top(R: torch.Tensor, t: torch.Tensor, score: torch.Tensor, k: int, min_deg: float,
-                min_trans: float) -> torch.Tensor:
+def diverse_top(
+    R: torch.Tensor, t: torch.Tensor, score: torch.Tensor, k: int, min_deg: float, min_trans: float
+) -> torch.Tensor:
     """Indices of up to k best hypotheses, skipping near-duplicates of better ones (pose NMS)."""
     order = torch.argsort(score, descending=True)
     cos_min = math.cos(math.radians(min_deg))
     Ro, to = R[order], t[order]
-    cos = ((torch.einsum("aij,bij->ab", Ro, Ro) - 1) / 2)              # cos of relative angle
-    near = ((cos > cos_min) & (torch.cdist(to, to) < min_trans)).cpu()     # the loop below runs on the CPU
+    cos = (torch.einsum("aij,bij->ab", Ro, Ro) - 1) / 2  # cos of relative angle
+    near = ((cos > cos_min) & (torch.cdist(to, to) < min_trans)).cpu()  # the loop below runs on the CPU
     keep: list[int] = []
     suppressed = torch.zeros(len(order), dtype=torch.bool)
     for i in range(len(order)):
@@ -81,10 +85,15 @@ def prepare_pose_grid(templates: ObjectTemplates, config: BuiltinPoseConfig = Bu
     return grid
 
 
-def observed_points(obs: Observation, mask: np.ndarray, diameter: float, config: BuiltinPoseConfig,
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def observed_points(
+    obs: Observation,
+    mask: np.ndarray,
+    diameter: float,
+    config: BuiltinPoseConfig,
+) -> tuple[np.ndarray, np.ndarray]:
     """Camera points (N, 3) m and colours (N, 3) in [0, 1] of a detection, outliers removed."""
     import cv2
+
     m = mask & (obs.depth > 0)
     if config.mask_erosion_px > 0:
         k = np.ones((2 * config.mask_erosion_px + 1,) * 2, np.uint8)
@@ -99,8 +108,9 @@ def observed_points(obs: Observation, mask: np.ndarray, diameter: float, config:
     return pts[keep], rgb[keep]
 
 
-def sampled_observation(obs: Observation, mask: np.ndarray, diameter: float, config: BuiltinPoseConfig,
-                        n: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor] | None:
+def sampled_observation(
+    obs: Observation, mask: np.ndarray, diameter: float, config: BuiltinPoseConfig, n: int, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor] | None:
     """Up to n observed points (n, 3) and colours (n, 3) of ``mask``, a seeded subset; None if too few."""
     pts, rgb = observed_points(obs, mask, diameter, config)
     if len(pts) < config.min_points:
@@ -134,23 +144,26 @@ class BuiltinPoseEstimator(PoseEstimator):
         """The object's model point grid, built once into ``templates.extras``."""
         prepare_pose_grid(templates, self.config)
 
-    def __call__(self, obs: Observation, detections: Detections,
-                 templates: dict[int, ObjectTemplates]) -> PoseEstimates:
+    def __call__(
+        self, obs: Observation, detections: Detections, templates: dict[int, ObjectTemplates]
+    ) -> PoseEstimates:
         depth, K = frame_tensors(obs, self.device)
         rows = []
-        for oid in np.unique(detections.object_ids):     # one batched pyramid per object
+        for oid in np.unique(detections.object_ids):  # one batched pyramid per object
             idx = np.nonzero(detections.object_ids == oid)[0]
             results = self.estimate_batch(obs, list(detections.masks[idx]), templates[int(oid)], depth, K)
             rows += [(int(i), *r) for i, r in zip(idx, results) if r is not None]
         return PoseEstimates.from_rows(rows, detections)
 
-    def estimate_one(self, obs: Observation, mask: np.ndarray, tpl: ObjectTemplates,
-                     depth: torch.Tensor, K: torch.Tensor) -> tuple[np.ndarray, np.ndarray, float] | None:
+    def estimate_one(
+        self, obs: Observation, mask: np.ndarray, tpl: ObjectTemplates, depth: torch.Tensor, K: torch.Tensor
+    ) -> tuple[np.ndarray, np.ndarray, float] | None:
         """Best pose (R (3,3), t (3,) m, score in [0, 1]) for one mask, or None if too few points."""
         return self.estimate_batch(obs, [mask], tpl, depth, K)[0]
 
-    def estimate_batch(self, obs: Observation, masks: list[np.ndarray], tpl: ObjectTemplates,
-                       depth: torch.Tensor, K: torch.Tensor) -> list[tuple[np.ndarray, np.ndarray, float] | None]:
+    def estimate_batch(
+        self, obs: Observation, masks: list[np.ndarray], tpl: ObjectTemplates, depth: torch.Tensor, K: torch.Tensor
+    ) -> list[tuple[np.ndarray, np.ndarray, float] | None]:
         """:meth:`estimate_one` for several masks of one object, run as one batched pyramid.
 
         Every detection keeps its own seeded point subsets; a detection with fewer points than a
@@ -164,17 +177,22 @@ class BuiltinPoseEstimator(PoseEstimator):
         for d, mask in enumerate(masks):
             pts, rgb = observed_points(obs, mask, diameter, cfg)
             if len(pts) >= cfg.min_points:
-                samples.append((torch.from_numpy(pts).to(self.device), torch.from_numpy(rgb).to(self.device),
-                                torch.Generator().manual_seed(cfg.seed)))
+                samples.append(
+                    (
+                        torch.from_numpy(pts).to(self.device),
+                        torch.from_numpy(rgb).to(self.device),
+                        torch.Generator().manual_seed(cfg.seed),
+                    )
+                )
                 active.append(d)
         if not active:
             return results
         hyps = [self.initial_hypotheses(p, tpl, grid) for p, _, _ in samples]
-        R, t = torch.stack([h[0] for h in hyps]), torch.stack([h[1] for h in hyps])     # (A, Hs, ...)
-        live = list(range(len(active)))              # rows of R/t still in the pyramid -> samples index
+        R, t = torch.stack([h[0] for h in hyps]), torch.stack([h[1] for h in hyps])  # (A, Hs, ...)
+        live = list(range(len(active)))  # rows of R/t still in the pyramid -> samples index
         for stage in cfg.stages:
             o_parts, c_parts = zip(*(_subset(*samples[k], stage.points) for k in live))
-            o, c = torch.stack(o_parts), torch.stack(c_parts)                              # (A, n, 3)
+            o, c = torch.stack(o_parts), torch.stack(c_parts)  # (A, n, 3)
             A, Hs = R.shape[:2]
             o_h = o[:, None].expand(A, Hs, -1, 3).reshape(A * Hs, -1, 3)
             c_h = c[:, None].expand(A, Hs, -1, 3).reshape(A * Hs, -1, 3)
@@ -186,14 +204,18 @@ class BuiltinPoseEstimator(PoseEstimator):
             fit = {k: v.reshape(A, Hs) for k, v in fit.items()}
             keep_rows, new_R, new_t = [], [], []
             for a, k in enumerate(live):
-                order = diverse_top(Rf[a], tf[a], fit["fitness"][a], stage.keep, cfg.distinct_deg,
-                                    cfg.distinct_trans * diameter)
-                order = torch.cat([order, order[:1].repeat(stage.keep - len(order))])   # fixed width
+                order = diverse_top(
+                    Rf[a], tf[a], fit["fitness"][a], stage.keep, cfg.distinct_deg, cfg.distinct_trans * diameter
+                )
+                order = torch.cat([order, order[:1].repeat(stage.keep - len(order))])  # fixed width
                 best = {n: v[a, order[0]] for n, v in fit.items()}
-                done = stage is cfg.stages[-1] or best["fitness"] < cfg.min_fitness   # clutter: stop early
+                done = stage is cfg.stages[-1] or best["fitness"] < cfg.min_fitness  # clutter: stop early
                 if done:
-                    results[active[k]] = (Rf[a, order[0]].cpu().numpy(), tf[a, order[0]].cpu().numpy(),
-                                          float(fitness_to_score(best)))
+                    results[active[k]] = (
+                        Rf[a, order[0]].cpu().numpy(),
+                        tf[a, order[0]].cpu().numpy(),
+                        float(fitness_to_score(best)),
+                    )
                 else:
                     keep_rows.append(k)
                     new_R.append(Rf[a, order])
@@ -205,17 +227,26 @@ class BuiltinPoseEstimator(PoseEstimator):
 
     def select_best(self, obs: Observation, poses: PoseEstimates, mask: np.ndarray, tpl: ObjectTemplates) -> int:
         """Index of the pose (of one object) that best explains the depth inside ``mask``."""
-        sample = sampled_observation(obs, mask, tpl.object.diameter, self.config, self.config.stages[-1].points,
-                                     self.device)
+        sample = sampled_observation(
+            obs, mask, tpl.object.diameter, self.config, self.config.stages[-1].points, self.device
+        )
         if sample is None:
             return int(np.argmax(poses.scores))
         grid = prepare_pose_grid(tpl, self.config).to(self.device)
-        fit = pose_fitness(torch.from_numpy(poses.R).to(self.device), torch.from_numpy(poses.t).to(self.device),
-                           *sample, grid, tpl.object.diameter, *frame_tensors(obs, self.device), self.config.fitness)
+        fit = pose_fitness(
+            torch.from_numpy(poses.R).to(self.device),
+            torch.from_numpy(poses.t).to(self.device),
+            *sample,
+            grid,
+            tpl.object.diameter,
+            *frame_tensors(obs, self.device),
+            self.config.fitness,
+        )
         return int(torch.argmax(fit["fitness"]))
 
-    def initial_hypotheses(self, obs: torch.Tensor, tpl: ObjectTemplates, grid: ModelPointGrid
-                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    def initial_hypotheses(
+        self, obs: torch.Tensor, tpl: ObjectTemplates, grid: ModelPointGrid
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Template rotations x in-plane turns, aimed along the observed ray: R (H, 3, 3), t (H, 3)."""
         centroid = obs.mean(0)
         ray = centroid / centroid.norm()
@@ -235,7 +266,8 @@ class BuiltinPoseEstimator(PoseEstimator):
         return R, t
 
 
-@register_pose_estimator("builtin", config=BuiltinPoseConfig,
-                         summary="template-ICP pyramid on each ISM-selected segment (no weights)")
+@register_pose_estimator(
+    "builtin", config=BuiltinPoseConfig, summary="template-ICP pyramid on each ISM-selected segment (no weights)"
+)
 def _build(context: StageContext, variant: str | None, config: BuiltinPoseConfig) -> BuiltinPoseEstimator:
     return BuiltinPoseEstimator(config, device=context.device)

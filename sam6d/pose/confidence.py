@@ -6,6 +6,7 @@ hypotheses of the hard synthetic presets (``sam6d synth --preset ...``; held-out
 reliability table printed by that script and by ``benchmarks/accuracy.py``). Refit them whenever
 the verification features or the hypothesis sources change.
 """
+
 from __future__ import annotations
 
 import json
@@ -14,8 +15,20 @@ from pathlib import Path
 
 import numpy as np
 
-FEATURES = ("agree", "inlier", "support", "violation", "occluded", "missing", "visible", "edge_depth",
-            "edge_colour", "colour", "residual", "log_inlier_px")
+FEATURES = (
+    "agree",
+    "inlier",
+    "support",
+    "violation",
+    "occluded",
+    "missing",
+    "visible",
+    "edge_depth",
+    "edge_colour",
+    "colour",
+    "residual",
+    "log_inlier_px",
+)
 
 
 @dataclass(frozen=True)
@@ -36,8 +49,14 @@ class ConfidenceModel:
         return 1.0 / (1.0 + np.exp(-(z @ np.asarray(self.weights) + self.bias)))
 
     def to_dict(self) -> dict:
-        return {"weights": list(self.weights), "bias": self.bias, "mean": list(self.mean),
-                "scale": list(self.scale), "features": list(self.features), "source": self.source}
+        return {
+            "weights": list(self.weights),
+            "bias": self.bias,
+            "mean": list(self.mean),
+            "scale": list(self.scale),
+            "features": list(self.features),
+            "source": self.source,
+        }
 
 
 def feature_matrix(feats: dict[str, np.ndarray], names: tuple[str, ...] = FEATURES) -> np.ndarray:
@@ -45,8 +64,14 @@ def feature_matrix(feats: dict[str, np.ndarray], names: tuple[str, ...] = FEATUR
     return np.stack([np.asarray(feats[n], np.float64) for n in names], 1)
 
 
-def fit_confidence(X: np.ndarray, y: np.ndarray, names: tuple[str, ...] = FEATURES, l2: float = 1e-2,
-                   iterations: int = 50, source: str = "") -> ConfidenceModel:
+def fit_confidence(
+    X: np.ndarray,
+    y: np.ndarray,
+    names: tuple[str, ...] = FEATURES,
+    l2: float = 1e-2,
+    iterations: int = 50,
+    source: str = "",
+) -> ConfidenceModel:
     """Logistic regression by Newton's method (IRLS) with an L2 penalty on standardised features."""
     X = np.asarray(X, np.float64)
     y = np.asarray(y, np.float64)
@@ -63,8 +88,14 @@ def fit_confidence(X: np.ndarray, y: np.ndarray, names: tuple[str, ...] = FEATUR
         w -= step
         if np.abs(step).max() < 1e-8:
             break
-    return ConfidenceModel(tuple(float(v) for v in w[:-1]), float(w[-1]), tuple(float(v) for v in mean),
-                           tuple(float(v) for v in scale), tuple(names), source)
+    return ConfidenceModel(
+        tuple(float(v) for v in w[:-1]),
+        float(w[-1]),
+        tuple(float(v) for v in mean),
+        tuple(float(v) for v in scale),
+        tuple(names),
+        source,
+    )
 
 
 def reliability_table(conf: np.ndarray, correct: np.ndarray, bins: int = 10) -> list[dict]:
@@ -85,8 +116,14 @@ def reliability_table(conf: np.ndarray, correct: np.ndarray, bins: int = 10) -> 
 def load_confidence(path: str | Path) -> ConfidenceModel:
     """A model written by ``ConfidenceModel.to_dict`` (JSON)."""
     d = json.loads(Path(path).read_text())
-    return ConfidenceModel(tuple(d["weights"]), float(d["bias"]), tuple(d["mean"]), tuple(d["scale"]),
-                           tuple(d["features"]), str(d.get("source", "")))
+    return ConfidenceModel(
+        tuple(d["weights"]),
+        float(d["bias"]),
+        tuple(d["mean"]),
+        tuple(d["scale"]),
+        tuple(d["features"]),
+        str(d.get("source", "")),
+    )
 
 
 _DEFAULT_PATH = Path(__file__).with_name("confidence_default.json")

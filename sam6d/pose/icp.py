@@ -3,6 +3,7 @@
 Everything is batched over H pose hypotheses that share one observed point set, so a whole
 hypothesis pyramid runs as a few tensor ops. Poses map model to camera: p = R m + t (metres).
 """
+
 from __future__ import annotations
 
 import math
@@ -45,11 +46,17 @@ class IcpSchedule:
     start: float = 0.15
     end: float = 0.02
     huber: float = 0.01  # fraction of the diameter
-    damping: float = 1e-4      # relative Levenberg-Marquardt damping
+    damping: float = 1e-4  # relative Levenberg-Marquardt damping
 
 
-def icp_point_to_plane(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, grid: ModelPointGrid,
-                       diameter: float, schedule: IcpSchedule = IcpSchedule()) -> tuple[torch.Tensor, torch.Tensor]:
+def icp_point_to_plane(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    obs: torch.Tensor,
+    grid: ModelPointGrid,
+    diameter: float,
+    schedule: IcpSchedule = IcpSchedule(),
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Refine poses R (H, 3, 3), t (H, 3) so the model fits observed camera points obs (N, 3) (or
     (H, N, 3): one point set per hypothesis, e.g. several detections batched together).
 
@@ -58,18 +65,18 @@ def icp_point_to_plane(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, grid
     The trimming distance shrinks with the schedule but adapts to each hypothesis' median match.
     """
     H = R.shape[0]
-    table = torch.cat([grid.points, grid.normals], 1).to(obs)        # (P, 6): one gather per iteration
+    table = torch.cat([grid.points, grid.normals], 1).to(obs)  # (P, 6): one gather per iteration
     o = _per_hypothesis(obs, H)
-    centre = o.mean(1)        # rotate about the observed centroid: decouples rotation and translation
+    centre = o.mean(1)  # rotate about the observed centroid: decouples rotation and translation
     n_iter = max(schedule.iterations, 1)
     for k in range(n_iter):
         frac = k / max(n_iter - 1, 1)
         thr = diameter * schedule.start * (schedule.end / schedule.start) ** frac
-        q = (o - t[:, None]) @ R                                         # R^T (o - t), model frame
-        mn = table[nearest_model_points(q, grid)]                        # (H, N, 6)
+        q = (o - t[:, None]) @ R  # R^T (o - t), model frame
+        mn = table[nearest_model_points(q, grid)]  # (H, N, 6)
         m = mn[..., :3]
         pn = (mn.reshape(H, -1, 3) @ R.transpose(1, 2)).reshape(mn.shape)
-        p, nc = pn[..., :3] + t[:, None], pn[..., 3:]                    # model point, normal: camera frame
+        p, nc = pn[..., :3] + t[:, None], pn[..., 3:]  # model point, normal: camera frame
         r = ((p - o) * nc).sum(-1)
         dist = (q - m).norm(dim=-1)
         facing = (nc * o).sum(-1) < 0
@@ -79,8 +86,8 @@ def icp_point_to_plane(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, grid
         w = ((dist < thr_h[:, None]) & facing).to(obs.dtype)
         hub = diameter * schedule.huber
         w = w * torch.where(r.abs() <= hub, torch.ones_like(r), hub / r.abs().clamp_min(1e-12))
-        J = torch.cat([torch.cross(p - centre[:, None], nc, dim=-1), nc], -1)    # (H, N, 6)
-        Jw = (J * w[..., None]).transpose(1, 2)                          # (H, 6, N)
+        J = torch.cat([torch.cross(p - centre[:, None], nc, dim=-1), nc], -1)  # (H, N, 6)
+        Jw = (J * w[..., None]).transpose(1, 2)  # (H, 6, N)
         A = Jw @ J
         eye = torch.eye(6, dtype=obs.dtype, device=obs.device)
         A = A + (schedule.damping * A.diagonal(dim1=1, dim2=2).mean(-1) + 1e-12)[:, None, None] * eye
@@ -96,7 +103,7 @@ def icp_point_to_plane(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, grid
 
 @dataclass(frozen=True)
 class FitnessWeights:
-    inlier_distance: float = 0.02   # fraction of the diameter (and at least min_inlier_m)
+    inlier_distance: float = 0.02  # fraction of the diameter (and at least min_inlier_m)
     min_inlier_m: float = 0.003
     free_space_margin: float = 0.05  # fraction of the diameter (and at least min_margin_m)
     min_margin_m: float = 0.01
@@ -105,9 +112,17 @@ class FitnessWeights:
     free_space_points: int = 500
 
 
-def pose_fitness(R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, obs_rgb: torch.Tensor,
-                 grid: ModelPointGrid, diameter: float, depth: torch.Tensor, K: torch.Tensor,
-                 weights: FitnessWeights = FitnessWeights()) -> dict[str, torch.Tensor]:
+def pose_fitness(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    obs: torch.Tensor,
+    obs_rgb: torch.Tensor,
+    grid: ModelPointGrid,
+    diameter: float,
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    weights: FitnessWeights = FitnessWeights(),
+) -> dict[str, torch.Tensor]:
     """Score poses (H,) by agreement with the observation; higher is better.
 
     inlier: fraction of observed points within the inlier distance of the posed model;
@@ -157,7 +172,7 @@ def color_agreement(obs_rgb: torch.Tensor, model_rgb: torch.Tensor, inl: torch.T
     chroma = (o / io[..., None] - model_rgb / im[..., None]).abs().sum(-1)
     w = inl.float()
     n = w.sum(-1).clamp_min(1.0)
-    gain = (w * io).sum(-1) / (w * im).sum(-1).clamp_min(eps)        # global brightness ratio
+    gain = (w * io).sum(-1) / (w * im).sum(-1).clamp_min(eps)  # global brightness ratio
     inten = ((io - gain[:, None] * im).abs() / (io + gain[:, None] * im)).clamp(max=1.0)
     agree = 0.5 * torch.exp(-chroma / 0.15) + 0.5 * (1 - inten)
     return (w * agree).sum(-1) / n
@@ -169,6 +184,9 @@ def rotation_from_z(d: torch.Tensor) -> torch.Tensor:
     axis = torch.cross(z, d, dim=0)
     s, c = axis.norm(), torch.dot(z, d)
     if s < 1e-9:
-        return (torch.eye(3, dtype=d.dtype, device=d.device) if c > 0
-                else torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=d.dtype, device=d.device)))
+        return (
+            torch.eye(3, dtype=d.dtype, device=d.device)
+            if c > 0
+            else torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=d.dtype, device=d.device))
+        )
     return skew_exp((axis / s * math.atan2(float(s), float(c)))[None])[0]

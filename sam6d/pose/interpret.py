@@ -6,6 +6,7 @@ between accepted instances is reasoned about: pixels of a candidate where the ob
 in front of it *and* belongs to an accepted instance are hidden, not evidence against it, so the
 candidate is re-scored without them before the decision.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,8 +16,9 @@ from .confidence import ConfidenceModel
 from .verify import FrameEvidence, depth_tolerance, hypothesis_features, inlier_masks
 
 
-def interpret_scene(cands: list, templates: dict[int, ObjectTemplates], frame: FrameEvidence, config,
-                    model: ConfidenceModel) -> PoseEstimates:
+def interpret_scene(
+    cands: list, templates: dict[int, ObjectTemplates], frame: FrameEvidence, config, model: ConfidenceModel
+) -> PoseEstimates:
     """Accepted poses (all objects), sorted by confidence; masks are their visible full-image masks."""
     H, W = frame.shape
     items = [(ci, h) for ci, c in enumerate(cands) for h in range(len(c.R))]
@@ -34,7 +36,7 @@ def interpret_scene(cands: list, templates: dict[int, ObjectTemplates], frame: F
         zo, zr, m = r.obs_depth[0], r.depth[0], r.mask[0]
         in_front = m & (zo > 0) & (zo < zr - depth_tolerance(zr, d, config.verify))
         hidden = in_front & r.sample(0, claimed)
-        if hidden.any():           # parts behind accepted instances are neither for nor against it
+        if hidden.any():  # parts behind accepted instances are neither for nor against it
             conf = float(model(hypothesis_features(r, d, config.verify, occluders=hidden[None]))[0])
             if conf < config.keep_threshold:
                 continue
@@ -50,9 +52,12 @@ def interpret_scene(cands: list, templates: dict[int, ObjectTemplates], frame: F
         return PoseEstimates.empty(H, W)
     rows.sort(key=lambda row: -row[3])
     confidences = np.array([row[3] for row in rows], np.float32)
-    return PoseEstimates(object_ids=np.array([row[0] for row in rows], np.int64),
-                         R=np.stack([row[1] for row in rows]).astype(np.float32),
-                         t=np.stack([row[2] for row in rows]).astype(np.float32),
-                         scores=confidences, pose_scores=confidences.copy(),
-                         detection_index=np.array([row[4] for row in rows], np.int64),
-                         masks=np.stack([row[5] for row in rows]))
+    return PoseEstimates(
+        object_ids=np.array([row[0] for row in rows], np.int64),
+        R=np.stack([row[1] for row in rows]).astype(np.float32),
+        t=np.stack([row[2] for row in rows]).astype(np.float32),
+        scores=confidences,
+        pose_scores=confidences.copy(),
+        detection_index=np.array([row[4] for row in rows], np.int64),
+        masks=np.stack([row[5] for row in rows]),
+    )

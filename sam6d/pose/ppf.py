@@ -14,6 +14,7 @@ Speed: the cost is (scene pairs) x (model pairs per key). With a detection mask 
 unmasked scene of a table top takes seconds (the table's coplanar pairs hit the largest keys;
 ``skip_flat`` drops those keys and makes it ~4x cheaper).
 """
+
 from __future__ import annotations
 
 import math
@@ -31,24 +32,24 @@ __all__ = ["PpfConfig", "PpfModel", "pair_features", "point_frames", "pair_alpha
 class PpfConfig:
     """Settings of the PPF model (the first four) and of the voting."""
 
-    sampling: float = 0.05          # model and scene sampling step, also the distance bin (fraction of diameter)
-    angle_step_deg: float = 12.0    # quantisation step of the three feature angles (deg)
-    alpha_bins: int = 30            # bins of the rotation about the aligned normal (over 360 deg)
-    split_deg: float = 30.0         # voxel subsampling keeps another point when normals differ more (deg)
-    neighbour_band: float = 0.25    # model pairs within this fraction of a bin edge also go in the neighbour bin
-    ref_stride: int = 5             # one scene reference point in ref_stride (when no ref_mask is given)
-    mask_ref_stride: int = 2        # one in mask_ref_stride of the ref_mask points is a reference
-    min_votes: int = 3              # a peak needs at least this many votes
-    peaks_per_ref: int = 2          # accumulator peaks kept per scene reference point
-    cluster_rot_deg: float = 15.0   # poses closer than this in rotation (deg) ...
-    cluster_trans: float = 0.1      # ... and this in translation (fraction of diameter) share a cluster
-    max_hypotheses: int = 64        # clusters returned, best first
-    max_model_points: int = 2000    # model points kept after subsampling (random subset beyond)
-    skip_flat: bool = False         # drop the coplanar-pair keys (the table's; fast whole-scene voting)
-    max_key_fraction: float = 0.2   # drop feature keys voting for more than this fraction of the
-                                    # accumulator (the flat-on-flat pairs of planar faces: costly, uninformative)
-    max_cells: int = 2_000_000      # accumulator cells processed at once (memory bound)
-    seed: int = 0                   # reference-point and model-subset sampling
+    sampling: float = 0.05  # model and scene sampling step, also the distance bin (fraction of diameter)
+    angle_step_deg: float = 12.0  # quantisation step of the three feature angles (deg)
+    alpha_bins: int = 30  # bins of the rotation about the aligned normal (over 360 deg)
+    split_deg: float = 30.0  # voxel subsampling keeps another point when normals differ more (deg)
+    neighbour_band: float = 0.25  # model pairs within this fraction of a bin edge also go in the neighbour bin
+    ref_stride: int = 5  # one scene reference point in ref_stride (when no ref_mask is given)
+    mask_ref_stride: int = 2  # one in mask_ref_stride of the ref_mask points is a reference
+    min_votes: int = 3  # a peak needs at least this many votes
+    peaks_per_ref: int = 2  # accumulator peaks kept per scene reference point
+    cluster_rot_deg: float = 15.0  # poses closer than this in rotation (deg) ...
+    cluster_trans: float = 0.1  # ... and this in translation (fraction of diameter) share a cluster
+    max_hypotheses: int = 64  # clusters returned, best first
+    max_model_points: int = 2000  # model points kept after subsampling (random subset beyond)
+    skip_flat: bool = False  # drop the coplanar-pair keys (the table's; fast whole-scene voting)
+    max_key_fraction: float = 0.2  # drop feature keys voting for more than this fraction of the
+    # accumulator (the flat-on-flat pairs of planar faces: costly, uninformative)
+    max_cells: int = 2_000_000  # accumulator cells processed at once (memory bound)
+    seed: int = 0  # reference-point and model-subset sampling
 
 
 def point_frames(normals: np.ndarray) -> np.ndarray:
@@ -68,6 +69,7 @@ def pair_features(p1: np.ndarray, n1: np.ndarray, p2: np.ndarray, n2: np.ndarray
 
     def ang(a, b):
         return np.arccos(np.clip((a * b).sum(1), -1.0, 1.0))
+
     return np.stack([dist, ang(n1, dn), ang(n2, dn), ang(n1, n2)], 1).astype(np.float32)
 
 
@@ -116,7 +118,7 @@ class PpfModel:
         self.n_angle = int(math.ceil(math.pi / self.angle_step - 1e-6))
         self.n_dist = int(math.floor(self.diameter / self.step)) + 1
         # dense start/count per key: a lookup is one gather (the key space is small)
-        n_keys = self.n_dist * self.n_angle ** 3
+        n_keys = self.n_dist * self.n_angle**3
         self.start = np.zeros(n_keys, np.int64)
         self.count = np.zeros(n_keys, np.int64)
         self.start[self.keys] = self.offsets[:-1]
@@ -127,8 +129,9 @@ class PpfModel:
         self.shifted = ((e // nA) * 2 * nA + nA - e % nA).astype(np.int32)
 
     @classmethod
-    def build(cls, points: np.ndarray, normals: np.ndarray, diameter: float,
-              config: PpfConfig = PpfConfig()) -> PpfModel:
+    def build(
+        cls, points: np.ndarray, normals: np.ndarray, diameter: float, config: PpfConfig = PpfConfig()
+    ) -> PpfModel:
         """Model points (P, 3) m with unit normals (P, 3) -> PPF model (all pairs within ``diameter``)."""
         step = config.sampling * diameter
         pts, nrm = voxel_downsample(points, normals, step, config.split_deg)
@@ -136,8 +139,17 @@ class PpfModel:
             keep = np.random.default_rng(config.seed).choice(len(pts), config.max_model_points, replace=False)
             pts, nrm = pts[np.sort(keep)], nrm[np.sort(keep)]
         # a model without pairs: it carries the quantisation settings
-        shell = cls(pts, nrm, float(diameter), float(step), math.radians(config.angle_step_deg),
-                    config.alpha_bins, np.zeros(0, np.int32), np.zeros(1, np.int64), np.zeros(0, np.int32))
+        shell = cls(
+            pts,
+            nrm,
+            float(diameter),
+            float(step),
+            math.radians(config.angle_step_deg),
+            config.alpha_bins,
+            np.zeros(0, np.int32),
+            np.zeros(1, np.int64),
+            np.zeros(0, np.int32),
+        )
         M = len(pts)
         if M < 2:
             return shell
@@ -162,23 +174,46 @@ class PpfModel:
         first = np.flatnonzero(np.concatenate([[True], key_s[1:] != key_s[:-1]]))
         keys = key_s[first]
         offsets = np.append(first, len(key_s)).astype(np.int64)
-        return cls(pts, nrm, float(diameter), float(step), math.radians(config.angle_step_deg),
-                   config.alpha_bins, keys.astype(np.int32), offsets, entry_s.astype(np.int32))
+        return cls(
+            pts,
+            nrm,
+            float(diameter),
+            float(step),
+            math.radians(config.angle_step_deg),
+            config.alpha_bins,
+            keys.astype(np.int32),
+            offsets,
+            entry_s.astype(np.int32),
+        )
 
     def to_arrays(self) -> dict[str, np.ndarray | np.generic]:
         """Everything as numpy arrays (for an ``np.savez`` cache)."""
-        return {"points": self.points, "normals": self.normals, "diameter": np.float64(self.diameter),
-                "step": np.float64(self.step), "angle_step": np.float64(self.angle_step),
-                "alpha_bins": np.int64(self.alpha_bins), "keys": self.keys, "offsets": self.offsets,
-                "entries": self.entries}
+        return {
+            "points": self.points,
+            "normals": self.normals,
+            "diameter": np.float64(self.diameter),
+            "step": np.float64(self.step),
+            "angle_step": np.float64(self.angle_step),
+            "alpha_bins": np.int64(self.alpha_bins),
+            "keys": self.keys,
+            "offsets": self.offsets,
+            "entries": self.entries,
+        }
 
     @classmethod
     def from_arrays(cls, a: dict[str, np.ndarray]) -> PpfModel:
         """Inverse of ``to_arrays``."""
-        return cls(np.asarray(a["points"], np.float32), np.asarray(a["normals"], np.float32),
-                   float(a["diameter"]), float(a["step"]), float(a["angle_step"]), int(a["alpha_bins"]),
-                   np.asarray(a["keys"], np.int32), np.asarray(a["offsets"], np.int64),
-                   np.asarray(a["entries"], np.int32))
+        return cls(
+            np.asarray(a["points"], np.float32),
+            np.asarray(a["normals"], np.float32),
+            float(a["diameter"]),
+            float(a["step"]),
+            float(a["angle_step"]),
+            int(a["alpha_bins"]),
+            np.asarray(a["keys"], np.int32),
+            np.asarray(a["offsets"], np.int64),
+            np.asarray(a["entries"], np.int32),
+        )
 
 
 def _quantise(feats: np.ndarray, model: PpfModel) -> tuple[np.ndarray, np.ndarray]:
@@ -198,7 +233,7 @@ def _is_flat(keys: np.ndarray, model: PpfModel) -> np.ndarray:
     """(K,) bool: keys of coplanar pairs (parallel normals, both at 90 deg to the pair's direction),
     the feature every pair on one plane has, whatever the plane (a table top, a box face)."""
     na = model.n_angle
-    a1, a2, a3 = keys // na ** 2 % na, keys // na % na, keys % na
+    a1, a2, a3 = keys // na**2 % na, keys // na % na, keys % na
     right = int(math.floor(math.pi / 2 / model.angle_step))
     near_right = lambda a: np.abs(a - right) <= (1 if (math.pi / 2) % model.angle_step < 1e-9 else 0)  # noqa: E731
     return (a3 == 0) & near_right(a1) & near_right(a2)
@@ -213,7 +248,7 @@ def _spread_keys(feats: np.ndarray, model: PpfModel, band: float) -> tuple[np.nd
     out = [key]
     if band > 0:
         na = model.n_angle
-        mult = np.array([na ** 3, na ** 2, na, 1], np.int64)
+        mult = np.array([na**3, na**2, na, 1], np.int64)
         limit = np.array([model.n_dist, na, na, na])
         b = np.stack([key // mult[0], key // mult[1] % na, key // mult[2] % na, key % na], 1)
         delta = np.where(frac < band, -1, np.where(frac > 1 - band, 1, 0))
@@ -229,14 +264,21 @@ def _spread_keys(feats: np.ndarray, model: PpfModel, band: float) -> tuple[np.nd
     return np.concatenate(idx), np.concatenate(out)
 
 
-def _vote_chunk(model: PpfModel, refs: np.ndarray, pts: np.ndarray, nrm: np.ndarray, Gs: np.ndarray,
-                config: PpfConfig, partners: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _vote_chunk(
+    model: PpfModel,
+    refs: np.ndarray,
+    pts: np.ndarray,
+    nrm: np.ndarray,
+    Gs: np.ndarray,
+    config: PpfConfig,
+    partners: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Vote for scene references ``refs`` (R,) paired with the scene points ``partners`` (S,);
     returns per kept peak (scene ref, model ref, alpha rad, votes)."""
     M, nA = len(model.points), model.alpha_bins
     P, Q = pts[refs], pts[partners]
     d2 = (P * P).sum(1)[:, None] + (Q * Q).sum(1)[None] - 2 * P @ Q.T
-    r_loc, j = np.nonzero(d2 <= np.float32(model.diameter ** 2))
+    r_loc, j = np.nonzero(d2 <= np.float32(model.diameter**2))
     i, j = refs[r_loc], partners[j]
     other = i != j
     r_loc, i, j = r_loc[other], i[other], j[other]
@@ -260,16 +302,17 @@ def _vote_chunk(model: PpfModel, refs: np.ndarray, pts: np.ndarray, nrm: np.ndar
     cell = model.shifted[pos]
     cell += np.repeat((r_u * (M * 2 * nA) + a_u).astype(np.int32), cnt)
     acc2 = np.bincount(cell, minlength=len(refs) * M * 2 * nA).reshape(len(refs), M, 2 * nA)
-    return _peaks(np.add(acc2[:, :, :nA], acc2[:, :, nA:]), refs, config)   # (R, M, nA)
+    return _peaks(np.add(acc2[:, :, :nA], acc2[:, :, nA:]), refs, config)  # (R, M, nA)
 
 
-def _peaks(acc: np.ndarray, refs: np.ndarray, config: PpfConfig
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _peaks(
+    acc: np.ndarray, refs: np.ndarray, config: PpfConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Top ``peaks_per_ref`` cells of each reference's accumulator (R, M, nA) with at least
     ``min_votes``; alpha refined by a parabola through the neighbouring bins. Returns
     (scene ref (K,), model ref (K,), alpha rad (K,), votes (K,))."""
     R, M, nA = acc.shape
-    flat = acc.reshape(R, M * nA)             # a view of a contiguous accumulator: modified in place
+    flat = acc.reshape(R, M * nA)  # a view of a contiguous accumulator: modified in place
     rows = np.arange(R)
     out = []
     for k in range(config.peaks_per_ref):
@@ -277,7 +320,7 @@ def _peaks(acc: np.ndarray, refs: np.ndarray, config: PpfConfig
         m, a = c // nA, c % nA
         v = [np.maximum(flat[rows, m * nA + (a + da) % nA], 0).astype(np.float64) for da in (-1, 0, 1)]
         out.append((rows, m, a, *v))
-        if k + 1 < config.peaks_per_ref:         # suppress the peak and its alpha neighbours
+        if k + 1 < config.peaks_per_ref:  # suppress the peak and its alpha neighbours
             for da in (-1, 0, 1):
                 flat[rows, m * nA + (a + da) % nA] = -1
     rows, m_r, ab, vm, v0, vp = (np.concatenate(x) for x in zip(*out))
@@ -289,13 +332,18 @@ def _peaks(acc: np.ndarray, refs: np.ndarray, config: PpfConfig
     return refs[rows], m_r, alpha, v0
 
 
-def _cluster(R: np.ndarray, t: np.ndarray, votes: np.ndarray, config: PpfConfig, diameter: float,
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _cluster(
+    R: np.ndarray,
+    t: np.ndarray,
+    votes: np.ndarray,
+    config: PpfConfig,
+    diameter: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Greedy pose clustering around the best-voted unassigned pose; cluster score = sum of votes,
     pose = vote-weighted mean quaternion and mean translation. Returns (R (C,3,3), t (C,3), score (C,))."""
     order = np.argsort(-votes, kind="stable")
     R, t, votes = R[order], t[order], votes[order]
-    q = Rotation.from_matrix(R).as_quat()                                   # (P, 4), x y z w
+    q = Rotation.from_matrix(R).as_quat()  # (P, 4), x y z w
     cos_half = math.cos(math.radians(config.cluster_rot_deg) / 2)
     thr2 = (config.cluster_trans * diameter) ** 2
     free = np.ones(len(R), bool)
@@ -318,10 +366,15 @@ def _cluster(R: np.ndarray, t: np.ndarray, votes: np.ndarray, config: PpfConfig,
     return np.stack(out_R)[order], np.stack(out_t)[order], np.asarray(out_s)[order]
 
 
-def ppf_hypotheses(model: PpfModel, scene_pts: np.ndarray, scene_nrm: np.ndarray,
-                   config: PpfConfig = PpfConfig(), ref_mask: np.ndarray | None = None,
-                   pair_mask: np.ndarray | None = None, generator: np.random.Generator | None = None,
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def ppf_hypotheses(
+    model: PpfModel,
+    scene_pts: np.ndarray,
+    scene_nrm: np.ndarray,
+    config: PpfConfig = PpfConfig(),
+    ref_mask: np.ndarray | None = None,
+    pair_mask: np.ndarray | None = None,
+    generator: np.random.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pose hypotheses of ``model`` in a scene cloud (N, 3) m with unit normals (N, 3).
 
     References are a random ``1/mask_ref_stride`` of the points where ``ref_mask`` (N,) bool is
@@ -346,8 +399,9 @@ def ppf_hypotheses(model: PpfModel, scene_pts: np.ndarray, scene_nrm: np.ndarray
     Gs = point_frames(nrm)
     chunk = max(1, config.max_cells // (M * 2 * model.alpha_bins))
     partners = np.arange(len(pts)) if pair_mask is None else np.flatnonzero(pair_mask)
-    parts = [_vote_chunk(model, refs[c:c + chunk], pts, nrm, Gs, config, partners)
-             for c in range(0, len(refs), chunk)]
+    parts = [
+        _vote_chunk(model, refs[c : c + chunk], pts, nrm, Gs, config, partners) for c in range(0, len(refs), chunk)
+    ]
     ref_i, m_r, alpha, votes = (np.concatenate(x) for x in zip(*parts))
     if len(votes) == 0:
         return empty

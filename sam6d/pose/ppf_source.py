@@ -1,5 +1,6 @@
 """PPF as a hypothesis source of the scene-level pose stage: the model table is built at
 onboarding (cached in ``templates.extras``), the scene cloud once per image and voxel size."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,7 +13,7 @@ from .scene_cloud import SceneClouds
 PPF_KEY = "ppf_model"
 # references: one point in 4 of the object's candidate segments
 PPF_CONFIG = PpfConfig(mask_ref_stride=4)
-MODEL_SAMPLES = 20000         # dense surface samples the model table is subsampled from
+MODEL_SAMPLES = 20000  # dense surface samples the model table is subsampled from
 
 
 def prepare_ppf(templates: ObjectTemplates, config: PpfConfig = PPF_CONFIG) -> PpfModel:
@@ -39,14 +40,16 @@ def _cached_model(templates: ObjectTemplates, cache: dict, config: PpfConfig) ->
 def _foreground(det: Detections) -> np.ndarray | None:
     """(H, W) bool union of the given detections' masks, dilated by 4 px (None without any)."""
     import cv2
+
     if not len(det):
         return None
     fg = np.logical_or.reduce(det.masks, axis=0)
     return cv2.dilate(fg.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
 
 
-def ppf_pose_hypotheses(obs: Observation, tpl: ObjectTemplates, cache: dict, n: int, det: Detections,
-                        config: PpfConfig = PPF_CONFIG) -> tuple[np.ndarray, np.ndarray]:
+def ppf_pose_hypotheses(
+    obs: Observation, tpl: ObjectTemplates, cache: dict, n: int, det: Detections, config: PpfConfig = PPF_CONFIG
+) -> tuple[np.ndarray, np.ndarray]:
     """Up to n PPF pose clusters (R (n,3,3), t (n,3) m) of one object, best voted first.
 
     References and their pair partners are the scene points inside the (dilated) masks of ``det``

@@ -1,4 +1,5 @@
 """Depth ICP refiner: a stage usable after any pose estimator (built-in or PEM)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -17,7 +18,7 @@ class IcpRefinerConfig:
     points: int = 1500
     icp: IcpSchedule = IcpSchedule(iterations=10, start=0.05, end=0.01)
     fitness: FitnessWeights = FitnessWeights()
-    keep_if_worse: bool = False   # keep the input pose when ICP lowers the fitness
+    keep_if_worse: bool = False  # keep the input pose when ICP lowers the fitness
     seed: int = 0
 
 
@@ -54,8 +55,15 @@ class DepthIcpRefiner(Refiner):
             R_out[i], t_out[i] = both_R[j].cpu().numpy(), both_t[j].cpu().numpy()
             s_out[i] = float(fitness_to_score(fit)[j])
         det_scores = poses.scores / np.maximum(poses.pose_scores, 1e-12)
-        return PoseEstimates(poses.object_ids, R_out, t_out, (s_out * det_scores).astype(np.float32),
-                             s_out.astype(np.float32), poses.detection_index, poses.masks)
+        return PoseEstimates(
+            poses.object_ids,
+            R_out,
+            t_out,
+            (s_out * det_scores).astype(np.float32),
+            s_out.astype(np.float32),
+            poses.detection_index,
+            poses.masks,
+        )
 
 
 @register_refiner("icp", config=IcpRefinerConfig, summary="point-to-plane depth ICP of every pose (no weights)")

@@ -9,6 +9,7 @@ verification, ICP, a calibrated confidence, and one interpretation of the whole 
 Segmenter proposals and their ISM scores are one source of hypotheses, not a gate: PPF votes over
 the whole scene, so an object the segmenter merged with its neighbour is still found.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -36,33 +37,36 @@ from .verify import FrameEvidence, HypothesisRenders, VerifyConfig, hypothesis_f
 
 # the template-ICP source only has to land near a pose (the stage refines and verifies it), so a
 # lighter pyramid than the builtin estimator's: 6 in-plane turns, 252 -> 16 -> 4 -> 1 hypotheses
-SEGMENT_POSE = BuiltinPoseConfig(in_plane_steps=6, stages=(
-    PyramidStage(16, 64, IcpSchedule(iterations=3, start=0.2, end=0.08)),
-    PyramidStage(4, 300, IcpSchedule(iterations=5, start=0.08, end=0.03)),
-    PyramidStage(1, 600, IcpSchedule(iterations=6, start=0.04, end=0.015)),
-))
+SEGMENT_POSE = BuiltinPoseConfig(
+    in_plane_steps=6,
+    stages=(
+        PyramidStage(16, 64, IcpSchedule(iterations=3, start=0.2, end=0.08)),
+        PyramidStage(4, 300, IcpSchedule(iterations=5, start=0.08, end=0.03)),
+        PyramidStage(1, 600, IcpSchedule(iterations=6, start=0.04, end=0.015)),
+    ),
+)
 
 
 @dataclass(frozen=True)
 class ScenePoseConfig:
     """Settings of the scene-level pose stage (fractions of the object diameter unless stated)."""
 
-    sources: tuple[str, ...] = ("ppf", "segments")   # hypothesis sources, see ScenePoseEstimator
-    segments_per_object: int = 3          # best ISM detections of each object posed by template ICP
-    min_segment_score: float = 0.3        # ... that reach this ISM score
-    other_segments_per_object: int = 3    # ... plus the best detections of other labels that fit its size
+    sources: tuple[str, ...] = ("ppf", "segments")  # hypothesis sources, see ScenePoseEstimator
+    segments_per_object: int = 3  # best ISM detections of each object posed by template ICP
+    min_segment_score: float = 0.3  # ... that reach this ISM score
+    other_segments_per_object: int = 3  # ... plus the best detections of other labels that fit its size
     segments: BuiltinPoseConfig = field(default_factory=lambda: SEGMENT_POSE)
-    ppf: PpfConfig = PPF_CONFIG           # the PPF model (built at onboarding) and voting
-    ppf_hypotheses: int = 24              # PPF pose clusters verified per object
-    keep_per_object: int = 8              # distinct hypotheses per object refined after the first check
-    distinct_deg: float = 15.0            # ... that differ by this rotation ...
-    distinct_trans: float = 0.1           # ... or this translation
-    icp_points: int = 400                 # observed points per hypothesis for ICP
+    ppf: PpfConfig = PPF_CONFIG  # the PPF model (built at onboarding) and voting
+    ppf_hypotheses: int = 24  # PPF pose clusters verified per object
+    keep_per_object: int = 8  # distinct hypotheses per object refined after the first check
+    distinct_deg: float = 15.0  # ... that differ by this rotation ...
+    distinct_trans: float = 0.1  # ... or this translation
+    icp_points: int = 400  # observed points per hypothesis for ICP
     icp: IcpSchedule = IcpSchedule(iterations=8, start=0.06, end=0.015)
-    icp_band: float = 0.15                # observed points within this depth of the render are used
+    icp_band: float = 0.15  # observed points within this depth of the render are used
     verify: VerifyConfig = VerifyConfig()
-    keep_threshold: float = 0.05          # poses below this confidence are not returned at all
-    max_overlap: float = 0.35             # a pose whose inliers are this much explained already is rejected
+    keep_threshold: float = 0.05  # poses below this confidence are not returned at all
+    max_overlap: float = 0.35  # a pose whose inliers are this much explained already is rejected
     max_instances_per_object: int = 8
     seed: int = 0
 
@@ -86,6 +90,7 @@ def segment_extents(obs: Observation, det: Detections) -> np.ndarray:
     """(N,) robust 3D extent (m) of each detection: the 5-95 % spread of its back-projected depth,
     the largest of the three axes (0 when it has no depth)."""
     from ..geometry.camera import backproject
+
     out = np.zeros(len(det))
     for i, m in enumerate(det.masks):
         pts = backproject(obs.depth, obs.K, mask=m & (obs.depth > 0))
@@ -102,8 +107,14 @@ class ScenePoseEstimator(PoseEstimator):
     name = "scene"
     interprets_scene = True
 
-    def __init__(self, config: ScenePoseConfig = ScenePoseConfig(), device: str | torch.device = "cpu",
-                 confidence: ConfidenceModel = DEFAULT_CONFIDENCE, renderer=None, renderer_provider=None):
+    def __init__(
+        self,
+        config: ScenePoseConfig = ScenePoseConfig(),
+        device: str | torch.device = "cpu",
+        confidence: ConfidenceModel = DEFAULT_CONFIDENCE,
+        renderer=None,
+        renderer_provider=None,
+    ):
         """``renderer``: the renderer of the verification, or ``renderer_provider()`` makes it on first
         use (the pipeline's shared one), else ``make_renderer("auto")``."""
         self.config = config
@@ -112,8 +123,8 @@ class ScenePoseEstimator(PoseEstimator):
         self._segments = BuiltinPoseEstimator(config.segments, device=device)
         self._renderer = renderer
         self._renderer_provider = renderer_provider
-        self.last_candidates: list[Candidates] = []      # of the last call, for calibration and debugging
-        self._ppf_models: dict = {}                      # object content hash -> PpfModel (lookup tables)
+        self.last_candidates: list[Candidates] = []  # of the last call, for calibration and debugging
+        self._ppf_models: dict = {}  # object content hash -> PpfModel (lookup tables)
 
     @property
     def cache_key(self) -> str:
@@ -125,6 +136,7 @@ class ScenePoseEstimator(PoseEstimator):
             self._renderer = self._renderer_provider()
         if self._renderer is None:
             from ..render import make_renderer
+
             self._renderer = make_renderer("auto")
         return self._renderer
 
@@ -137,6 +149,7 @@ class ScenePoseEstimator(PoseEstimator):
         prepare_pose_grid(templates, self.config.segments)
         if "ppf" in self.config.sources:
             from .ppf_source import prepare_ppf
+
             prepare_ppf(templates, self.config.ppf)
 
     # -- hypotheses ----------------------------------------------------------------------------
@@ -150,28 +163,47 @@ class ScenePoseEstimator(PoseEstimator):
         d = tpl.object.diameter
         order = np.argsort(-det.scores, kind="stable")
         own = [i for i in order if det.object_ids[i] == tpl.object_id and det.scores[i] >= cfg.min_segment_score]
-        own = own[:cfg.segments_per_object]
+        own = own[: cfg.segments_per_object]
         fits = [i for i in order if i not in own and 0.2 * d <= ext[i] <= 1.15 * d]
-        return np.array(own + fits[:cfg.other_segments_per_object], np.int64)
+        return np.array(own + fits[: cfg.other_segments_per_object], np.int64)
 
-    def _segment_hypotheses(self, obs: Observation, det: Detections, tpl: ObjectTemplates, idx: np.ndarray,
-                            depth: torch.Tensor, K: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _segment_hypotheses(
+        self,
+        obs: Observation,
+        det: Detections,
+        tpl: ObjectTemplates,
+        idx: np.ndarray,
+        depth: torch.Tensor,
+        K: torch.Tensor,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         res = self._segments.estimate_batch(obs, list(det.masks[idx]), tpl, depth, K) if len(idx) else []
         rows = [(i, r) for i, r in zip(idx, res) if r is not None]
         if not rows:
             return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
-        return (np.stack([r[0] for _, r in rows]), np.stack([r[1] for _, r in rows]),
-                np.array([i for i, _ in rows], np.int64))
+        return (
+            np.stack([r[0] for _, r in rows]),
+            np.stack([r[1] for _, r in rows]),
+            np.array([i for i, _ in rows], np.int64),
+        )
 
-    def hypotheses(self, obs: Observation, det: Detections, tpl: ObjectTemplates, scene_cache: dict,
-                   depth: torch.Tensor, K: torch.Tensor):
+    def hypotheses(
+        self,
+        obs: Observation,
+        det: Detections,
+        tpl: ObjectTemplates,
+        scene_cache: dict,
+        depth: torch.Tensor,
+        K: torch.Tensor,
+    ):
         """(R (H,3,3), t (H,3), source (H,), detection (H,)) from every configured source."""
         Rs, ts, src, dets = [], [], [], []
         segs = self.segments_for(obs, det, tpl, scene_cache)
         if "ppf" in self.config.sources:
             from .ppf_source import ppf_pose_hypotheses
-            R, t = ppf_pose_hypotheses(obs, tpl, scene_cache, self.config.ppf_hypotheses, det.select(segs),
-                                       self.config.ppf)
+
+            R, t = ppf_pose_hypotheses(
+                obs, tpl, scene_cache, self.config.ppf_hypotheses, det.select(segs), self.config.ppf
+            )
             Rs.append(R)
             ts.append(t)
             src += ["ppf"] * len(R)
@@ -184,18 +216,24 @@ class ScenePoseEstimator(PoseEstimator):
             dets.append(d)
         if not Rs:
             return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, str), np.zeros(0, np.int64)
-        return (np.concatenate(Rs).reshape(-1, 3, 3), np.concatenate(ts).reshape(-1, 3), np.array(src, dtype=str),
-                np.concatenate(dets).astype(np.int64))
+        return (
+            np.concatenate(Rs).reshape(-1, 3, 3),
+            np.concatenate(ts).reshape(-1, 3),
+            np.array(src, dtype=str),
+            np.concatenate(dets).astype(np.int64),
+        )
 
     # -- verification and refinement -------------------------------------------------------------
-    def verify(self, tpl: ObjectTemplates, R: np.ndarray, t: np.ndarray, frame: FrameEvidence
-               ) -> tuple[HypothesisRenders, dict[str, np.ndarray], np.ndarray]:
+    def verify(
+        self, tpl: ObjectTemplates, R: np.ndarray, t: np.ndarray, frame: FrameEvidence
+    ) -> tuple[HypothesisRenders, dict[str, np.ndarray], np.ndarray]:
         r = render_hypotheses(self.renderer, tpl.object, R, t, frame, self.config.verify)
         f = hypothesis_features(r, tpl.object.diameter, self.config.verify)
         return r, f, self.confidence(f)
 
-    def refine(self, tpl: ObjectTemplates, R: np.ndarray, t: np.ndarray, r: HypothesisRenders,
-               frame: FrameEvidence) -> tuple[np.ndarray, np.ndarray]:
+    def refine(
+        self, tpl: ObjectTemplates, R: np.ndarray, t: np.ndarray, r: HypothesisRenders, frame: FrameEvidence
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Point-to-plane ICP of each hypothesis on the observed points its render covers."""
         cfg = self.config
         d = tpl.object.diameter
@@ -212,9 +250,14 @@ class ScenePoseEstimator(PoseEstimator):
             if len(iy) < 30:
                 continue
             sel = gen.choice(len(iy), cfg.icp_points, replace=len(iy) < cfg.icp_points)
-            pts.append(backproject_pixels(r.pixel_u[h][ix[sel]].astype(np.float64),
-                                          r.pixel_v[h][iy[sel]].astype(np.float64),
-                                          zo[iy[sel], ix[sel]].astype(np.float64), frame.K))
+            pts.append(
+                backproject_pixels(
+                    r.pixel_u[h][ix[sel]].astype(np.float64),
+                    r.pixel_v[h][iy[sel]].astype(np.float64),
+                    zo[iy[sel], ix[sel]].astype(np.float64),
+                    frame.K,
+                )
+            )
             rows.append(h)
         if not rows:
             return R_out, t_out
@@ -225,24 +268,39 @@ class ScenePoseEstimator(PoseEstimator):
         R_out[rows], t_out[rows] = R1.cpu().numpy(), t1.cpu().numpy()
         return R_out, t_out
 
-    def object_candidates(self, obs: Observation, det: Detections, tpl: ObjectTemplates, frame: FrameEvidence,
-                          scene_cache: dict, depth: torch.Tensor, K: torch.Tensor) -> Candidates | None:
+    def object_candidates(
+        self,
+        obs: Observation,
+        det: Detections,
+        tpl: ObjectTemplates,
+        frame: FrameEvidence,
+        scene_cache: dict,
+        depth: torch.Tensor,
+        K: torch.Tensor,
+    ) -> Candidates | None:
         """Hypotheses of one object, checked, the best distinct ones refined and checked again."""
         cfg = self.config
         R, t, src, dets = self.hypotheses(obs, det, tpl, scene_cache, depth, K)
         if len(R) == 0:
             return None
         r, f, conf = self.verify(tpl, R, t, frame)
-        keep = diverse_top(torch.from_numpy(R).float(), torch.from_numpy(t).float(), torch.from_numpy(conf).float(),
-                           cfg.keep_per_object, cfg.distinct_deg, cfg.distinct_trans * tpl.object.diameter).numpy()
+        keep = diverse_top(
+            torch.from_numpy(R).float(),
+            torch.from_numpy(t).float(),
+            torch.from_numpy(conf).float(),
+            cfg.keep_per_object,
+            cfg.distinct_deg,
+            cfg.distinct_trans * tpl.object.diameter,
+        ).numpy()
         R, t, src, dets = R[keep], t[keep], src[keep], dets[keep]
         R1, t1 = self.refine(tpl, R, t, r.select(keep), frame)
         r1, f1, conf1 = self.verify(tpl, R1, t1, frame)
         return Candidates(tpl.object_id, R1, t1, f1, conf1, r1, src, dets)
 
     # -- the stage -------------------------------------------------------------------------------
-    def __call__(self, obs: Observation, detections: Detections, templates: dict[int, ObjectTemplates]
-                 ) -> PoseEstimates:
+    def __call__(
+        self, obs: Observation, detections: Detections, templates: dict[int, ObjectTemplates]
+    ) -> PoseEstimates:
         frame = FrameEvidence.from_observation(obs, self.config.verify)
         depth, K = frame_tensors(obs, self.device)
         scene_cache: dict = {"ppf_models": self._ppf_models}
@@ -253,11 +311,15 @@ class ScenePoseEstimator(PoseEstimator):
                 cands.append(c)
         self.last_candidates = cands
         from .interpret import interpret_scene
+
         return interpret_scene(cands, templates, frame, self.config, self.confidence)
 
 
-@register_pose_estimator("scene", config=ScenePoseConfig,
-                         summary="PPF + template-ICP hypotheses, render-based verification, calibrated "
-                                 "confidence, scene interpretation (no weights)")
+@register_pose_estimator(
+    "scene",
+    config=ScenePoseConfig,
+    summary="PPF + template-ICP hypotheses, render-based verification, calibrated "
+    "confidence, scene interpretation (no weights)",
+)
 def _build(context: StageContext, variant: str | None, config: ScenePoseConfig) -> ScenePoseEstimator:
     return ScenePoseEstimator(config, device=context.device, renderer_provider=context.renderer)

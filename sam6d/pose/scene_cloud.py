@@ -4,6 +4,7 @@ normal-aware voxel subsampling the model side of the point-pair features uses to
 Depth is (H, W) float32 metres with 0 = missing; K is the OpenCV (3, 3) intrinsic matrix; points
 are camera-frame metres and normals point towards the camera.
 """
+
 from __future__ import annotations
 
 import math
@@ -16,8 +17,9 @@ from ..segmentation.depth_ops import estimate_normals, normal_edges, smooth_dept
 __all__ = ["voxel_downsample", "scene_cloud", "SceneClouds"]
 
 
-def voxel_downsample(points: np.ndarray, normals: np.ndarray, voxel: float, split_deg: float = 30.0,
-                     max_rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
+def voxel_downsample(
+    points: np.ndarray, normals: np.ndarray, voxel: float, split_deg: float = 30.0, max_rounds: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
     """Normal-aware voxel subsampling of oriented points (N, 3) m / (N, 3) unit -> (M, 3), (M, 3).
 
     In every ``voxel`` m cell the first point's normal seeds a group of all the cell's points whose
@@ -52,9 +54,15 @@ def voxel_downsample(points: np.ndarray, normals: np.ndarray, voxel: float, spli
     return np.concatenate(pts_out), np.concatenate(nrm_out)
 
 
-def scene_cloud(depth: np.ndarray, K: np.ndarray, voxel: float, mask: np.ndarray | None = None,
-                split_deg: float = 30.0, max_depth: float | None = None, crease_deg: float = 20.0
-                ) -> tuple[np.ndarray, np.ndarray]:
+def scene_cloud(
+    depth: np.ndarray,
+    K: np.ndarray,
+    voxel: float,
+    mask: np.ndarray | None = None,
+    split_deg: float = 30.0,
+    max_depth: float | None = None,
+    crease_deg: float = 20.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Organised depth (H, W) m -> voxel-subsampled camera points (N, 3) m and unit normals (N, 3).
 
     The depth is first subsampled to about two pixels per voxel at the median depth (nearest
@@ -83,7 +91,7 @@ def scene_cloud(depth: np.ndarray, K: np.ndarray, voxel: float, mask: np.ndarray
     keep = n_ok & ok_s & ~near_jump
     # nor near a crease, where the window blends two faces' normals
     keep &= ~normal_edges(normals, n_ok, crease_deg, 1)
-    keep[:2] = keep[-2:] = False                 # the smoothing reflects at the border: biased slopes
+    keep[:2] = keep[-2:] = False  # the smoothing reflects at the border: biased slopes
     keep[:, :2] = keep[:, -2:] = False
     vs, us = np.nonzero(keep)
     z = d[vs, us]
@@ -110,7 +118,7 @@ class SceneClouds:
     def rung(self, voxel: float) -> tuple[int, float]:
         """Ladder index and snapped voxel size (m) for a requested voxel (m)."""
         k = int(round(math.log(voxel) / math.log(self.ratio)))
-        return k, float(self.ratio ** k)
+        return k, float(self.ratio**k)
 
     def get(self, voxel: float) -> tuple[np.ndarray, np.ndarray]:
         """(points (N, 3) m, normals (N, 3)) at the snapped ``voxel``; computed once per rung."""

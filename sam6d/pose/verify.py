@@ -13,6 +13,7 @@ with the observation sampled at the same pixels:
 :func:`hypothesis_features` returns these as a dict of (H,) arrays; ``sam6d.pose.confidence``
 turns them into a calibrated probability that the pose is correct.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -30,15 +31,15 @@ from .icp import color_agreement
 class VerifyConfig:
     """Verification settings (metres, pixels)."""
 
-    crop_px: int = 96                # side of the rendered crop
-    crop_margin: float = 1.1         # crop half-side = this x the projected bounding radius
-    inlier_frac: float = 0.02        # depth tolerance: this x the diameter ...
-    inlier_min_m: float = 0.004      # ... at least this ...
-    noise_per_m2: float = 0.004      # ... plus this x z^2 (sensor noise grows with z^2)
-    edge_px: int = 2                 # observed edges count within this many full-image pixels
-    depth_jump_m: float = 0.01       # observed depth edges: jumps above max(this, rel x z)
+    crop_px: int = 96  # side of the rendered crop
+    crop_margin: float = 1.1  # crop half-side = this x the projected bounding radius
+    inlier_frac: float = 0.02  # depth tolerance: this x the diameter ...
+    inlier_min_m: float = 0.004  # ... at least this ...
+    noise_per_m2: float = 0.004  # ... plus this x z^2 (sensor noise grows with z^2)
+    edge_px: int = 2  # observed edges count within this many full-image pixels
+    depth_jump_m: float = 0.01  # observed depth edges: jumps above max(this, rel x z)
     depth_jump_rel: float = 0.02
-    canny_low: float = 30.0          # observed colour edges (Canny on the blurred RGB)
+    canny_low: float = 30.0  # observed colour edges (Canny on the blurred RGB)
     canny_high: float = 90.0
     canny_blur_px: int = 5
 
@@ -62,9 +63,13 @@ class FrameEvidence:
         de |= valid & (cv2.dilate((~valid).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
         ce = colour_edges(obs.rgb, config.canny_low, config.canny_high, config.canny_blur_px)
         k = np.ones((2 * config.edge_px + 1,) * 2, np.uint8)
-        return cls(obs.depth.astype(np.float32), obs.rgb.astype(np.float32) / 255.0,
-                   cv2.dilate(de.astype(np.uint8), k) > 0, cv2.dilate(ce.astype(np.uint8), k) > 0,
-                   np.asarray(obs.K, np.float64))
+        return cls(
+            obs.depth.astype(np.float32),
+            obs.rgb.astype(np.float32) / 255.0,
+            cv2.dilate(de.astype(np.uint8), k) > 0,
+            cv2.dilate(ce.astype(np.uint8), k) > 0,
+            np.asarray(obs.K, np.float64),
+        )
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -119,12 +124,13 @@ class HypothesisRenders:
         m = cv2.resize(crop_mask.astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST) > 0
         xa, ya, xb, yb = max(x1, 0), max(y1, 0), min(x1 + size, W), min(y1 + size, H)
         if xa < xb and ya < yb:
-            out[ya:yb, xa:xb] = m[ya - y1:yb - y1, xa - x1:xb - x1]
+            out[ya:yb, xa:xb] = m[ya - y1 : yb - y1, xa - x1 : xb - x1]
         return out
 
 
-def crop_geometry(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, config: VerifyConfig
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def crop_geometry(
+    model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, config: VerifyConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-hypothesis crop origin (H, 2), pixel step (H,) and crop intrinsics (H, 3, 3)."""
     centre = np.einsum("hij,j->hi", R, model.center) + t
     z = np.maximum(centre[:, 2], 1e-3)
@@ -141,8 +147,14 @@ def crop_geometry(model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarra
     return origin, step, Kc
 
 
-def render_hypotheses(renderer, model: ObjectModel, R: np.ndarray, t: np.ndarray, frame: FrameEvidence,
-                      config: VerifyConfig = VerifyConfig()) -> HypothesisRenders:
+def render_hypotheses(
+    renderer,
+    model: ObjectModel,
+    R: np.ndarray,
+    t: np.ndarray,
+    frame: FrameEvidence,
+    config: VerifyConfig = VerifyConfig(),
+) -> HypothesisRenders:
     """Render H poses (R (H, 3, 3), t (H, 3) m) of ``model`` in crops and sample the frame there."""
     R = np.asarray(R, np.float64).reshape(-1, 3, 3)
     t = np.asarray(t, np.float64).reshape(-1, 3)
@@ -154,16 +166,26 @@ def render_hypotheses(renderer, model: ObjectModel, R: np.ndarray, t: np.ndarray
         out = renderer.render([model], R[h][None, None], t[h][None, None], Kc[h], S, S)
         depth[h], rgb[h] = out.depth[0], out.rgb[0].astype(np.float32) / 255.0
     j = np.arange(S, dtype=np.float64)
-    u = np.rint(origin[:, 0, None] + step[:, None] * j + (step[:, None] - 1) / 2).astype(np.int64)   # (H, S)
+    u = np.rint(origin[:, 0, None] + step[:, None] * j + (step[:, None] - 1) / 2).astype(np.int64)  # (H, S)
     v = np.rint(origin[:, 1, None] + step[:, None] * j + (step[:, None] - 1) / 2).astype(np.int64)
     Hh, Ww = frame.shape
     inside = ((v >= 0) & (v < Hh))[:, :, None] & ((u >= 0) & (u < Ww))[:, None, :]
     uu = np.clip(u, 0, Ww - 1)[:, None, :].repeat(S, 1)
     vv = np.clip(v, 0, Hh - 1)[:, :, None].repeat(S, 2)
     obs_depth = np.where(inside, frame.depth[vv, uu], 0.0).astype(np.float32)
-    return HypothesisRenders(depth, rgb, origin, step, obs_depth, frame.rgb[vv, uu],
-                             frame.depth_edges[vv, uu] & inside, frame.colour_edges[vv, uu] & inside, inside,
-                             np.clip(u, 0, Ww - 1), np.clip(v, 0, Hh - 1))
+    return HypothesisRenders(
+        depth,
+        rgb,
+        origin,
+        step,
+        obs_depth,
+        frame.rgb[vv, uu],
+        frame.depth_edges[vv, uu] & inside,
+        frame.colour_edges[vv, uu] & inside,
+        inside,
+        np.clip(u, 0, Ww - 1),
+        np.clip(v, 0, Hh - 1),
+    )
 
 
 def depth_tolerance(z: np.ndarray, diameter: float, config: VerifyConfig) -> np.ndarray:
@@ -171,8 +193,9 @@ def depth_tolerance(z: np.ndarray, diameter: float, config: VerifyConfig) -> np.
     return np.maximum(config.inlier_frac * diameter, config.inlier_min_m) + config.noise_per_m2 * z * z
 
 
-def hypothesis_features(r: HypothesisRenders, diameter: float, config: VerifyConfig = VerifyConfig(),
-                        occluders: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def hypothesis_features(
+    r: HypothesisRenders, diameter: float, config: VerifyConfig = VerifyConfig(), occluders: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
     """Agreement of each rendered hypothesis with the observation: a dict of (H,) float arrays.
 
     ``occluders`` (H, S, S) bool marks crop pixels explained by accepted instances in front of this
@@ -193,8 +216,11 @@ def hypothesis_features(r: HypothesisRenders, diameter: float, config: VerifyCon
     n_inl = inl.sum((1, 2)).astype(np.float64)
     step2 = r.step.astype(np.float64) ** 2
     # silhouette pixels that are not hidden by something in front and can be seen
-    er = np.stack([cv2.erode(mm.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0) > 0 for mm in r.mask]) \
-        if len(r.mask) else r.mask
+    er = (
+        np.stack([cv2.erode(mm.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0) > 0 for mm in r.mask])
+        if len(r.mask)
+        else r.mask
+    )
     sil = r.mask & ~er & r.inside & ~front
     if occluders is not None:
         sil &= ~occluders
@@ -203,27 +229,32 @@ def hypothesis_features(r: HypothesisRenders, diameter: float, config: VerifyCon
     edge_colour = (sil & (r.obs_colour_edges | r.obs_depth_edges)).sum((1, 2)) / np.maximum(n_sil, 1)
     res = np.where(inl, np.abs(zr - zo) / tol, 0.0).sum((1, 2)) / np.maximum(n_inl, 1)
     if len(r.mask):
-        Hn, sub = len(r.mask), np.s_[:, ::3, ::3]       # every third crop pixel is plenty for colour
-        colour = color_agreement(torch.from_numpy(np.ascontiguousarray(r.obs_rgb[sub]).reshape(Hn, -1, 3)),
-                                 torch.from_numpy(np.ascontiguousarray(r.rgb[sub]).reshape(Hn, -1, 3)),
-                                 torch.from_numpy(np.ascontiguousarray(inl[sub]).reshape(Hn, -1))
-                                 ).numpy().astype(np.float64)
+        Hn, sub = len(r.mask), np.s_[:, ::3, ::3]  # every third crop pixel is plenty for colour
+        colour = (
+            color_agreement(
+                torch.from_numpy(np.ascontiguousarray(r.obs_rgb[sub]).reshape(Hn, -1, 3)),
+                torch.from_numpy(np.ascontiguousarray(r.rgb[sub]).reshape(Hn, -1, 3)),
+                torch.from_numpy(np.ascontiguousarray(inl[sub]).reshape(Hn, -1)),
+            )
+            .numpy()
+            .astype(np.float64)
+        )
     else:
         colour = np.zeros(0)
     n_behind = behind.sum((1, 2)).astype(np.float64)
     return {
-        "agree": n_inl / np.maximum(n_inl + n_behind, 1),    # of the model pixels not hidden by something
-        "inlier": n_inl / np.maximum(n_valid, 1),            # of the judged pixels with depth
-        "support": n_inl / np.maximum(n_vis, 1),             # of all judged pixels
+        "agree": n_inl / np.maximum(n_inl + n_behind, 1),  # of the model pixels not hidden by something
+        "inlier": n_inl / np.maximum(n_valid, 1),  # of the judged pixels with depth
+        "support": n_inl / np.maximum(n_vis, 1),  # of all judged pixels
         "violation": behind.sum((1, 2)) / np.maximum(n_valid, 1),
         "occluded": front.sum((1, 2)) / np.maximum(n_valid, 1),
         "missing": 1.0 - n_valid / np.maximum(n_vis, 1),
-        "visible": n_vis / np.maximum(r.mask.sum((1, 2)), 1),   # not outside the image or behind accepted ones
+        "visible": n_vis / np.maximum(r.mask.sum((1, 2)), 1),  # not outside the image or behind accepted ones
         "edge_depth": edge_depth,
         "edge_colour": edge_colour,
         "colour": colour,
         "residual": res,
-        "log_inlier_px": np.log1p(n_inl * step2),            # full-image inlier pixels
+        "log_inlier_px": np.log1p(n_inl * step2),  # full-image inlier pixels
     }
 
 

@@ -1,5 +1,6 @@
 """Headless rendering of ObjectModels, used by onboarding, verification, synthesis, the demo and
 evaluation: the backend-independent contract in ``base.py``, one file per backend."""
+
 from __future__ import annotations
 
 import logging
@@ -19,19 +20,23 @@ def make_renderer(backend: str = "auto") -> Renderer:
     if its context starts here, else torch; the choice is logged once)."""
     if backend == "moderngl":
         from .moderngl_backend import ModernGLRenderer
+
         return ModernGLRenderer()
     if backend == "torch":
         from .torch_backend import TorchRenderer
+
         return TorchRenderer()
     if backend != "auto":
         raise InputError(f"unknown renderer backend {backend!r}; use 'auto', 'moderngl' or 'torch'")
     from .moderngl_backend import ModernGLRenderer
+
     r = ModernGLRenderer()
     try:
         r._context()
         chosen: Renderer = r
     except RendererUnavailable as e:
         from .torch_backend import TorchRenderer
+
         chosen = TorchRenderer()
         if chosen.name not in _LOGGED:
             log.warning("renderer: moderngl unavailable (%s); using the PyTorch rasteriser", e)
@@ -39,4 +44,3 @@ def make_renderer(backend: str = "auto") -> Renderer:
         _LOGGED.add(chosen.name)
         log.info("renderer: using the %s backend", chosen.name)
     return chosen
-

@@ -15,6 +15,7 @@ Conventions shared by both backends:
 * Clipping planes per view come from the models' bounding spheres (near >= 0.1 mm); depth testing
   uses linear depth, so objects from millimetres to hundreds of metres render correctly.
 """
+
 from __future__ import annotations
 
 from collections import OrderedDict
@@ -49,9 +50,19 @@ class RenderOutput:
 class Renderer(Protocol):
     name: str
 
-    def render(self, models: Sequence[ObjectModel], R: np.ndarray, t: np.ndarray, K: np.ndarray,
-               width: int, height: int, *, ambient: float = 0.45, light_dir: np.ndarray | None = None,
-               background: tuple[int, int, int] = (0, 0, 0)) -> RenderOutput: ...
+    def render(
+        self,
+        models: Sequence[ObjectModel],
+        R: np.ndarray,
+        t: np.ndarray,
+        K: np.ndarray,
+        width: int,
+        height: int,
+        *,
+        ambient: float = 0.45,
+        light_dir: np.ndarray | None = None,
+        background: tuple[int, int, int] = (0, 0, 0),
+    ) -> RenderOutput: ...
 
 
 @dataclass(frozen=True)
@@ -105,17 +116,25 @@ def mesh_arrays(model: ObjectModel) -> MeshArrays:
         color = np.full((len(f), 3, 3), UNTEXTURED_GREY / 255.0, np.float32)
     lo, hi = v.min(0).astype(np.float64), v.max(0).astype(np.float64)
     center = (lo + hi) / 2
-    arr = MeshArrays(key, np.ascontiguousarray(v[f]), _corner_normals(v, f), color,
-                     None if model.uv is None else np.ascontiguousarray(model.uv[f]), model.texture,
-                     center, float(np.linalg.norm(v - center, axis=1).max()))
+    arr = MeshArrays(
+        key,
+        np.ascontiguousarray(v[f]),
+        _corner_normals(v, f),
+        color,
+        None if model.uv is None else np.ascontiguousarray(model.uv[f]),
+        model.texture,
+        center,
+        float(np.linalg.norm(v - center, axis=1).max()),
+    )
     _ARRAYS[key] = arr
     while len(_ARRAYS) > 64:
         _ARRAYS.popitem(last=False)
     return arr
 
 
-def check_inputs(models: Sequence[ObjectModel], R, t, K, width: int, height: int, ambient: float,
-                 light_dir) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def check_inputs(
+    models: Sequence[ObjectModel], R, t, K, width: int, height: int, ambient: float, light_dir
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Validated float64 R (V, M, 3, 3), t (V, M, 3), K (3, 3) and unit light direction (3,)."""
     M = len(models)
     if M == 0:
@@ -123,8 +142,10 @@ def check_inputs(models: Sequence[ObjectModel], R, t, K, width: int, height: int
     R = np.ascontiguousarray(R, np.float64)
     t = np.ascontiguousarray(t, np.float64)
     if R.ndim != 4 or R.shape[1:] != (M, 3, 3) or t.shape != (R.shape[0], M, 3):
-        raise InputError(f"poses must be R (V, M, 3, 3) and t (V, M, 3) for M={M} models, got R {R.shape} "
-                         f"and t {t.shape}; for one model use render_views(renderer, model, R (V,3,3), t (V,3), ...)")
+        raise InputError(
+            f"poses must be R (V, M, 3, 3) and t (V, M, 3) for M={M} models, got R {R.shape} "
+            f"and t {t.shape}; for one model use render_views(renderer, model, R (V,3,3), t (V,3), ...)"
+        )
     K = np.asarray(K, np.float64)
     if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise InputError(f"K must be a (3, 3) pinhole matrix with fx, fy > 0, got {K.tolist()}")
@@ -152,8 +173,9 @@ def clip_planes(arrays: Sequence[MeshArrays], R: np.ndarray, t: np.ndarray) -> n
     return np.stack([near, far], 1)
 
 
-def finish(rgb: np.ndarray, depth: np.ndarray, xyz: np.ndarray, instance: np.ndarray,
-           background: tuple[int, int, int]) -> RenderOutput:
+def finish(
+    rgb: np.ndarray, depth: np.ndarray, xyz: np.ndarray, instance: np.ndarray, background: tuple[int, int, int]
+) -> RenderOutput:
     """Apply the background colour outside the mask (the backends leave depth/xyz zero there)."""
     mask = instance >= 0
     if tuple(background) != (0, 0, 0):
@@ -161,9 +183,11 @@ def finish(rgb: np.ndarray, depth: np.ndarray, xyz: np.ndarray, instance: np.nda
     return RenderOutput(rgb, depth, xyz, mask, instance.astype(np.int32, copy=False))
 
 
-def render_views(renderer: Renderer, model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray,
-                 width: int, height: int, **kw) -> RenderOutput:
+def render_views(
+    renderer: Renderer, model: ObjectModel, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int, height: int, **kw
+) -> RenderOutput:
     """V poses of one model: R (V, 3, 3), t (V, 3) -> RenderOutput with V views."""
     from ..geometry.transforms import pose_batch
+
     R, t = pose_batch(R, t, "render_views poses")
     return renderer.render([model], R[:, None], t[:, None], K, width, height, **kw)

@@ -1,4 +1,5 @@
 """The moderngl backend: OpenGL 3.3 through EGL (llvmpipe on a CPU); conventions in ``base.py``."""
+
 from __future__ import annotations
 
 from collections import OrderedDict
@@ -47,11 +48,14 @@ def gl_projection(K: np.ndarray, width: int, height: int, near: float, far: floa
     window x = u + 0.5, and image row v on framebuffer row v (the image is rendered y-flipped, so the
     framebuffer read back needs no flip)."""
     fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
-    return np.array([
-        [2 * fx / width, 2 * s / width, 2 * (cx + 0.5) / width - 1, 0],
-        [0, 2 * fy / height, 2 * (cy + 0.5) / height - 1, 0],
-        [0, 0, (far + near) / (far - near), -2 * far * near / (far - near)],
-        [0, 0, 1, 0]])
+    return np.array(
+        [
+            [2 * fx / width, 2 * s / width, 2 * (cx + 0.5) / width - 1, 0],
+            [0, 2 * fy / height, 2 * (cy + 0.5) / height - 1, 0],
+            [0, 0, (far + near) / (far - near), -2 * far * near / (far - near)],
+            [0, 0, 1, 0],
+        ]
+    )
 
 
 class ModernGLRenderer:
@@ -60,7 +64,7 @@ class ModernGLRenderer:
     name = "moderngl"
 
     def __init__(self, max_cached_models: int = 32, max_cached_framebuffers: int = 4):
-        self._ctx: Any = None       # moderngl.Context and Program, created on first use
+        self._ctx: Any = None  # moderngl.Context and Program, created on first use
         self._prog: Any = None
         self._fbos: OrderedDict[tuple[int, int], tuple] = OrderedDict()
         self._meshes: OrderedDict[str, tuple] = OrderedDict()
@@ -73,12 +77,14 @@ class ModernGLRenderer:
             _load_llvm_users_first()
             try:
                 import moderngl
+
                 ctx = moderngl.create_standalone_context(backend="egl", require=330)
             except Exception as e:  # noqa: BLE001 - any failure means EGL is unusable here
                 raise RendererUnavailable(
                     f"the moderngl/EGL renderer cannot start ({type(e).__name__}: {e}); install the EGL and "
                     "Mesa drivers (apt-get install -y libegl1 libgl1-mesa-dri) and `pip install moderngl`, "
-                    "or use the pure-PyTorch renderer: make_renderer('torch')") from e
+                    "or use the pure-PyTorch renderer: make_renderer('torch')"
+                ) from e
             self._prog = ctx.program(vertex_shader=_VERT, fragment_shader=_FRAG)
             self._white = ctx.texture((1, 1), 3, data=bytes([255, 255, 255]))
             self._ctx = ctx
@@ -91,8 +97,13 @@ class ModernGLRenderer:
             self._fbos.move_to_end(key)
             return self._fbos[key][0]
         ctx = self._ctx
-        att = [ctx.texture(key, 4, dtype="f1"), ctx.texture(key, 4, dtype="f4"),
-               ctx.texture(key, 1, dtype="f4"), ctx.texture(key, 1, dtype="f4"), ctx.depth_renderbuffer(key)]
+        att = [
+            ctx.texture(key, 4, dtype="f1"),
+            ctx.texture(key, 4, dtype="f4"),
+            ctx.texture(key, 1, dtype="f4"),
+            ctx.texture(key, 1, dtype="f4"),
+            ctx.depth_renderbuffer(key),
+        ]
         self._fbos[key] = (ctx.framebuffer(color_attachments=att[:4], depth_attachment=att[4]), att)
         while len(self._fbos) > self._max_fbos:
             _, (old_fbo, old_att) = self._fbos.popitem(last=False)
@@ -123,11 +134,22 @@ class ModernGLRenderer:
                     obj.release()
         return self._meshes[arrays.key]
 
-    def render(self, models: Sequence[ObjectModel], R: np.ndarray, t: np.ndarray, K: np.ndarray,
-               width: int, height: int, *, ambient: float = 0.45, light_dir: np.ndarray | None = None,
-               background: tuple[int, int, int] = (0, 0, 0)) -> RenderOutput:
+    def render(
+        self,
+        models: Sequence[ObjectModel],
+        R: np.ndarray,
+        t: np.ndarray,
+        K: np.ndarray,
+        width: int,
+        height: int,
+        *,
+        ambient: float = 0.45,
+        light_dir: np.ndarray | None = None,
+        background: tuple[int, int, int] = (0, 0, 0),
+    ) -> RenderOutput:
         """Render V views of M models (R (V, M, 3, 3), t (V, M, 3)); see the module docstring."""
         import moderngl
+
         R, t, K, light = check_inputs(models, R, t, K, width, height, ambient, light_dir)
         width, height = int(width), int(height)
         ctx = self._context()
@@ -138,8 +160,12 @@ class ModernGLRenderer:
         xyz = np.empty((V, height, width, 3), np.float32)
         depth = np.empty((V, height, width), np.float32)
         inst = np.empty((V, height, width), np.float32)
-        targets: tuple[tuple[np.ndarray, int, str], ...] = ((rgb, 3, "f1"), (xyz, 3, "f4"), (depth, 1, "f4"),
-                                                            (inst, 1, "f4"))
+        targets: tuple[tuple[np.ndarray, int, str], ...] = (
+            (rgb, 3, "f1"),
+            (xyz, 3, "f4"),
+            (depth, 1, "f4"),
+            (inst, 1, "f4"),
+        )
         with ctx:  # make this context current (several renderers may coexist)
             meshes = [self._mesh(a) for a in arrays]
             fbo, prog = self._fbo(width, height), self._prog
@@ -178,6 +204,7 @@ def _load_llvm_users_first() -> None:
     that renders templates first and runs a ViT second would crash. The other order is safe.
     """
     import importlib.util
+
     if importlib.util.find_spec("triton") is not None:
         try:
             import triton  # noqa: F401

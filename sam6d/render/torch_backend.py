@@ -7,6 +7,7 @@ face plane -> z-buffer with ``scatter_reduce(amin)`` on an int64 key (float32 de
 face) -> shading of the winners with 3D (= perspective-correct) barycentrics from a per-(view, face)
 table. Geometry per triangle/row is float64, per-pixel work float32.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -35,17 +36,17 @@ def _clip_near(tri: torch.Tensor, near: torch.Tensor) -> tuple[torch.Tensor, tor
         idx = torch.nonzero(nb == count).squeeze(1)
         if len(idx) == 0:
             continue
-        odd = behind[idx] if count == 1 else ~behind[idx]   # the corner alone on its side goes first
+        odd = behind[idx] if count == 1 else ~behind[idx]  # the corner alone on its side goes first
         order = (odd.to(torch.uint8).argmax(1)[:, None] + torch.arange(3, device=tri.device)[None]) % 3
         p = torch.gather(tri[idx], 1, order[..., None].expand(-1, -1, 3))
         a, b, c = p[:, 0], p[:, 1], p[:, 2]
         zn = near[idx][:, None]
         ab = a + (b - a) * ((zn - a[:, 2:]) / (b[:, 2:] - a[:, 2:]))
         ac = a + (c - a) * ((zn - a[:, 2:]) / (c[:, 2:] - a[:, 2:]))
-        if count == 1:   # a behind: the quad ab, b, c, ac
+        if count == 1:  # a behind: the quad ab, b, c, ac
             out += [torch.stack([ab, b, c], 1), torch.stack([ab, c, ac], 1)]
             src += [idx, idx]
-        else:            # only a in front
+        else:  # only a in front
             out.append(torch.stack([a, ab, ac], 1))
             src.append(idx)
     return torch.cat(out), torch.cat(src)
@@ -77,7 +78,7 @@ def _bases(c: torch.Tensor) -> torch.Tensor:
 def _interp(tab: torch.Tensor, b1: torch.Tensor, b2: torch.Tensor) -> torch.Tensor:
     """Evaluate (N, 3C) bases at barycentrics b1, b2 (N, 1) -> (N, C)."""
     C = tab.shape[1] // 3
-    return tab[:, :C] + b1 * tab[:, C:2 * C] + b2 * tab[:, 2 * C:]
+    return tab[:, :C] + b1 * tab[:, C : 2 * C] + b2 * tab[:, 2 * C :]
 
 
 class TorchRenderer:
@@ -89,9 +90,19 @@ class TorchRenderer:
         self.device = torch.device(device)
         self.chunk = int(chunk)
 
-    def render(self, models: Sequence[ObjectModel], R: np.ndarray, t: np.ndarray, K: np.ndarray,
-               width: int, height: int, *, ambient: float = 0.45, light_dir: np.ndarray | None = None,
-               background: tuple[int, int, int] = (0, 0, 0)) -> RenderOutput:
+    def render(
+        self,
+        models: Sequence[ObjectModel],
+        R: np.ndarray,
+        t: np.ndarray,
+        K: np.ndarray,
+        width: int,
+        height: int,
+        *,
+        ambient: float = 0.45,
+        light_dir: np.ndarray | None = None,
+        background: tuple[int, int, int] = (0, 0, 0),
+    ) -> RenderOutput:
         """Render V views of M models (R (V, M, 3, 3), t (V, M, 3)); see renderer.py."""
         R, t, K, light = check_inputs(models, R, t, K, width, height, ambient, light_dir)
         W, H, V = int(width), int(height), R.shape[0]
@@ -102,19 +113,27 @@ class TorchRenderer:
         nrm = [torch.from_numpy(a.normal).to(dev, f64) for a in arrays]
         first = np.cumsum([0] + [len(a.pos) for a in arrays])
         model_of = torch.cat([torch.full((len(a.pos),), m, dtype=torch.long) for m, a in enumerate(arrays)]).to(dev)
-        face_tab = torch.cat([_bases(torch.cat(pos)), _bases(torch.from_numpy(
-            np.concatenate([a.color for a in arrays])).to(dev, f64))], 1).float()       # (F, 18)
+        face_tab = torch.cat(
+            [_bases(torch.cat(pos)), _bases(torch.from_numpy(np.concatenate([a.color for a in arrays])).to(dev, f64))],
+            1,
+        ).float()  # (F, 18)
         Rt, tt = torch.from_numpy(R).to(dev, f64), torch.from_numpy(t).to(dev, f64)
         Kt = torch.from_numpy(K).to(dev, f64)
         near = torch.from_numpy(planes[:, 0]).to(dev, f64)
-        out = {"rgb": torch.zeros((V * H * W, 3), dtype=torch.uint8), "z": torch.zeros(V * H * W),
-               "xyz": torch.zeros((V * H * W, 3)), "inst": torch.full((V * H * W,), -1, dtype=torch.int32)}
+        out = {
+            "rgb": torch.zeros((V * H * W, 3), dtype=torch.uint8),
+            "z": torch.zeros(V * H * W),
+            "xyz": torch.zeros((V * H * W, 3)),
+            "inst": torch.full((V * H * W,), -1, dtype=torch.int32),
+        }
         nF = int(first[-1])
         per_pass = max(1, (1 << 19) // max(nF, 1))
         for v0 in range(0, V, per_pass):
             v1 = min(V, v0 + per_pass)
-            cam = torch.cat([torch.einsum("vij,fkj->vfki", Rt[v0:v1, m], p) + tt[v0:v1, m, None, None]
-                             for m, p in enumerate(pos)], 1)                 # (v, F, 3, 3) camera frame
+            cam = torch.cat(
+                [torch.einsum("vij,fkj->vfki", Rt[v0:v1, m], p) + tt[v0:v1, m, None, None] for m, p in enumerate(pos)],
+                1,
+            )  # (v, F, 3, 3) camera frame
             ncam = torch.cat([torch.einsum("vij,fkj->vfki", Rt[v0:v1, m], n) for m, n in enumerate(nrm)], 1)
             zbuf = torch.full(((v1 - v0) * H * W,), _EMPTY, dtype=torch.int64, device=dev)
             self._rasterise(cam.reshape(-1, 3, 3), near[v0:v1].repeat_interleave(nF), Kt, W, H, nF, zbuf)
@@ -123,16 +142,31 @@ class TorchRenderer:
                 continue
             key = zbuf.index_select(0, hit)
             depth = (key >> 32).to(torch.int32).view(torch.float32)
-            res = self._shade(hit, key & 0xFFFFFFFF, depth, cam, ncam, model_of, face_tab, arrays, first, Kt, W, H,
-                              float(ambient), torch.from_numpy(light).to(dev, torch.float32))
+            res = self._shade(
+                hit,
+                key & 0xFFFFFFFF,
+                depth,
+                cam,
+                ncam,
+                model_of,
+                face_tab,
+                arrays,
+                first,
+                Kt,
+                W,
+                H,
+                float(ambient),
+                torch.from_numpy(light).to(dev, torch.float32),
+            )
             at = hit.cpu() + v0 * H * W
             for k, val in zip(("rgb", "z", "xyz", "inst"), res):
                 out[k].index_copy_(0, at, val.cpu())
         as_np = lambda k, *shape: out[k].numpy().reshape(V, H, W, *shape)  # noqa: E731
         return finish(as_np("rgb", 3), as_np("z"), as_np("xyz", 3), as_np("inst"), background)
 
-    def _rasterise(self, cam: torch.Tensor, near: torch.Tensor, Kt: torch.Tensor, W: int, H: int,
-                   n_faces: int, zbuf: torch.Tensor) -> None:
+    def _rasterise(
+        self, cam: torch.Tensor, near: torch.Tensor, Kt: torch.Tensor, W: int, H: int, n_faces: int, zbuf: torch.Tensor
+    ) -> None:
         """Scatter the depth keys of triangles cam (v*F, 3, 3) (view-major) into zbuf (v*H*W,)."""
         ids = torch.nonzero(cam[..., 2].amax(1) >= near).squeeze(1)
         tri, src = _clip_near(cam.index_select(0, ids), near.index_select(0, ids))
@@ -142,7 +176,7 @@ class TorchRenderer:
         dplane = (normal * full[:, 0]).sum(-1, keepdim=True)
         fx, s, cx, fy, cy = (float(Kt[i, j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2)))
         iz = 1.0 / tri[..., 2]
-        u = fx * tri[..., 0] * iz + s * tri[..., 1] * iz + cx                # (T, 3) pixel coordinates
+        u = fx * tri[..., 0] * iz + s * tri[..., 1] * iz + cx  # (T, 3) pixel coordinates
         v = fy * tri[..., 1] * iz + cy
         y0 = torch.ceil(v.amin(1, keepdim=True) - _EPS_PX).clamp(min=0)
         y1 = torch.floor(v.amax(1) + _EPS_PX).clamp(max=H - 1)
@@ -150,13 +184,13 @@ class TorchRenderer:
         rows = torch.where(visible, (y1 - y0[:, 0] + 1).clamp(min=0), torch.zeros_like(y1)).long()
         base_px = (torch.div(src, n_faces, rounding_mode="floor") * H * W).double()[:, None]
         face = (src % n_faces).double()[:, None]
-        tri_tab = torch.cat([u, v, normal, dplane, y0, base_px, face], 1)    # (T, 13) float64
+        tri_tab = torch.cat([u, v, normal, dplane, y0, base_px, face], 1)  # (T, 13) float64
         for a, b in _chunks(rows, self.chunk // 8):
             tt, rank = _repeat(tri_tab[a:b], rows[a:b])
             y = tt[:, 10] + rank
             xl, xr = self._spans(tt[:, 0:3], tt[:, 3:6], y, W)
             n, ry = tt[:, 6:9], (y - cy) / fy
-            alpha = n[:, 0] / fx                                             # n . ray = alpha * px + beta
+            alpha = n[:, 0] / fx  # n . ray = alpha * px + beta
             beta = n[:, 1] * ry + n[:, 2] - n[:, 0] * (cx + s * ry) / fx
             npx = (xr - xl + 1).clamp(min=0).long()
             row_f = torch.stack([tt[:, 9], alpha, beta + alpha * xl], 1).float()
@@ -177,8 +211,7 @@ class TorchRenderer:
         for i in range(3):
             ua, va, ub, vb = u[:, i], v[:, i], u[:, (i + 1) % 3], v[:, (i + 1) % 3]
             dv = vb - va
-            crosses = ((y >= torch.minimum(va, vb) - _EPS_PX) & (y <= torch.maximum(va, vb) + _EPS_PX)
-                       & (dv != 0))
+            crosses = (y >= torch.minimum(va, vb) - _EPS_PX) & (y <= torch.maximum(va, vb) + _EPS_PX) & (dv != 0)
             tt = ((y - va) / torch.where(dv != 0, dv, torch.ones_like(dv))).clamp(0, 1)
             x = ua + tt * (ub - ua)
             lo = torch.where(crosses, torch.minimum(lo, x), lo)
@@ -201,9 +234,11 @@ class TorchRenderer:
         e1, e2 = c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]
         n = torch.linalg.cross(e1, e2)
         nn2 = (n * n).sum(-1, keepdim=True).clamp_min(1e-300)
-        pair_tab = torch.cat([c[:, 0], torch.linalg.cross(e2, n) / nn2, torch.linalg.cross(n, e1) / nn2,
-                              _bases(ncam.reshape(-1, 3, 3))], 1).float()
-        tab = pair_tab.index_select(0, v * nF + face)                        # (N, 18)
+        pair_tab = torch.cat(
+            [c[:, 0], torch.linalg.cross(e2, n) / nn2, torch.linalg.cross(n, e1) / nn2, _bases(ncam.reshape(-1, 3, 3))],
+            1,
+        ).float()
+        tab = pair_tab.index_select(0, v * nF + face)  # (N, 18)
         fx, s, cx, fy, cy = (float(Kt[i, j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2)))
         ry = (py.float() - cy) / fy
         ray = torch.stack([(px.float() - cx - s * ry) / fx, ry, torch.ones_like(ry)], -1)

@@ -14,6 +14,7 @@ Pipeline for one Observation (all thresholds in ``BuiltinSegmenterConfig``):
 
 Missing-depth blobs (dark / shiny objects) are also proposed, with a low score.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -44,9 +45,14 @@ class EdgeLevel:
     concave_only: bool = False
 
 
-DEFAULT_LEVELS = (EdgeLevel(depth=False), EdgeLevel(), EdgeLevel(normal_deg=30.0, concave_only=True),
-                  EdgeLevel(normal_deg=30.0, concave_only=True, colour=True), EdgeLevel(normal_deg=45.0),
-                  EdgeLevel(normal_deg=25.0, colour=True))
+DEFAULT_LEVELS = (
+    EdgeLevel(depth=False),
+    EdgeLevel(),
+    EdgeLevel(normal_deg=30.0, concave_only=True),
+    EdgeLevel(normal_deg=30.0, concave_only=True, colour=True),
+    EdgeLevel(normal_deg=45.0),
+    EdgeLevel(normal_deg=25.0, colour=True),
+)
 
 
 @dataclass(frozen=True)
@@ -55,52 +61,54 @@ class BuiltinSegmenterConfig:
     sqrt(H*W / 640*480); areas are fractions of H*W; distances are metres."""
 
     seed: int = 0
-    max_depth_m: float | None = None      # ignore depth beyond this (None: keep all)
-    smooth_px: int = 5                    # box filter of depth before normal estimation
-    normal_step_px: int = 2               # central-difference half-step for normals
-    normal_compare_px: int = 3            # normals compared this far to either side
+    max_depth_m: float | None = None  # ignore depth beyond this (None: keep all)
+    smooth_px: int = 5  # box filter of depth before normal estimation
+    normal_step_px: int = 2  # central-difference half-step for normals
+    normal_compare_px: int = 3  # normals compared this far to either side
     # support planes
     max_planes: int = 2
     ransac_iters: int = 200
     ransac_samples: int = 3000
-    plane_inlier_m: float = 0.006         # |distance| counted as on the plane
-    above_plane_m: float = 0.008          # foreground when this far above the plane ...
-    band_above_m: float = 0.003           # ... or this far with a normal tilted by band_normal_deg
+    plane_inlier_m: float = 0.006  # |distance| counted as on the plane
+    above_plane_m: float = 0.008  # foreground when this far above the plane ...
+    band_above_m: float = 0.003  # ... or this far with a normal tilted by band_normal_deg
     band_normal_deg: float = 40.0
-    noise_ref_depth_m: float = 1.0        # distance thresholds grow as (z / ref)^2 beyond ref
-    min_plane_frac: float = 0.15          # plane inliers / valid pixels to accept a plane
-    max_behind_ratio: float = 1.0         # foreground pixels behind a plane / its inliers, at most
-    min_plane_border_frac: float = 0.1    # a 2nd+ plane needs this fraction of the image border
+    noise_ref_depth_m: float = 1.0  # distance thresholds grow as (z / ref)^2 beyond ref
+    min_plane_frac: float = 0.15  # plane inliers / valid pixels to accept a plane
+    max_behind_ratio: float = 1.0  # foreground pixels behind a plane / its inliers, at most
+    min_plane_border_frac: float = 0.1  # a 2nd+ plane needs this fraction of the image border
     # edges
     depth_jump_m: float = 0.01
-    depth_jump_rel: float = 0.015         # jump threshold: max(depth_jump_m, rel * depth)
+    depth_jump_rel: float = 0.015  # jump threshold: max(depth_jump_m, rel * depth)
     canny_low: float = 40.0
     canny_high: float = 120.0
     canny_blur_px: int = 5
     levels: tuple[EdgeLevel, ...] = DEFAULT_LEVELS
     # masks
-    grow_px: int = 3                      # components grow back over edge pixels by this much
-    close_px: int = 5                     # closing kernel of each mask
+    grow_px: int = 3  # components grow back over edge pixels by this much
+    close_px: int = 5  # closing kernel of each mask
     min_area_frac: float = 0.0005
     max_area_frac: float = 0.5
     dedup_iou: float = 0.9
     max_proposals: int = 60
-    hole_proposals: bool = True           # propose missing-depth blobs and merge them at level 0
-    hole_score: float = 0.25              # score cap of a missing-depth blob
+    hole_proposals: bool = True  # propose missing-depth blobs and merge them at level 0
+    hole_score: float = 0.25  # score cap of a missing-depth blob
     # score = weighted mean of these parts (each in [0, 1])
     w_support: float = 0.4
     w_solidity: float = 0.2
     w_size: float = 0.1
     w_height: float = 0.15
     w_stability: float = 0.15
-    full_height_m: float = 0.02           # height above the plane that earns the full height score
+    full_height_m: float = 0.02  # height above the plane that earns the full height score
 
     def __post_init__(self) -> None:
         if not self.levels:
             raise InputError("BuiltinSegmenterConfig.levels is empty; give at least one EdgeLevel")
         if not 0 < self.min_area_frac < self.max_area_frac <= 1:
-            raise InputError("BuiltinSegmenterConfig needs 0 < min_area_frac < max_area_frac <= 1; "
-                             f"got {self.min_area_frac}, {self.max_area_frac}")
+            raise InputError(
+                "BuiltinSegmenterConfig needs 0 < min_area_frac < max_area_frac <= 1; "
+                f"got {self.min_area_frac}, {self.max_area_frac}"
+            )
         if self.max_proposals < 1 or not 0 < self.dedup_iou <= 1:
             raise InputError("BuiltinSegmenterConfig needs max_proposals >= 1 and 0 < dedup_iou <= 1")
 
@@ -113,7 +121,7 @@ class _Candidate:
     y0: int
     mask: np.ndarray
     area: int
-    parts: np.ndarray          # support, solidity, size, height
+    parts: np.ndarray  # support, solidity, size, height
     level: int
     levels: set = field(default_factory=set)
     score: float = 0.0
@@ -127,7 +135,7 @@ class _Candidate:
 class _Maps:
     """Per-image maps shared by all candidates."""
 
-    support: np.ndarray        # (H, W) bool: background or depth-jump pixels
+    support: np.ndarray  # (H, W) bool: background or depth-jump pixels
     height: np.ndarray | None  # (H, W) float32 m above the nearest plane (nan where invalid)
     min_area: int
     max_area: int
@@ -164,8 +172,14 @@ class BuiltinSegmenter(Segmenter):
         fg, height = self._foreground(P, depth, valid, normals, n_ok, rng)
         e_depth = ops.depth_jump_edges(depth, valid, cfg.depth_jump_m, cfg.depth_jump_rel)
         close = px(cfg.close_px) | 1
-        maps = _Maps(~fg | e_depth, height, min_area, int(cfg.max_area_frac * H * W), close // 2 + 1,
-                     cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close, close)))
+        maps = _Maps(
+            ~fg | e_depth,
+            height,
+            min_area,
+            int(cfg.max_area_frac * H * W),
+            close // 2 + 1,
+            cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (close, close)),
+        )
         holes = self._holes(valid) if cfg.hole_proposals else np.zeros_like(valid)
         cands: list[_Candidate] = []
         cache: dict = {}
@@ -192,8 +206,15 @@ class BuiltinSegmenter(Segmenter):
         cos_band = np.cos(np.radians(cfg.band_normal_deg))
         fg, height = valid.copy(), None
         for k in range(cfg.max_planes):
-            plane = ops.ransac_plane(P[:, fg].T, rng, cfg.ransac_iters, cfg.ransac_samples,
-                                     cfg.plane_inlier_m, cfg.noise_ref_depth_m, noise=noise[fg])
+            plane = ops.ransac_plane(
+                P[:, fg].T,
+                rng,
+                cfg.ransac_iters,
+                cfg.ransac_samples,
+                cfg.plane_inlier_m,
+                cfg.noise_ref_depth_m,
+                noise=noise[fg],
+            )
             if plane is None:
                 break
             dist = plane.distance_planes(P)
@@ -246,8 +267,9 @@ class BuiltinSegmenter(Segmenter):
     def _components(self, region, grow_into, cut: bool, level: int, maps: _Maps, grow: int) -> list[_Candidate]:
         """Connected components of ``region`` (4-connected when cut by edges), grown ``grow`` px
         back into ``grow_into``, cleaned and scored."""
-        n, lab, st, _ = cv2.connectedComponentsWithStats(region.astype(np.uint8), connectivity=4 if cut else 8,
-                                                         ltype=cv2.CV_32S)
+        n, lab, st, _ = cv2.connectedComponentsWithStats(
+            region.astype(np.uint8), connectivity=4 if cut else 8, ltype=cv2.CV_32S
+        )
         keep = (st[:, 4] >= maps.min_area // 2) & (st[:, 4] <= maps.max_area)
         keep[0] = False
         if not keep.any():
@@ -285,19 +307,26 @@ class BuiltinSegmenter(Segmenter):
         if not maps.min_area <= area <= maps.max_area:
             return None
         h, w = inside.shape
-        support = ops.boundary_support(inside, maps.support[y0:y0 + h, x0:x0 + w])
+        support = ops.boundary_support(inside, maps.support[y0 : y0 + h, x0 : x0 + w])
         size = np.clip(np.log(area / maps.min_area) / np.log(16.0), 0, 1)
         size *= np.clip(2.0 * (maps.max_area - area) / maps.max_area, 0, 1)
         if maps.height is None:
             hscore = 0.5
         else:
-            hv = maps.height[y0:y0 + h, x0:x0 + w][inside]
+            hv = maps.height[y0 : y0 + h, x0 : x0 + w][inside]
             hv = hv[np.isfinite(hv)]
             hscore = float(np.clip(np.percentile(hv, 90) / self.config.full_height_m, 0, 1)) if len(hv) else 0.0
         ys, xs = np.nonzero(inside.any(1))[0], np.nonzero(inside.any(0))[0]
-        tight = inside[ys[0]:ys[-1] + 1, xs[0]:xs[-1] + 1]
-        return _Candidate(x0 + int(xs[0]), y0 + int(ys[0]), tight, area,
-                          np.array([support, solidity, size, hscore], np.float64), level, {level})
+        tight = inside[ys[0] : ys[-1] + 1, xs[0] : xs[-1] + 1]
+        return _Candidate(
+            x0 + int(xs[0]),
+            y0 + int(ys[0]),
+            tight,
+            area,
+            np.array([support, solidity, size, hscore], np.float64),
+            level,
+            {level},
+        )
 
     # ------------------------------------------------------------------ selection
     def _dedup(self, cands: list[_Candidate]) -> list[_Candidate]:
@@ -353,7 +382,10 @@ class BuiltinSegmenter(Segmenter):
         return Proposals(masks, boxes, np.clip(scores[order], 0, 1).astype(np.float32))
 
 
-@register_segmenter("builtin", config=BuiltinSegmenterConfig,
-                    summary="RGB-D proposals: support planes, depth/normal/colour edges (no weights)")
+@register_segmenter(
+    "builtin",
+    config=BuiltinSegmenterConfig,
+    summary="RGB-D proposals: support planes, depth/normal/colour edges (no weights)",
+)
 def _build(context: StageContext, variant: str | None, config: BuiltinSegmenterConfig) -> BuiltinSegmenter:
     return BuiltinSegmenter(config)

@@ -3,6 +3,7 @@
 Depth is (H, W) float32 metres with 0 = missing; K is the OpenCV (3, 3) intrinsic matrix.
 Everything is vectorised numpy / OpenCV and runs on one CPU core.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -11,9 +12,19 @@ import cv2
 import numpy as np
 
 __all__ = [
-    "Plane", "valid_depth", "smooth_depth", "backproject_planes", "estimate_normals", "ransac_plane",
-    "depth_noise_scale", "depth_jump_edges", "normal_edges", "colour_edges", "close_and_fill",
-    "boundary_support", "crop_iou",
+    "Plane",
+    "valid_depth",
+    "smooth_depth",
+    "backproject_planes",
+    "estimate_normals",
+    "ransac_plane",
+    "depth_noise_scale",
+    "depth_jump_edges",
+    "normal_edges",
+    "colour_edges",
+    "close_and_fill",
+    "boundary_support",
+    "crop_iou",
 ]
 
 
@@ -79,14 +90,16 @@ def _shift_ok(ok: np.ndarray, step: int) -> np.ndarray:
 def backproject_planes(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Depth (H, W) m to channel-first camera points (3, H, W) float32 (fast per-channel maths)."""
     from ..geometry.camera import normalized_coordinates
+
     H, W = depth.shape
     z = depth.astype(np.float32)
     u, v = normalized_coordinates(K, H, W, dtype=np.float32)
     return np.stack([z * u[None, :], z * v[:, None], z])
 
 
-def estimate_normals(depth_s: np.ndarray, K: np.ndarray, step: int,
-                     points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def estimate_normals(
+    depth_s: np.ndarray, K: np.ndarray, step: int, points: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals, channel-first (3, H, W) float32 pointing towards the camera, and (H, W) validity.
 
     Central differences of the back-projected (smoothed) depth ``step`` pixels each way;
@@ -95,8 +108,8 @@ def estimate_normals(depth_s: np.ndarray, K: np.ndarray, step: int,
     P = backproject_planes(depth_s, K) if points is None else points
     du = np.zeros_like(P)
     dv = np.zeros_like(P)
-    du[:, :, step:-step] = P[:, :, 2 * step:] - P[:, :, :-2 * step]
-    dv[:, step:-step, :] = P[:, 2 * step:, :] - P[:, :-2 * step, :]
+    du[:, :, step:-step] = P[:, :, 2 * step :] - P[:, :, : -2 * step]
+    dv[:, step:-step, :] = P[:, 2 * step :, :] - P[:, : -2 * step, :]
     # dv x du points towards the camera for a surface seen from the front
     n = np.stack([dv[1] * du[2] - dv[2] * du[1], dv[2] * du[0] - dv[0] * du[2], dv[0] * du[1] - dv[1] * du[0]])
     norm = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
@@ -114,9 +127,16 @@ def _fit_lsq(points: np.ndarray) -> tuple[np.ndarray, float]:
     return n, float(-n @ c)
 
 
-def ransac_plane(points: np.ndarray, rng: np.random.Generator, n_iter: int, n_samples: int,
-                 inlier_m: float, ref_depth: float, refine_max: int = 20000,
-                 noise: np.ndarray | None = None) -> Plane | None:
+def ransac_plane(
+    points: np.ndarray,
+    rng: np.random.Generator,
+    n_iter: int,
+    n_samples: int,
+    inlier_m: float,
+    ref_depth: float,
+    refine_max: int = 20000,
+    noise: np.ndarray | None = None,
+) -> Plane | None:
     """Dominant plane of camera points (M, 3) m by RANSAC + least-squares refinement.
 
     A point is an inlier when its distance is below ``inlier_m * depth_noise_scale(z)``; ``noise``
@@ -180,8 +200,9 @@ def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def normal_edges(normals: np.ndarray, ok: np.ndarray, max_deg: float, step: int,
-                 points: np.ndarray | None = None) -> np.ndarray:
+def normal_edges(
+    normals: np.ndarray, ok: np.ndarray, max_deg: float, step: int, points: np.ndarray | None = None
+) -> np.ndarray:
     """(H, W) bool: pixels whose normals (3, H, W) ``step`` px to either side (u or v) differ by
     more than max_deg.
 
@@ -253,6 +274,8 @@ def crop_iou(box_a, mask_a: np.ndarray, box_b, mask_b: np.ndarray) -> float:
     x1, y1 = min(box_a[2], box_b[2]), min(box_a[3], box_b[3])
     inter = 0
     if x0 < x1 and y0 < y1:
-        inter = int((mask_a[y0 - ay0:y1 - ay0, x0 - ax0:x1 - ax0] & mask_b[y0 - by0:y1 - by0, x0 - bx0:x1 - bx0]).sum())
+        inter = int(
+            (mask_a[y0 - ay0 : y1 - ay0, x0 - ax0 : x1 - ax0] & mask_b[y0 - by0 : y1 - by0, x0 - bx0 : x1 - bx0]).sum()
+        )
     union = int(mask_a.sum()) + int(mask_b.sum()) - inter
     return inter / union if union > 0 else 0.0

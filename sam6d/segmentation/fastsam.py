@@ -26,6 +26,7 @@ so it never goes online (no update check, no analytics, no asset downloads) and 
 packages. The process-wide thread settings ultralytics changes (``OMP_NUM_THREADS``, OpenCV's and
 torch's thread counts) are put back after its import and after every prediction.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -43,25 +44,25 @@ from ..types import Observation, Proposals
 __all__ = ["FastSamConfig", "FastSamSegmenter", "unletterbox_masks", "EXTRA"]
 
 EXTRA = "fastsam"
-_MODELS = ("fastsam-x", "fastsam-s")   # lower-cased config model names = their weights registry names
+_MODELS = ("fastsam-x", "fastsam-s")  # lower-cased config model names = their weights registry names
 
 
 @dataclass(frozen=True)
 class FastSamConfig:
     """Settings of :class:`FastSamSegmenter` (defaults: SAM-6D's ``fast_sam.yaml``, conf as configured)."""
 
-    model: str = "FastSAM-x"              # "FastSAM-x" (YOLOv8x-seg) | "FastSAM-s" (YOLOv8s-seg)
-    weights: str | None = None            # checkpoint path; None = the model's file in the weights directory
-    weights_dir: str | None = None        # see sam6d.weights.weights_dir
-    imgsz: int = 640                      # long side of the network input (SAM-6D: 640; FastSAM demo: 1024)
-    iou: float = 0.9                      # NMS IoU threshold
-    conf: float = 0.05                    # confidence threshold (official code: hard-coded 0.25)
-    max_det: int = 200                    # at most this many proposals
-    retina_masks: bool = False            # True: ultralytics builds masks at full resolution (slower)
-    precision: str = "float32"            # autocast dtype of the network: float32 | bfloat16 | float16
-    device: str | None = None             # None = "cpu"
-    official_channel_swap: bool = False   # True: feed RGB where ultralytics expects BGR, as the official code
-    mask_chunk: int = 32                  # masks resized to full size per step (bounds the float buffer)
+    model: str = "FastSAM-x"  # "FastSAM-x" (YOLOv8x-seg) | "FastSAM-s" (YOLOv8s-seg)
+    weights: str | None = None  # checkpoint path; None = the model's file in the weights directory
+    weights_dir: str | None = None  # see sam6d.weights.weights_dir
+    imgsz: int = 640  # long side of the network input (SAM-6D: 640; FastSAM demo: 1024)
+    iou: float = 0.9  # NMS IoU threshold
+    conf: float = 0.05  # confidence threshold (official code: hard-coded 0.25)
+    max_det: int = 200  # at most this many proposals
+    retina_masks: bool = False  # True: ultralytics builds masks at full resolution (slower)
+    precision: str = "float32"  # autocast dtype of the network: float32 | bfloat16 | float16
+    device: str | None = None  # None = "cpu"
+    official_channel_swap: bool = False  # True: feed RGB where ultralytics expects BGR, as the official code
+    mask_chunk: int = 32  # masks resized to full size per step (bounds the float buffer)
 
     def __post_init__(self) -> None:
         if self.model.lower() not in _MODELS:
@@ -103,8 +104,9 @@ def _import_ultralytics():
         with _keep_thread_settings():
             import ultralytics
     except ImportError as e:
-        raise InputError(f"the FastSAM segmenter needs ultralytics ({e}); install it with "
-                         f"`pip install sam6d[{EXTRA}]`") from None
+        raise InputError(
+            f"the FastSAM segmenter needs ultralytics ({e}); install it with `pip install sam6d[{EXTRA}]`"
+        ) from None
     return ultralytics
 
 
@@ -121,7 +123,7 @@ def unletterbox_masks(masks, height: int, width: int, chunk: int = 32):
     import torch.nn.functional as F
 
     n, h, w = masks.shape
-    if (h, w) == (height, width):    # gain 1, no padding: nothing to cut or resize
+    if (h, w) == (height, width):  # gain 1, no padding: nothing to cut or resize
         return masks >= 0.5
     out = torch.zeros((n, height, width), dtype=torch.bool, device=masks.device)
     if n == 0:
@@ -129,12 +131,12 @@ def unletterbox_masks(masks, height: int, width: int, chunk: int = 32):
     gain = min(h / height, w / width)
     new_h, new_w = max(round(height * gain), 1), max(round(width * gain), 1)
     top, left = round((h - new_h) / 2 - 0.1), round((w - new_w) / 2 - 0.1)
-    content = masks[:, top:top + new_h, left:left + new_w]
+    content = masks[:, top : top + new_h, left : left + new_w]
     for i in range(0, n, chunk):
-        part = content[i:i + chunk, None].float()
+        part = content[i : i + chunk, None].float()
         if part.shape[-2:] != (height, width):
             part = F.interpolate(part, size=(height, width), mode="bilinear", align_corners=False)
-        out[i:i + chunk] = part[:, 0] >= 0.5
+        out[i : i + chunk] = part[:, 0] >= 0.5
     return out
 
 
@@ -158,14 +160,18 @@ class FastSamSegmenter(Segmenter):
         ultralytics = _import_ultralytics()
         try:
             self.model = ultralytics.YOLO(str(self.weights), task="segment")
-        except Exception as e:   # unpickling errors, wrong file type, ...
-            raise InputError(f"cannot load FastSAM checkpoint '{self.weights}': {type(e).__name__}: {e}. "
-                             "Expected an ultralytics YOLOv8-seg checkpoint such as FastSAM-x.pt") from e
+        except Exception as e:  # unpickling errors, wrong file type, ...
+            raise InputError(
+                f"cannot load FastSAM checkpoint '{self.weights}': {type(e).__name__}: {e}. "
+                "Expected an ultralytics YOLOv8-seg checkpoint such as FastSAM-x.pt"
+            ) from e
         if getattr(self.model, "task", None) != "segment":
-            raise InputError(f"'{self.weights}' holds an ultralytics '{self.model.task}' model; FastSAM needs a "
-                             "segmentation model (YOLOv8-seg)")
+            raise InputError(
+                f"'{self.weights}' holds an ultralytics '{self.model.task}' model; FastSAM needs a "
+                "segmentation model (YOLOv8-seg)"
+            )
         self.model.model.to(self.device).eval()
-        self.predict(np.zeros((64, 64, 3), np.uint8))   # set up ultralytics' predictor (fuses Conv+BN) now
+        self.predict(np.zeros((64, 64, 3), np.uint8))  # set up ultralytics' predictor (fuses Conv+BN) now
 
     @staticmethod
     def _resolve_weights(config: FastSamConfig) -> Path:
@@ -181,9 +187,18 @@ class FastSamSegmenter(Segmenter):
         cfg = self.config
         image = rgb if cfg.official_channel_swap else rgb[..., ::-1]
         with autocast(self.device.type, cfg.precision), _keep_thread_settings():
-            results = self.model.predict(np.ascontiguousarray(image), imgsz=cfg.imgsz, conf=cfg.conf, iou=cfg.iou,
-                                         max_det=cfg.max_det, retina_masks=cfg.retina_masks,
-                                         device=str(self.device), verbose=False, save=False, stream=False)
+            results = self.model.predict(
+                np.ascontiguousarray(image),
+                imgsz=cfg.imgsz,
+                conf=cfg.conf,
+                iou=cfg.iou,
+                max_det=cfg.max_det,
+                retina_masks=cfg.retina_masks,
+                device=str(self.device),
+                verbose=False,
+                save=False,
+                stream=False,
+            )
         return results[0]
 
     def __call__(self, observation: Observation) -> Proposals:
@@ -206,13 +221,25 @@ class FastSamSegmenter(Segmenter):
             masks, boxes, scores = masks[keep], boxes[keep], scores[keep]
         if len(scores) == 0:
             return Proposals.empty(H, W)
-        return Proposals(masks.cpu().numpy(), boxes.cpu().numpy().astype(np.float32),
-                         scores.cpu().numpy().astype(np.float32))
+        return Proposals(
+            masks.cpu().numpy(), boxes.cpu().numpy().astype(np.float32), scores.cpu().numpy().astype(np.float32)
+        )
 
 
-@register_segmenter("fastsam", variants=("x", "s"), config=FastSamConfig,
-                    requires="sam6d[fastsam] + FastSAM checkpoint",
-                    summary="FastSAM (ultralytics YOLOv8-seg) proposals with the official settings")
+@register_segmenter(
+    "fastsam",
+    variants=("x", "s"),
+    config=FastSamConfig,
+    requires="sam6d[fastsam] + FastSAM checkpoint",
+    summary="FastSAM (ultralytics YOLOv8-seg) proposals with the official settings",
+)
 def _build(context: StageContext, variant: str | None, config: FastSamConfig) -> FastSamSegmenter:
-    return FastSamSegmenter(replace(config, model=f"FastSAM-{variant}", weights_dir=context.weights_dir,
-                                    precision=context.precision, device=context.device))
+    return FastSamSegmenter(
+        replace(
+            config,
+            model=f"FastSAM-{variant}",
+            weights_dir=context.weights_dir,
+            precision=context.precision,
+            device=context.device,
+        )
+    )

@@ -28,6 +28,7 @@ use 0.85 (``SamSegmenterConfig(stability_score_thresh=0.85)``), which keeps more
 ``precision="bfloat16"`` (or ``"float16"``) runs the image encoder, which is nearly all of the
 time, under autocast; the prompt encoder, mask decoder and the AMG's thresholds stay float32.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -54,8 +55,9 @@ def _import_segment_anything():
     try:
         from segment_anything import SamAutomaticMaskGenerator, sam_model_registry
     except ImportError as e:  # segment_anything itself, or torchvision which its AMG imports
-        raise InputError(f"the SAM segmenter needs the 'segment-anything' package ({e}); "
-                         f"install it with `{_INSTALL}`") from e
+        raise InputError(
+            f"the SAM segmenter needs the 'segment-anything' package ({e}); install it with `{_INSTALL}`"
+        ) from e
     return sam_model_registry, SamAutomaticMaskGenerator
 
 
@@ -63,46 +65,51 @@ def _import_segment_anything():
 class SamSegmenterConfig:
     """SAM model, checkpoint and the official AMG settings (Official: ISM/configs/model/segmentor_model/sam.yaml)."""
 
-    model_type: str = "vit_h"                 # "vit_h" (official ISM) | "vit_l" | "vit_b"
-    weights: str | Path | None = None         # checkpoint file; None: registry "sam-vit-*" in weights_dir
+    model_type: str = "vit_h"  # "vit_h" (official ISM) | "vit_l" | "vit_b"
+    weights: str | Path | None = None  # checkpoint file; None: registry "sam-vit-*" in weights_dir
     weights_dir: str | Path | None = None
     # AMG (SamAutomaticMaskGenerator arguments), official ISM values
     points_per_side: int = 32
     points_per_batch: int = 64
     pred_iou_thresh: float = 0.88
-    stability_score_thresh: float = 0.97      # official custom demo; 0.85 in the paper / BOP runs
+    stability_score_thresh: float = 0.97  # official custom demo; 0.85 in the paper / BOP runs
     stability_score_offset: float = 1.0
     box_nms_thresh: float = 0.7
     crop_n_layers: int = 0
     crop_nms_thresh: float = 0.7
-    crop_overlap_ratio: float = 512 / 1500    # yaml leaves it empty; unused with crop_n_layers=0
+    crop_overlap_ratio: float = 512 / 1500  # yaml leaves it empty; unused with crop_n_layers=0
     crop_n_points_downscale_factor: int = 1
-    min_mask_region_area: int = 0             # AMG hole/island cleanup (off, as official)
+    min_mask_region_area: int = 0  # AMG hole/island cleanup (off, as official)
     # sam6d
-    resize_width: int | None = 640            # SAM input width (None: the observation as is)
-    min_mask_area: int = 4                    # drop masks with fewer full-size pixels
-    score: str = "predicted_iou"              # or "stability_score"
-    precision: str = "float32"                # "bfloat16" | "float16": autocast of the image encoder
+    resize_width: int | None = 640  # SAM input width (None: the observation as is)
+    min_mask_area: int = 4  # drop masks with fewer full-size pixels
+    score: str = "predicted_iou"  # or "stability_score"
+    precision: str = "float32"  # "bfloat16" | "float16": autocast of the image encoder
     device: str = "cpu"
 
     def __post_init__(self) -> None:
         if self.model_type not in MODEL_TYPES:
-            raise InputError(f"SamSegmenterConfig.model_type must be one of {', '.join(MODEL_TYPES)}; "
-                             f"got {self.model_type!r}")
+            raise InputError(
+                f"SamSegmenterConfig.model_type must be one of {', '.join(MODEL_TYPES)}; got {self.model_type!r}"
+            )
         check_precision(self.precision, "SamSegmenterConfig.precision")
         if self.score not in ("predicted_iou", "stability_score"):
-            raise InputError(f"SamSegmenterConfig.score must be 'predicted_iou' or 'stability_score'; "
-                             f"got {self.score!r}")
+            raise InputError(
+                f"SamSegmenterConfig.score must be 'predicted_iou' or 'stability_score'; got {self.score!r}"
+            )
         if self.points_per_side < 1 or self.points_per_batch < 1:
-            raise InputError("SamSegmenterConfig needs points_per_side >= 1 and points_per_batch >= 1; "
-                             f"got {self.points_per_side}, {self.points_per_batch}")
+            raise InputError(
+                "SamSegmenterConfig needs points_per_side >= 1 and points_per_batch >= 1; "
+                f"got {self.points_per_side}, {self.points_per_batch}"
+            )
         for f in ("pred_iou_thresh", "stability_score_thresh", "box_nms_thresh", "crop_nms_thresh"):
             v = getattr(self, f)
             if not 0.0 <= v <= 1.0:
                 raise InputError(f"SamSegmenterConfig.{f} must be in [0, 1]; got {v}")
         if self.crop_n_layers < 0 or self.min_mask_region_area < 0 or self.min_mask_area < 1:
-            raise InputError("SamSegmenterConfig needs crop_n_layers >= 0, min_mask_region_area >= 0 and "
-                             "min_mask_area >= 1")
+            raise InputError(
+                "SamSegmenterConfig needs crop_n_layers >= 0, min_mask_region_area >= 0 and min_mask_area >= 1"
+            )
         if self.resize_width is not None and self.resize_width < 16:
             raise InputError(f"SamSegmenterConfig.resize_width must be >= 16 or None; got {self.resize_width}")
 
@@ -125,8 +132,10 @@ def check_sam_state_dict(expected: dict, state_dict, model_type: str, source: st
     ``expected`` maps key -> shape (the model's state_dict), ``state_dict`` is what the file holds.
     """
     if not isinstance(state_dict, dict):
-        raise InputError(f"SAM {source} holds a {type(state_dict).__name__}, not a state_dict; the official "
-                         "sam_vit_*.pth files are raw state_dicts")
+        raise InputError(
+            f"SAM {source} holds a {type(state_dict).__name__}, not a state_dict; the official "
+            "sam_vit_*.pth files are raw state_dicts"
+        )
     report = compare_state_dict(expected, state_dict)
     if report.ok:
         return
@@ -144,6 +153,7 @@ def _pixel_stats() -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Sam's non-persistent buffers (not in the checkpoint, build_sam.py): ImageNet mean and std in
     0..255, i.e. 255 x ``IMAGENET_MEAN`` / ``IMAGENET_STD`` (equal to SAM's constants in float32)."""
     from ..description.crops import IMAGENET_MEAN, IMAGENET_STD
+
     return tuple(255 * v for v in IMAGENET_MEAN), tuple(255 * v for v in IMAGENET_STD)
 
 
@@ -163,16 +173,19 @@ def load_sam(model_type: str, path: str | Path, device="cpu"):
     state_dict = read_checkpoint(path, "SAM")
     with torch.device("meta"):
         model = sam_model_registry[model_type](checkpoint=None)
-    check_sam_state_dict({k: v.shape for k, v in model.state_dict().items()}, state_dict, model_type,
-                         f"checkpoint '{path}'")
+    check_sam_state_dict(
+        {k: v.shape for k, v in model.state_dict().items()}, state_dict, model_type, f"checkpoint '{path}'"
+    )
     model.load_state_dict(state_dict, strict=True, assign=True)
     mean, std = _pixel_stats()
     model.register_buffer("pixel_mean", torch.tensor(mean).view(-1, 1, 1), persistent=False)
     model.register_buffer("pixel_std", torch.tensor(std).view(-1, 1, 1), persistent=False)
     left = [n for n, t in list(model.named_parameters()) + list(model.named_buffers()) if t.is_meta]
     if left:  # a segment-anything version with tensors the checkpoint does not carry
-        raise InputError(f"SAM {model_type}: tensors not set by the checkpoint: {name_list(left)}; this "
-                         "segment-anything version is not supported")
+        raise InputError(
+            f"SAM {model_type}: tensors not set by the checkpoint: {name_list(left)}; this "
+            "segment-anything version is not supported"
+        )
     return model.to(device=device, dtype=torch.float32).eval()
 
 
@@ -188,7 +201,7 @@ def _autocast_encoder(encoder, precision: str):
         def __init__(self):
             super().__init__()
             self.encoder = encoder
-            self.img_size = encoder.img_size   # read by Sam.preprocess and the predictor
+            self.img_size = encoder.img_size  # read by Sam.preprocess and the predictor
 
         def forward(self, x):
             with autocast(x.device.type, precision):
@@ -201,6 +214,7 @@ def _autocast_encoder(encoder, precision: str):
 def resize_for_sam(rgb: np.ndarray, width: int | None) -> np.ndarray:
     """Official ISM pre-resize: ``width`` wide, height ``int(width * H / W)``, cv2 bilinear."""
     import cv2
+
     H, W = rgb.shape[:2]
     if width is None or width == W:
         return rgb
@@ -211,6 +225,7 @@ def resize_for_sam(rgb: np.ndarray, width: int | None) -> np.ndarray:
 def masks_to_size(masks: np.ndarray, height: int, width: int) -> np.ndarray:
     """(N, h, w) bool -> (N, height, width) bool: bilinear (enlarging) or area (shrinking), then >= 0.5."""
     import cv2
+
     masks = np.asarray(masks, bool)
     n, h, w = masks.shape
     if (h, w) == (height, width):
@@ -238,19 +253,27 @@ class SamSegmenter(Segmenter):
         self.model = model
         _, SamAutomaticMaskGenerator = _import_segment_anything()
         encoder = model.image_encoder
-        if getattr(encoder, "sam6d_autocast", False):       # wrapped by an earlier segmenter
+        if getattr(encoder, "sam6d_autocast", False):  # wrapped by an earlier segmenter
             encoder = encoder.encoder
         if config.precision != "float32":
             encoder = _autocast_encoder(encoder, config.precision)
         model.image_encoder = encoder
         c = config
         self.generator = SamAutomaticMaskGenerator(
-            model, points_per_side=c.points_per_side, points_per_batch=c.points_per_batch,
-            pred_iou_thresh=c.pred_iou_thresh, stability_score_thresh=c.stability_score_thresh,
-            stability_score_offset=c.stability_score_offset, box_nms_thresh=c.box_nms_thresh,
-            crop_n_layers=c.crop_n_layers, crop_nms_thresh=c.crop_nms_thresh,
-            crop_overlap_ratio=c.crop_overlap_ratio, crop_n_points_downscale_factor=c.crop_n_points_downscale_factor,
-            min_mask_region_area=c.min_mask_region_area, output_mode="binary_mask")
+            model,
+            points_per_side=c.points_per_side,
+            points_per_batch=c.points_per_batch,
+            pred_iou_thresh=c.pred_iou_thresh,
+            stability_score_thresh=c.stability_score_thresh,
+            stability_score_offset=c.stability_score_offset,
+            box_nms_thresh=c.box_nms_thresh,
+            crop_n_layers=c.crop_n_layers,
+            crop_nms_thresh=c.crop_nms_thresh,
+            crop_overlap_ratio=c.crop_overlap_ratio,
+            crop_n_points_downscale_factor=c.crop_n_points_downscale_factor,
+            min_mask_region_area=c.min_mask_region_area,
+            output_mode="binary_mask",
+        )
 
     @property
     def device(self):
@@ -259,6 +282,7 @@ class SamSegmenter(Segmenter):
     def generate(self, rgb: np.ndarray) -> list[dict]:
         """The AMG's raw records for an (h, w, 3) uint8 RGB image (already resized)."""
         import torch
+
         with torch.inference_mode():
             return self.generator.generate(np.ascontiguousarray(rgb))
 
@@ -266,6 +290,7 @@ class SamSegmenter(Segmenter):
         """Proposals: masks (N, H, W) bool at the observation's size, boxes (N, 4) xyxy float32 with
         exclusive max, tight around the masks, scores (N,) in [0, 1], best first."""
         from ..geometry.boxes import mask_boxes
+
         cfg = self.config
         rgb = observation.rgb
         H, W = rgb.shape[:2]
@@ -283,9 +308,20 @@ class SamSegmenter(Segmenter):
         return Proposals(masks, mask_boxes(masks), scores[order].astype(np.float32))
 
 
-@register_segmenter("sam", variants=("vit-h", "vit-l", "vit-b"), config=SamSegmenterConfig,
-                    requires="sam6d[sam] + SAM checkpoint",
-                    summary="Segment Anything automatic masks with the official ISM settings")
+@register_segmenter(
+    "sam",
+    variants=("vit-h", "vit-l", "vit-b"),
+    config=SamSegmenterConfig,
+    requires="sam6d[sam] + SAM checkpoint",
+    summary="Segment Anything automatic masks with the official ISM settings",
+)
 def _build(context: StageContext, variant: str | None, config: SamSegmenterConfig) -> SamSegmenter:
-    return SamSegmenter(replace(config, model_type=str(variant).replace("-", "_"), weights_dir=context.weights_dir,
-                                precision=context.precision, device=context.device))
+    return SamSegmenter(
+        replace(
+            config,
+            model_type=str(variant).replace("-", "_"),
+            weights_dir=context.weights_dir,
+            precision=context.precision,
+            device=context.device,
+        )
+    )

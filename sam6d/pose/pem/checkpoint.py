@@ -9,6 +9,7 @@ older or re-saved copies may be `{'state_dict': ...}`, a raw state_dict, or carr
 `module.` prefix. All of them are accepted. Keys must match the model 1:1 except the unused
 `…rgb_net.vit.head.*` and BatchNorm `num_batches_tracked` counters.
 """
+
 from __future__ import annotations
 
 import math
@@ -29,9 +30,11 @@ from ...state_dict import StateDictReport, compare_state_dict
 if TYPE_CHECKING:
     from .model import PemConfig, PoseEstimationModel
 
-PEM_CHECKPOINT_SOURCE = ("sam-6d-pem-base.pth is published on Google Drive, id 1joW9IvwsaRJYxoUmGo68dBVg-HcFNyI7 "
-                         "(`gdown 1joW9IvwsaRJYxoUmGo68dBVg-HcFNyI7`, or the official SAM-6D repository's "
-                         "Pose_Estimation_Model/download_sam6d-pem.py)")
+PEM_CHECKPOINT_SOURCE = (
+    "sam-6d-pem-base.pth is published on Google Drive, id 1joW9IvwsaRJYxoUmGo68dBVg-HcFNyI7 "
+    "(`gdown 1joW9IvwsaRJYxoUmGo68dBVg-HcFNyI7`, or the official SAM-6D repository's "
+    "Pose_Estimation_Model/download_sam6d-pem.py)"
+)
 MAE_URL = "https://dl.fbaipublicfiles.com/mae/pretrain/mae_pretrain_vit_base.pth"
 _HEAD_KEYS = ("rgb_net.vit.head.weight", "rgb_net.vit.head.bias")
 
@@ -53,7 +56,7 @@ def official_state_dict(obj: Any) -> dict[str, torch.Tensor]:
         obj = obj.state_dict()
     if not isinstance(obj, Mapping):
         raise InputError(f"expected a checkpoint dict or state_dict, got {type(obj).__name__}")
-    return {(k[len("module."):] if k.startswith("module.") else k): v for k, v in obj.items()}
+    return {(k[len("module.") :] if k.startswith("module.") else k): v for k, v in obj.items()}
 
 
 def check_state_dict(model: nn.Module, state: Mapping[str, Any]) -> StateDictReport:
@@ -64,8 +67,11 @@ def check_state_dict(model: nn.Module, state: Mapping[str, Any]) -> StateDictRep
 def _load_matching(model: nn.Module, state: Mapping[str, Any]) -> None:
     """Copy every key of `state` whose name and shape match the model (others were checked before)."""
     own = model.state_dict()
-    use = {k: v for k, v in state.items()
-           if k in own and isinstance(v, torch.Tensor) and tuple(v.shape) == tuple(own[k].shape)}
+    use = {
+        k: v
+        for k, v in state.items()
+        if k in own and isinstance(v, torch.Tensor) and tuple(v.shape) == tuple(own[k].shape)
+    }
     model.load_state_dict(use, strict=False)
 
 
@@ -74,10 +80,14 @@ def _torch_load(path: Path) -> Any:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
-        warnings.warn(f"{path} holds pickled non-tensor objects (e.g. gorilla training metadata), so "
-                      "torch.load(weights_only=True) refused it; loading it with weights_only=False, which "
-                      "runs arbitrary pickled code. Only do this for files from a trusted source; "
-                      "re-save just the state_dict to avoid it.", UserWarning, stacklevel=4)
+        warnings.warn(
+            f"{path} holds pickled non-tensor objects (e.g. gorilla training metadata), so "
+            "torch.load(weights_only=True) refused it; loading it with weights_only=False, which "
+            "runs arbitrary pickled code. Only do this for files from a trusted source; "
+            "re-save just the state_dict to avoid it.",
+            UserWarning,
+            stacklevel=4,
+        )
     except Exception as exc:  # corrupt / truncated file
         raise InputError(f"cannot read checkpoint {path}: {exc}") from exc
     try:
@@ -96,9 +106,11 @@ def _resolve(path_or_state: Any, what: str, where: str) -> tuple[Any, str]:
     return path_or_state, f"the in-memory {what}"
 
 
-def load_pem_checkpoint(path_or_state: str | os.PathLike | Mapping[str, Any],
-                        model: PoseEstimationModel | None = None,
-                        config: PemConfig | Mapping[str, Any] | None = None) -> PoseEstimationModel:
+def load_pem_checkpoint(
+    path_or_state: str | os.PathLike | Mapping[str, Any],
+    model: PoseEstimationModel | None = None,
+    config: PemConfig | Mapping[str, Any] | None = None,
+) -> PoseEstimationModel:
     """Load the official PEM weights into `model` (built from `config`, default: the released model).
 
     path_or_state: a `.pth` path or an already loaded checkpoint / state_dict. `config` is a
@@ -111,6 +123,7 @@ def load_pem_checkpoint(path_or_state: str | os.PathLike | Mapping[str, Any],
     built = model is None
     if built:
         from .model import PemConfig, build_pem
+
         if config is None:
             config = PemConfig()
         elif isinstance(config, Mapping):
@@ -120,8 +133,10 @@ def load_pem_checkpoint(path_or_state: str | os.PathLike | Mapping[str, Any],
     assert model is not None
     report = check_state_dict(model, state)
     if not report.ok:
-        raise InputError(f"{source} does not match the PEM model: {report.summary()}. Use the released "
-                         "sam-6d-pem-base.pth with the default config, or pass the config it was trained with.")
+        raise InputError(
+            f"{source} does not match the PEM model: {report.summary()}. Use the released "
+            "sam-6d-pem-base.pth with the default config, or pass the config it was trained with."
+        )
     if not built:
         _load_matching(model, state)
         return model
@@ -174,7 +189,7 @@ def load_mae_weights(encoder: nn.Module, path: Any) -> StateDictReport:
     """
     obj, source = _resolve(path, "MAE checkpoint", f"download it from {MAE_URL}")
     state = official_state_dict(obj)
-    vit: Any = _find_vit(encoder)      # a timm VisionTransformer
+    vit: Any = _find_vit(encoder)  # a timm VisionTransformer
     own = vit.state_dict()
     for key in ("head.weight", "head.bias"):
         if key in state and key in own and tuple(state[key].shape) != tuple(own[key].shape):
@@ -184,7 +199,8 @@ def load_mae_weights(encoder: nn.Module, path: Any) -> StateDictReport:
         state["pos_embed"] = resize_pos_embed(pe, tuple(vit.patch_embed.grid_size), vit.num_prefix_tokens)
     report = check_state_dict(vit, state)
     if report.mismatched or report.matched == 0:
-        raise InputError(f"{source} does not fit the PEM ViT: {report.summary()}. Expected MAE "
-                         f"ViT-B/16 weights ({MAE_URL}).")
+        raise InputError(
+            f"{source} does not fit the PEM ViT: {report.summary()}. Expected MAE ViT-B/16 weights ({MAE_URL})."
+        )
     _load_matching(vit, state)
     return report

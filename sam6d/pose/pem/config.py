@@ -1,5 +1,6 @@
 """Architecture and inference constants of the PEM (Official: PEM/config/base.yaml, plus constants
 in the code of PEM/model/ and PEM/utils/model_utils.py)."""
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -9,7 +10,7 @@ from typing import Any
 from ...errors import InputError
 from .feature_extraction import level_indices
 
-_VIT_TYPES = {"vit_base": (12, 12), "vit_large": (24, 16)}   # depth, heads
+_VIT_TYPES = {"vit_base": (12, 12), "vit_large": (24, 16)}  # depth, heads
 
 
 @dataclass(frozen=True)
@@ -24,9 +25,9 @@ class PemConfig:
     patch_size: int = 16
     img_size: int = 224
     use_pyramid_feat: bool = True
-    feat_dim: int = 256           # ViT output = in_proj input
-    hidden_dim: int = 256         # transformers and geometric embedding
-    out_dim: int = 256            # out_proj (matching features)
+    feat_dim: int = 256  # ViT output = in_proj input
+    hidden_dim: int = 256  # transformers and geometric embedding
+    out_dim: int = 256  # out_proj (matching features)
     num_heads: int = 4
     sigma_d: float = 0.2
     sigma_a: float = 15.0
@@ -66,31 +67,54 @@ class PemConfig:
                 raise InputError(f"{name}_point_matching: only sim_type 'cosine' with normalize_feat is supported")
         if fe.get("up_type", "linear") != "linear":
             raise InputError(f"feature_extraction.up_type {fe.get('up_type')!r} is not supported; use 'linear'")
-        dims = {"feat_dim": {fe["out_dim"], cp["input_dim"], fp["input_dim"]},
-                "hidden_dim": {ge["hidden_dim"], cp["hidden_dim"], fp["hidden_dim"]},
-                "out_dim": {cp["out_dim"], fp["out_dim"]}}
+        dims = {
+            "feat_dim": {fe["out_dim"], cp["input_dim"], fp["input_dim"]},
+            "hidden_dim": {ge["hidden_dim"], cp["hidden_dim"], fp["hidden_dim"]},
+            "out_dim": {cp["out_dim"], fp["out_dim"]},
+        }
         for name, vals in dims.items():
             if len(vals) != 1:
                 raise InputError(f"official config has inconsistent {name} values {sorted(vals)}; they must agree")
         depth, heads = _VIT_TYPES[vit_type]
         depth, heads = vo.get("depth", depth), vo.get("num_heads", heads)
         if "collected_block_indices" in vo and list(vo["collected_block_indices"]) != level_indices(depth):
-            raise InputError(f"vit_overrides.collected_block_indices {vo['collected_block_indices']} differ from "
-                             f"the official level rule {level_indices(depth)}")
+            raise InputError(
+                f"vit_overrides.collected_block_indices {vo['collected_block_indices']} differ from "
+                f"the official level rule {level_indices(depth)}"
+            )
         kw = dict(
-            coarse_npoint=m.get("coarse_npoint", 196), fine_npoint=m.get("fine_npoint", 2048),
-            vit_depth=depth, vit_heads=heads, vit_embed_dim=vo.get("embed_dim", fe["embed_dim"]),
-            patch_size=vo.get("patch_size", 16), img_size=vo.get("img_size", 224),
-            use_pyramid_feat=fe.get("use_pyramid_feat", True), feat_dim=fe["out_dim"],
-            hidden_dim=ge["hidden_dim"], out_dim=cp["out_dim"],
-            sigma_d=ge["sigma_d"], sigma_a=ge["sigma_a"], angle_k=ge["angle_k"],
-            reduction_a=ge.get("reduction_a", "max"), coarse_nblock=cp["nblock"], coarse_temp=cp["temp"],
-            n_proposal1=cp.get("nproposal1", 6000), n_proposal2=cp.get("nproposal2", 300),
-            fine_nblock=fp["nblock"], fine_temp=fp["temp"], pe_radius1=fp["pe_radius1"],
-            pe_radius2=fp["pe_radius2"], focusing_factor=fp["focusing_factor"])
+            coarse_npoint=m.get("coarse_npoint", 196),
+            fine_npoint=m.get("fine_npoint", 2048),
+            vit_depth=depth,
+            vit_heads=heads,
+            vit_embed_dim=vo.get("embed_dim", fe["embed_dim"]),
+            patch_size=vo.get("patch_size", 16),
+            img_size=vo.get("img_size", 224),
+            use_pyramid_feat=fe.get("use_pyramid_feat", True),
+            feat_dim=fe["out_dim"],
+            hidden_dim=ge["hidden_dim"],
+            out_dim=cp["out_dim"],
+            sigma_d=ge["sigma_d"],
+            sigma_a=ge["sigma_a"],
+            angle_k=ge["angle_k"],
+            reduction_a=ge.get("reduction_a", "max"),
+            coarse_nblock=cp["nblock"],
+            coarse_temp=cp["temp"],
+            n_proposal1=cp.get("nproposal1", 6000),
+            n_proposal2=cp.get("nproposal2", 300),
+            fine_nblock=fp["nblock"],
+            fine_temp=fp["temp"],
+            pe_radius1=fp["pe_radius1"],
+            pe_radius2=fp["pe_radius2"],
+            focusing_factor=fp["focusing_factor"],
+        )
         consts = cfg.get("fixed_code_constants", {}) or {}
-        for src, dst in (("attention_heads_coarse_fine", "num_heads"), ("pe_nsample1", "pe_nsample1"),
-                         ("pe_nsample2", "pe_nsample2"), ("fine_score_dis_thres", "fine_dist_thresh")):
+        for src, dst in (
+            ("attention_heads_coarse_fine", "num_heads"),
+            ("pe_nsample1", "pe_nsample1"),
+            ("pe_nsample2", "pe_nsample2"),
+            ("fine_score_dis_thres", "fine_dist_thresh"),
+        ):
             if src in consts:
                 kw[dst] = consts[src]
         if "bg_point" in consts:

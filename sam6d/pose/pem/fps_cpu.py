@@ -8,12 +8,13 @@ from the new centre than their farthest point's running distance: no distance in
 shrink. The distances it does compute use the reference's float32 operations in the reference's
 order, and ties go to the lowest original index, so the indices are identical (tested).
 """
+
 from __future__ import annotations
 
 import numpy as np
 
-_BLOCK = 512          # points per block
-_MORTON_BITS = 10     # grid resolution per axis for the Morton order
+_BLOCK = 512  # points per block
+_MORTON_BITS = 10  # grid resolution per axis for the Morton order
 # A block is skipped when its box lower bound exceeds its largest running distance; the bound is
 # shrunk by this factor first so that float rounding of the bound can never skip a needed update.
 _BOUND_SAFETY = 1.0 - 1e-5
@@ -22,7 +23,7 @@ _BOUND_SAFETY = 1.0 - 1e-5
 def _morton_order(pts: np.ndarray) -> np.ndarray:
     """Indices sorting pts (N, 3) along a 3-D Z-order curve (spatially compact runs)."""
     lo, hi = pts.min(0), pts.max(0)
-    scale = (2 ** _MORTON_BITS - 1) / np.maximum(hi - lo, 1e-30)
+    scale = (2**_MORTON_BITS - 1) / np.maximum(hi - lo, 1e-30)
     q = ((pts - lo) * scale).astype(np.uint64)
     code = np.zeros(len(pts), dtype=np.uint64)
     for bit in range(_MORTON_BITS):
@@ -42,11 +43,11 @@ def furthest_point_sample_blocked(pts: np.ndarray, npoint: int) -> np.ndarray:
     nblocks = -(-n // _BLOCK)
     pad = nblocks * _BLOCK - n
     padded = np.concatenate([order, np.repeat(order[-1:], pad)]).reshape(nblocks, _BLOCK)
-    coords = np.ascontiguousarray(pts[padded].transpose(0, 2, 1))        # (B, 3, S) planes per block
-    lo, hi = coords.min(2), coords.max(2)                                 # (B, 3) boxes
+    coords = np.ascontiguousarray(pts[padded].transpose(0, 2, 1))  # (B, 3, S) planes per block
+    lo, hi = coords.min(2), coords.max(2)  # (B, 3) boxes
     temp = np.full((nblocks, _BLOCK), 1e10, dtype=pts.dtype)
     if pad:
-        temp[-1, _BLOCK - pad:] = -np.inf                                 # padding never wins or changes
+        temp[-1, _BLOCK - pad :] = -np.inf  # padding never wins or changes
     block_max = temp.max(1)
     idx = np.zeros(npoint, dtype=np.int64)
     last = 0
@@ -57,9 +58,9 @@ def furthest_point_sample_blocked(pts: np.ndarray, npoint: int) -> np.ndarray:
         bound = gap.sum(1) * _BOUND_SAFETY
         active = np.flatnonzero(bound < block_max)
         if len(active):
-            d = coords[active] - c[None, :, None]                          # (A, 3, S)
+            d = coords[active] - c[None, :, None]  # (A, 3, S)
             d *= d
-            dist = d[:, 0] + d[:, 1]                                       # reference order: (dx² + dy²) + dz²
+            dist = d[:, 0] + d[:, 1]  # reference order: (dx² + dy²) + dz²
             dist += d[:, 2]
             t = np.minimum(temp[active], dist)
             temp[active] = t

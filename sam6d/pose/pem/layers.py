@@ -13,6 +13,7 @@ Exact-equivalent speed-ups (same math as the official code up to float rounding)
 * `RPEMultiHeadAttention` never projects the (B,N,M,C) embedding through `proj_p`: per head
   q_h·(W_h e + b_h) = (W_hᵀ q_h)·e + q_h·b_h.
 """
+
 from __future__ import annotations
 
 import math
@@ -48,7 +49,7 @@ def _merge_heads(x: torch.Tensor) -> torch.Tensor:
 class SinusoidalPositionalEmbedding(nn.Module):
     """Scalar -> d_model features, interleaved [sin(x w0), cos(x w0), sin(x w1), ...], w_f = 10000^(-2f/d)."""
 
-    div_term: torch.Tensor      # buffer
+    div_term: torch.Tensor  # buffer
 
     def __init__(self, d_model: int):
         super().__init__()
@@ -71,8 +72,15 @@ class GeometricStructureEmbedding(nn.Module):
     vector p_j - p_i and the vectors to the k nearest neighbours of p_i, max-reduced over k.
     """
 
-    def __init__(self, hidden_dim: int = 256, sigma_d: float = 0.2, sigma_a: float = 15.0, angle_k: int = 3,
-                 reduction_a: str = "max", row_chunk_elems: int = 1 << 15):
+    def __init__(
+        self,
+        hidden_dim: int = 256,
+        sigma_d: float = 0.2,
+        sigma_a: float = 15.0,
+        angle_k: int = 3,
+        reduction_a: str = "max",
+        row_chunk_elems: int = 1 << 15,
+    ):
         super().__init__()
         if reduction_a not in ("max", "mean"):
             raise ValueError(f"reduction_a must be 'max' or 'mean', got {reduction_a!r}")
@@ -81,7 +89,7 @@ class GeometricStructureEmbedding(nn.Module):
         self.factor_a = 180.0 / (sigma_a * math.pi)
         self.angle_k = angle_k
         self.reduction_a = reduction_a
-        self.row_chunk_elems = row_chunk_elems   # bound on B*rows*N*k per angle chunk
+        self.row_chunk_elems = row_chunk_elems  # bound on B*rows*N*k per angle chunk
         self.embedding = SinusoidalPositionalEmbedding(hidden_dim)
         self.proj_d = nn.Linear(hidden_dim, hidden_dim)
         self.proj_a = nn.Linear(hidden_dim, hidden_dim)
@@ -103,7 +111,7 @@ class GeometricStructureEmbedding(nn.Module):
         b, n, _ = points.shape
         k = knn.shape[2]
         nbrs = torch.gather(points, 1, knn.reshape(b, -1, 1).expand(-1, -1, 3)).view(b, n, k, 3)
-        ref = (nbrs - points.unsqueeze(2)).unsqueeze(2).expand(-1, -1, n, -1, -1)   # (B,N,N,k,3)
+        ref = (nbrs - points.unsqueeze(2)).unsqueeze(2).expand(-1, -1, n, -1, -1)  # (B,N,N,k,3)
         anc = (points.unsqueeze(1) - points.unsqueeze(2)).unsqueeze(3).expand_as(ref)
         sin = torch.linalg.norm(torch.cross(ref, anc, dim=-1), dim=-1)
         cos = torch.sum(ref * anc, dim=-1)
@@ -126,14 +134,14 @@ class GeometricStructureEmbedding(nn.Module):
         w_a, w_d = self._halves(self.proj_a.weight), self._halves(self.proj_d.weight)
         out = None
         for r0 in range(0, n, step):
-            a = self._project(a_idx[:, r0:r0 + step], *w_a)                                 # (B,R,N,k,C)
+            a = self._project(a_idx[:, r0 : r0 + step], *w_a)  # (B,R,N,k,C)
             # the bias commutes with the reduction (max exactly: rounding is monotonic)
             a = (a.amax(dim=3) if self.reduction_a == "max" else a.mean(dim=3)) + self.proj_a.bias
-            rows = self._project(d_idx[:, r0:r0 + step], *w_d).add_(self.proj_d.bias).add_(a)
+            rows = self._project(d_idx[:, r0 : r0 + step], *w_d).add_(self.proj_d.bias).add_(a)
             if out is None:
                 out = rows.new_empty(b, n, n, rows.shape[-1])
-            out[:, r0:r0 + step] = rows
-        assert out is not None      # n >= 2: the loop ran
+            out[:, r0 : r0 + step] = rows
+        assert out is not None  # n >= 2: the loop ran
         return out
 
     @staticmethod
@@ -147,7 +155,7 @@ class GeometricStructureEmbedding(nn.Module):
         out = torch.matmul(torch.sin(omegas), w_sin)
         if out.dtype == omegas.dtype:
             out.addmm_(torch.cos(omegas), w_cos)
-        else:   # autocast: the matmul ran in the lower precision
+        else:  # autocast: the matmul ran in the lower precision
             out = out + torch.matmul(torch.cos(omegas), w_cos)
         return out.view(*x.shape, -1)
 
@@ -186,19 +194,24 @@ class RPEMultiHeadAttention(MultiHeadAttention):
     def position_scores(self, q: torch.Tensor, embed_qk: torch.Tensor) -> torch.Tensor:
         """q (B,h,N,c) projected queries, embed_qk (B',N,M,C) -> q_h·proj_p(e)_h (B,h,N,M)."""
         b, h, n, c = q.shape
-        w = self.proj_p.weight.view(h, c, -1)                                    # (h,c,C)
-        qw = torch.matmul(q.transpose(0, 1).reshape(h, b * n, c), w)             # (h,B*N,C) = W_hᵀ q_h
-        qb = torch.matmul(q, self.proj_p.bias.view(h, c, 1))                     # (B,h,N,1) = q_h·b_h
-        if embed_qk.shape[0] == 1 and b > 1:     # one embedding for all queries: fold B into the heads
+        w = self.proj_p.weight.view(h, c, -1)  # (h,c,C)
+        qw = torch.matmul(q.transpose(0, 1).reshape(h, b * n, c), w)  # (h,B*N,C) = W_hᵀ q_h
+        qb = torch.matmul(q, self.proj_p.bias.view(h, c, 1))  # (B,h,N,1) = q_h·b_h
+        if embed_qk.shape[0] == 1 and b > 1:  # one embedding for all queries: fold B into the heads
             qw = qw.view(h, b, n, -1).permute(2, 3, 1, 0).reshape(n, -1, b * h)  # (N,C,B*h)
-            scores = torch.matmul(embed_qk[0], qw).view(n, -1, b, h)             # (N,M,B,h)
+            scores = torch.matmul(embed_qk[0], qw).view(n, -1, b, h)  # (N,M,B,h)
             return scores.permute(2, 3, 0, 1) + qb
-        qw = qw.view(h, b, n, -1).permute(1, 2, 3, 0)                            # (B,N,C,h)
-        scores = torch.matmul(embed_qk, qw)                                      # (B,N,M,h)
+        qw = qw.view(h, b, n, -1).permute(1, 2, 3, 0)  # (B,N,C,h)
+        scores = torch.matmul(embed_qk, qw)  # (B,N,M,h)
         return scores.permute(0, 3, 1, 2) + qb
 
-    def forward(self, input_q: torch.Tensor, input_k: torch.Tensor, input_v: torch.Tensor,  # type: ignore[override]
-                embed_qk: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        input_q: torch.Tensor,
+        input_k: torch.Tensor,
+        input_v: torch.Tensor,  # type: ignore[override]
+        embed_qk: torch.Tensor,
+    ) -> torch.Tensor:
         h = self.num_heads
         q = _split_heads(self.proj_q(input_q), h)
         bb = _batch(q, input_k, input_v, embed_qk)
@@ -232,8 +245,9 @@ class RPEAttentionLayer(nn.Module):
         self.linear = nn.Linear(d_model, d_model)
         self.norm = nn.LayerNorm(d_model)
 
-    def forward(self, input_states: torch.Tensor, memory_states: torch.Tensor,
-                position_states: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, input_states: torch.Tensor, memory_states: torch.Tensor, position_states: torch.Tensor
+    ) -> torch.Tensor:
         hidden = self.attention(input_states, memory_states, memory_states, position_states)
         return self.norm(self.linear(hidden) + input_states)
 
@@ -272,8 +286,9 @@ class RPETransformerLayer(nn.Module):
         self.attention = RPEAttentionLayer(d_model, num_heads)
         self.output = AttentionOutput(d_model)
 
-    def forward(self, input_states: torch.Tensor, memory_states: torch.Tensor,
-                position_states: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, input_states: torch.Tensor, memory_states: torch.Tensor, position_states: torch.Tensor
+    ) -> torch.Tensor:
         return self.output(self.attention(input_states, memory_states, position_states))
 
 
@@ -290,11 +305,14 @@ class GeometricTransformer(nn.Module):
             if b not in ("self", "cross"):
                 raise ValueError(f"unknown block type {b!r}; use 'self' or 'cross'")
         self.blocks = list(blocks)
-        self.layers = nn.ModuleList(RPETransformerLayer(d_model, num_heads) if b == "self"
-                                    else TransformerLayer(d_model, num_heads) for b in self.blocks)
+        self.layers = nn.ModuleList(
+            RPETransformerLayer(d_model, num_heads) if b == "self" else TransformerLayer(d_model, num_heads)
+            for b in self.blocks
+        )
 
-    def forward(self, feats0: torch.Tensor, embeddings0: torch.Tensor, feats1: torch.Tensor,
-                embeddings1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, feats0: torch.Tensor, embeddings0: torch.Tensor, feats1: torch.Tensor, embeddings1: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         for block, layer in zip(self.blocks, self.layers):
             if block == "self":
                 feats0 = layer(feats0, feats0, embeddings0)
@@ -327,7 +345,7 @@ class LinearAttention(nn.Module):
         x = (F.relu(x) + 1e-6) / scale
         norm = x.norm(dim=-1, keepdim=True)
         if float(self.focusing_factor) <= 6:
-            x = x ** self.focusing_factor
+            x = x**self.focusing_factor
         else:
             x = (x / x.amax(dim=-1, keepdim=True)) ** self.focusing_factor
         return x / x.norm(dim=-1, keepdim=True) * norm
@@ -335,11 +353,11 @@ class LinearAttention(nn.Module):
     def forward(self, input_q: torch.Tensor, input_k: torch.Tensor, input_v: torch.Tensor) -> torch.Tensor:
         scale = F.softplus(self.scale)
         h = self.num_heads
-        q = _split_heads(self._focus(self.proj_q(input_q), scale), h)   # (Bq,h,N,c)
-        k = _split_heads(self._focus(self.proj_k(input_k), scale), h)   # (Bk,h,M,c)
+        q = _split_heads(self._focus(self.proj_q(input_q), scale), h)  # (Bq,h,N,c)
+        k = _split_heads(self._focus(self.proj_k(input_k), scale), h)  # (Bk,h,M,c)
         v = _split_heads(self.proj_v(input_v), h)
         n, m, c, d = q.shape[2], k.shape[2], k.shape[3], v.shape[3]
-        z = 1.0 / (torch.matmul(q, k.sum(dim=2).unsqueeze(-1)) + 1e-6)   # (B,h,N,1)
+        z = 1.0 / (torch.matmul(q, k.sum(dim=2).unsqueeze(-1)) + 1e-6)  # (B,h,N,1)
         if n * m * (c + d) > c * d * (n + m):
             out = torch.matmul(q, torch.matmul(k.transpose(-1, -2), v)) * z
         else:
@@ -394,8 +412,14 @@ class SparseToDenseTransformer(nn.Module):
     bg token where fps_idx[k] = 0). False gathers the intended points.
     """
 
-    def __init__(self, d_model: int = 256, num_heads: int = 4, sparse_blocks: tuple[str, ...] = ("self", "cross"),
-                 focusing_factor: float = 3, official_sparse_offset: bool = True):
+    def __init__(
+        self,
+        d_model: int = 256,
+        num_heads: int = 4,
+        sparse_blocks: tuple[str, ...] = ("self", "cross"),
+        focusing_factor: float = 3,
+        official_sparse_offset: bool = True,
+    ):
         super().__init__()
         self.official_sparse_offset = official_sparse_offset
         self.sparse_layer = GeometricTransformer(sparse_blocks, d_model, num_heads)
@@ -407,11 +431,18 @@ class SparseToDenseTransformer(nn.Module):
         sparse = gather_tokens(dense, fps_idx.long() + offset)
         return torch.cat([_expand_batch(dense[:, :1], sparse.shape[0]), sparse], dim=1)
 
-    def forward(self, dense_feats0: torch.Tensor, embeddings0: torch.Tensor, fps_idx0: torch.Tensor,
-                dense_feats1: torch.Tensor, embeddings1: torch.Tensor, fps_idx1: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-        sparse0, sparse1 = self.sparse_layer(self.sample(dense_feats0, fps_idx0), embeddings0,
-                                             self.sample(dense_feats1, fps_idx1), embeddings1)
+    def forward(
+        self,
+        dense_feats0: torch.Tensor,
+        embeddings0: torch.Tensor,
+        fps_idx0: torch.Tensor,
+        dense_feats1: torch.Tensor,
+        embeddings1: torch.Tensor,
+        fps_idx1: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        sparse0, sparse1 = self.sparse_layer(
+            self.sample(dense_feats0, fps_idx0), embeddings0, self.sample(dense_feats1, fps_idx1), embeddings1
+        )
         out = []
         for dense, sparse in ((dense_feats0, sparse0), (dense_feats1, sparse1)):
             new = self.dense_layer(dense[:, 1:], sparse[:, 1:])

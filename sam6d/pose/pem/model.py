@@ -29,6 +29,7 @@ Stage hooks (used by the parity tests and `benchmarks/parity.py`)
   tokens_o, geo_o)`, `model.fine_point_matching.PE(points)`, `...fine_point_matching(tokens_m, geo_m,
   fps_idx_m, tokens_o, geo_o, fps_idx_o)`; `.tokens(...)` builds the bg-prefixed input tokens.
 """
+
 from __future__ import annotations
 
 from collections import OrderedDict
@@ -47,7 +48,7 @@ from .layers import GeometricStructureEmbedding, GeometricTransformer, SparseToD
 from .ops import ball_query_multi, furthest_point_sample, group_points, query_and_group
 from .solvers import CoarsePose, FinePose, coarse_pose, fine_pose
 
-_PE_CHUNK_ELEMS = 1 << 24    # bound on B * centres * nsample * 128 per positional-encoding chunk
+_PE_CHUNK_ELEMS = 1 << 24  # bound on B * centres * nsample * 128 per positional-encoding chunk
 
 
 def feature_similarity(f1: torch.Tensor, f2: torch.Tensor, temp: float) -> torch.Tensor:
@@ -62,15 +63,20 @@ class _ConvBNReLU(nn.Sequential):
     normlayer: nn.Sequential
 
     def __init__(self, cin: int, cout: int):
-        super().__init__(OrderedDict(conv=nn.Conv2d(cin, cout, 1, bias=False),
-                                     normlayer=nn.Sequential(OrderedDict(bn=nn.BatchNorm2d(cout))),
-                                     activation=nn.ReLU(inplace=True)))
+        super().__init__(
+            OrderedDict(
+                conv=nn.Conv2d(cin, cout, 1, bias=False),
+                normlayer=nn.Sequential(OrderedDict(bn=nn.BatchNorm2d(cout))),
+                activation=nn.ReLU(inplace=True),
+            )
+        )
 
 
 class _SharedMLP(nn.Sequential):
     def __init__(self, channels: list[int]):
-        super().__init__(OrderedDict((f"layer{i}", _ConvBNReLU(a, b))
-                                     for i, (a, b) in enumerate(zip(channels[:-1], channels[1:]))))
+        super().__init__(
+            OrderedDict((f"layer{i}", _ConvBNReLU(a, b)) for i, (a, b) in enumerate(zip(channels[:-1], channels[1:])))
+        )
 
 
 class PositionalEncoding(nn.Module):
@@ -94,18 +100,18 @@ class PositionalEncoding(nn.Module):
         feats = []
         for (radius, nsample), mlp in zip(self.scales, (self.mlp1, self.mlp2)):
             with torch.autocast(pts.device.type, enabled=False):
-                grouped = query_and_group(pts.float(), centres.float(), radius, nsample)   # (B,6,M,ns)
-            y = mlp(grouped.to(pts.dtype))                                                # (B,128,M,ns)
+                grouped = query_and_group(pts.float(), centres.float(), radius, nsample)  # (B,6,M,ns)
+            y = mlp(grouped.to(pts.dtype))  # (B,128,M,ns)
             # max_pool2d, not amax: same values, but the gradient goes to one maximum as in the
             # official pointnet2 code (amax splits it among ties, which moves the gradients ~1e-4)
-            feats.append(F.max_pool2d(y, kernel_size=(1, y.shape[3])).squeeze(3))       # (B,128,M)
+            feats.append(F.max_pool2d(y, kernel_size=(1, y.shape[3])).squeeze(3))  # (B,128,M)
         return self.mlp3(torch.cat(feats, dim=1)).transpose(1, 2)
 
     @staticmethod
     def _folded(layer: _ConvBNReLU) -> tuple[torch.Tensor, torch.Tensor]:
         """Eval-mode conv + BatchNorm as one affine map: (W·s, β - μ·s) with s = γ / sqrt(σ² + eps)."""
         bn = cast(nn.BatchNorm2d, layer.normlayer.bn)
-        assert bn.running_var is not None and bn.running_mean is not None      # eval-mode statistics
+        assert bn.running_var is not None and bn.running_mean is not None  # eval-mode statistics
         s = bn.weight / torch.sqrt(bn.running_var + bn.eps)
         return layer.conv.weight.flatten(1) * s[:, None], bn.bias - bn.running_mean * s
 
@@ -114,26 +120,26 @@ class PositionalEncoding(nn.Module):
         feats = []
         with torch.autocast(pts.device.type, enabled=False):
             p32, c32 = pts.float(), centres.float()
-            idx = ball_query_multi(c32, p32, list(self.scales))            # both scales, one distance pass
+            idx = ball_query_multi(c32, p32, list(self.scales))  # both scales, one distance pass
         for i, layers in zip(idx, folded):
             with torch.autocast(pts.device.type, enabled=False):
-                x = group_points(p32, c32, i)                               # (B,M,ns,6)
+                x = group_points(p32, c32, i)  # (B,M,ns,6)
             x = x.to(pts.dtype)
             for w, b in layers[:-1]:
                 x = torch.relu_(F.linear(x, w, b))
             # max_n relu(W x_n + b) = relu(max_n(W x_n) + b) exactly (rounding is monotonic)
             w, b = layers[-1]
-            feats.append(torch.relu_(torch.matmul(x, w.t()).amax(dim=2) + b))           # (B,M,128)
+            feats.append(torch.relu_(torch.matmul(x, w.t()).amax(dim=2) + b))  # (B,M,128)
         conv = cast(nn.Conv1d, self.mlp3.conv)
         return F.linear(torch.cat(feats, dim=-1), conv.weight.squeeze(-1), conv.bias)
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         b, n, _ = points.shape
-        if self.training:       # BatchNorm batch statistics need every point at once
+        if self.training:  # BatchNorm batch statistics need every point at once
             return self._encode(points, points)
         folded = [[self._folded(cast(_ConvBNReLU, layer)) for layer in mlp] for mlp in (self.mlp1, self.mlp2)]
         step = max(1, _PE_CHUNK_ELEMS // (b * max(ns for _, ns in self.scales) * 128))
-        return torch.cat([self._encode_eval(points, points[:, s:s + step], folded) for s in range(0, n, step)], dim=1)
+        return torch.cat([self._encode_eval(points, points[:, s : s + step], folded) for s in range(0, n, step)], dim=1)
 
 
 class CoarsePointMatching(nn.Module):
@@ -145,23 +151,26 @@ class CoarsePointMatching(nn.Module):
         self.bg_token = nn.Parameter(torch.randn(1, 1, cfg.hidden_dim) * 0.02)
         self.in_proj = nn.Linear(cfg.feat_dim, cfg.hidden_dim)
         self.out_proj = nn.Linear(cfg.hidden_dim, cfg.out_dim)
-        self.transformers = nn.ModuleList(GeometricTransformer(["self", "cross"], cfg.hidden_dim, cfg.num_heads)
-                                          for _ in range(cfg.coarse_nblock))
+        self.transformers = nn.ModuleList(
+            GeometricTransformer(["self", "cross"], cfg.hidden_dim, cfg.num_heads) for _ in range(cfg.coarse_nblock)
+        )
 
     def tokens(self, feats: torch.Tensor) -> torch.Tensor:
         """Sparse features (B,S,C) -> [bg, in_proj(feats)] (B,1+S,H)."""
         f = self.in_proj(feats)
         return torch.cat([self.bg_token.expand(f.shape[0], -1, -1).to(f.dtype), f], dim=1)
 
-    def forward(self, tokens_m: torch.Tensor, geo_m: torch.Tensor, tokens_o: torch.Tensor,
-                geo_o: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, tokens_m: torch.Tensor, geo_m: torch.Tensor, tokens_o: torch.Tensor, geo_o: torch.Tensor
+    ) -> torch.Tensor:
         f1, f2 = tokens_m, tokens_o
         for block in self.transformers:
             f1, f2 = block(f1, geo_m, f2, geo_o)
         return feature_similarity(self.out_proj(f1), self.out_proj(f2), self.temp)
 
-    def block_logits(self, tokens_m: torch.Tensor, geo_m: torch.Tensor, tokens_o: torch.Tensor,
-                     geo_o: torch.Tensor) -> list[torch.Tensor]:
+    def block_logits(
+        self, tokens_m: torch.Tensor, geo_m: torch.Tensor, tokens_o: torch.Tensor, geo_o: torch.Tensor
+    ) -> list[torch.Tensor]:
         """Training: the similarity (B,1+S,1+S) after every block (the last one equals `forward`)."""
         f1, f2, out = tokens_m, tokens_o, []
         for block in self.transformers:
@@ -181,23 +190,40 @@ class FinePointMatching(nn.Module):
         self.out_proj = nn.Linear(cfg.hidden_dim, cfg.out_dim)
         self.PE = PositionalEncoding(cfg.hidden_dim, cfg.pe_radius1, cfg.pe_radius2, cfg.pe_nsample1, cfg.pe_nsample2)
         self.transformers = nn.ModuleList(
-            SparseToDenseTransformer(cfg.hidden_dim, cfg.num_heads, ("self", "cross"), cfg.focusing_factor,
-                                     cfg.official_sparse_offset) for _ in range(cfg.fine_nblock))
+            SparseToDenseTransformer(
+                cfg.hidden_dim, cfg.num_heads, ("self", "cross"), cfg.focusing_factor, cfg.official_sparse_offset
+            )
+            for _ in range(cfg.fine_nblock)
+        )
 
     def tokens(self, feats: torch.Tensor, pe: torch.Tensor) -> torch.Tensor:
         """Dense features (B,N,C) and their PE (B,N,H) -> [bg, in_proj(feats) + pe] (B,1+N,H)."""
         f = self.in_proj(feats) + pe
         return torch.cat([self.bg_token.expand(f.shape[0], -1, -1).to(f.dtype), f], dim=1)
 
-    def forward(self, tokens_m: torch.Tensor, geo_m: torch.Tensor, fps_idx_m: torch.Tensor,
-                tokens_o: torch.Tensor, geo_o: torch.Tensor, fps_idx_o: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        tokens_m: torch.Tensor,
+        geo_m: torch.Tensor,
+        fps_idx_m: torch.Tensor,
+        tokens_o: torch.Tensor,
+        geo_o: torch.Tensor,
+        fps_idx_o: torch.Tensor,
+    ) -> torch.Tensor:
         f1, f2 = tokens_m, tokens_o
         for block in self.transformers:
             f1, f2 = block(f1, geo_m, fps_idx_m, f2, geo_o, fps_idx_o)
         return feature_similarity(self.out_proj(f1), self.out_proj(f2), self.temp)
 
-    def block_logits(self, tokens_m: torch.Tensor, geo_m: torch.Tensor, fps_idx_m: torch.Tensor,
-                     tokens_o: torch.Tensor, geo_o: torch.Tensor, fps_idx_o: torch.Tensor) -> list[torch.Tensor]:
+    def block_logits(
+        self,
+        tokens_m: torch.Tensor,
+        geo_m: torch.Tensor,
+        fps_idx_m: torch.Tensor,
+        tokens_o: torch.Tensor,
+        geo_o: torch.Tensor,
+        fps_idx_o: torch.Tensor,
+    ) -> list[torch.Tensor]:
         """Training: the similarity (B,1+N,1+N) after every block (the last one equals `forward`)."""
         f1, f2, out = tokens_m, tokens_o, []
         for block in self.transformers:
@@ -296,10 +322,18 @@ class PoseEstimationModel(nn.Module):
     def __init__(self, cfg: PemConfig = PemConfig()):
         super().__init__()
         self.config = cfg
-        self.feature_extraction = ViTEncoder(cfg.vit_depth, cfg.vit_heads, cfg.vit_embed_dim, cfg.feat_dim,
-                                             cfg.patch_size, cfg.img_size, cfg.use_pyramid_feat)
-        self.geo_embedding = GeometricStructureEmbedding(cfg.hidden_dim, cfg.sigma_d, cfg.sigma_a, cfg.angle_k,
-                                                         cfg.reduction_a)
+        self.feature_extraction = ViTEncoder(
+            cfg.vit_depth,
+            cfg.vit_heads,
+            cfg.vit_embed_dim,
+            cfg.feat_dim,
+            cfg.patch_size,
+            cfg.img_size,
+            cfg.use_pyramid_feat,
+        )
+        self.geo_embedding = GeometricStructureEmbedding(
+            cfg.hidden_dim, cfg.sigma_d, cfg.sigma_a, cfg.angle_k, cfg.reduction_a
+        )
         self.coarse_point_matching = CoarsePointMatching(cfg)
         self.fine_point_matching = FinePointMatching(cfg)
 
@@ -318,61 +352,111 @@ class PoseEstimationModel(nn.Module):
                 fps_idx = furthest_point_sample(pts.float(), s)
         return fps_idx.long()
 
-    def observe(self, dense_pm: torch.Tensor, dense_fm: torch.Tensor,
-                fps_idx: torch.Tensor | None = None) -> ObservedSet:
+    def observe(
+        self, dense_pm: torch.Tensor, dense_fm: torch.Tensor, fps_idx: torch.Tensor | None = None
+    ) -> ObservedSet:
         """Normalised observed points (B,N,3) and features (B,N,C) -> sparse set and its embedding."""
         idx = self._sample(dense_pm, fps_idx)
         sparse_pm, sparse_fm = gather_tokens(dense_pm, idx), gather_tokens(dense_fm, idx)
         return ObservedSet(dense_pm, dense_fm, idx, sparse_pm, sparse_fm, self.sparse_geo(sparse_pm))
 
-    def prepare_object(self, dense_po: torch.Tensor, dense_fo: torch.Tensor,
-                       fps_idx: torch.Tensor | None = None) -> PreparedObject:
+    def prepare_object(
+        self, dense_po: torch.Tensor, dense_fo: torch.Tensor, fps_idx: torch.Tensor | None = None
+    ) -> PreparedObject:
         """Object-side work, once per object: dense_po (Bo,N,3) metres, dense_fo (Bo,N,C) -> PreparedObject."""
         _check("dense_po", dense_po, (None, None, 3))
         _check("dense_fo", dense_fo, (dense_po.shape[0], dense_po.shape[1], self.config.feat_dim))
-        radius = torch.linalg.norm(dense_po.float(), dim=2).amax(dim=1)                # (Bo,)
+        radius = torch.linalg.norm(dense_po.float(), dim=2).amax(dim=1)  # (Bo,)
         po = dense_po.float() / (radius[:, None, None] + 1e-6)
         idx = self._sample(po, fps_idx)
         sparse_po, sparse_fo = gather_tokens(po, idx), gather_tokens(dense_fo, idx)
         fpm = self.fine_point_matching
         pe = fpm.PE(po)
-        return PreparedObject(radius=radius, dense_po=po, dense_fo=dense_fo, fps_idx=idx, sparse_po=sparse_po,
-                              sparse_fo=sparse_fo, geo=self.sparse_geo(sparse_po),
-                              coarse_tokens=self.coarse_point_matching.tokens(sparse_fo), fine_pe=pe,
-                              fine_tokens=fpm.tokens(dense_fo, pe))
+        return PreparedObject(
+            radius=radius,
+            dense_po=po,
+            dense_fo=dense_fo,
+            fps_idx=idx,
+            sparse_po=sparse_po,
+            sparse_fo=sparse_fo,
+            geo=self.sparse_geo(sparse_po),
+            coarse_tokens=self.coarse_point_matching.tokens(sparse_fo),
+            fine_pe=pe,
+            fine_tokens=fpm.tokens(dense_fo, pe),
+        )
 
-    def coarse(self, obs: ObservedSet, obj: PreparedObject, model_pts: torch.Tensor, *,
-               generator: torch.Generator | None = None, uniforms: torch.Tensor | None = None,
-               sample_idx: torch.Tensor | None = None, return_details: bool = False
-               ) -> tuple[torch.Tensor, CoarsePose]:
+    def coarse(
+        self,
+        obs: ObservedSet,
+        obj: PreparedObject,
+        model_pts: torch.Tensor,
+        *,
+        generator: torch.Generator | None = None,
+        uniforms: torch.Tensor | None = None,
+        sample_idx: torch.Tensor | None = None,
+        return_details: bool = False,
+    ) -> tuple[torch.Tensor, CoarsePose]:
         """Coarse logits (B,1+S,1+S) and hypothesis pose (normalised units); model_pts normalised."""
         cpm = self.coarse_point_matching
         logits = cpm(cpm.tokens(obs.sparse_fm), obs.geo, obj.coarse_tokens, obj.geo)
         cfg = self.config
         with torch.autocast(logits.device.type, enabled=False):
-            pose = coarse_pose(logits.float(), obs.sparse_pm.float(), obj.sparse_po.float(), model_pts.float(),
-                               cfg.n_proposal1, cfg.n_proposal2, generator=generator, uniforms=uniforms,
-                               sample_idx=sample_idx, return_details=return_details)
+            pose = coarse_pose(
+                logits.float(),
+                obs.sparse_pm.float(),
+                obj.sparse_po.float(),
+                model_pts.float(),
+                cfg.n_proposal1,
+                cfg.n_proposal2,
+                generator=generator,
+                uniforms=uniforms,
+                sample_idx=sample_idx,
+                return_details=return_details,
+            )
         return logits, pose
 
-    def fine(self, obs: ObservedSet, obj: PreparedObject, model_pts: torch.Tensor, init_R: torch.Tensor,
-             init_t: torch.Tensor, *, return_details: bool = False) -> tuple[torch.Tensor, FinePose, dict]:
+    def fine(
+        self,
+        obs: ObservedSet,
+        obj: PreparedObject,
+        model_pts: torch.Tensor,
+        init_R: torch.Tensor,
+        init_t: torch.Tensor,
+        *,
+        return_details: bool = False,
+    ) -> tuple[torch.Tensor, FinePose, dict]:
         """Fine logits (B,1+N,1+N), pose (normalised units) and PE details; model_pts normalised."""
         fpm = self.fine_point_matching
-        p1_ = (obs.dense_pm - init_t.unsqueeze(1)) @ init_R        # observed points in the model frame
+        p1_ = (obs.dense_pm - init_t.unsqueeze(1)) @ init_R  # observed points in the model frame
         pe_m = fpm.PE(p1_)
         logits = fpm(fpm.tokens(obs.dense_fm, pe_m), obs.geo, obs.fps_idx, obj.fine_tokens, obj.geo, obj.fps_idx)
         with torch.autocast(logits.device.type, enabled=False):
-            pose = fine_pose(logits.float(), obs.dense_pm.float(), obj.dense_po.float(), model_pts.float(),
-                             self.config.fine_dist_thresh, return_details=return_details)
+            pose = fine_pose(
+                logits.float(),
+                obs.dense_pm.float(),
+                obj.dense_po.float(),
+                model_pts.float(),
+                self.config.fine_dist_thresh,
+                return_details=return_details,
+            )
         details = {"fine_pe_in_m": p1_, "fine_pe_out_m": pe_m} if return_details else {}
         return logits, pose, details
 
     # --- end to end --------------------------------------------------------------------------
-    def estimate(self, pts: torch.Tensor, rgb: torch.Tensor, rgb_choose: torch.Tensor, model_pts: torch.Tensor,
-                 obj: PreparedObject, *, generator: torch.Generator | None = None,
-                 uniforms: torch.Tensor | None = None, coarse_sample_idx: torch.Tensor | None = None,
-                 dense_fm: torch.Tensor | None = None, return_details: bool = False) -> dict[str, Any]:
+    def estimate(
+        self,
+        pts: torch.Tensor,
+        rgb: torch.Tensor,
+        rgb_choose: torch.Tensor,
+        model_pts: torch.Tensor,
+        obj: PreparedObject,
+        *,
+        generator: torch.Generator | None = None,
+        uniforms: torch.Tensor | None = None,
+        coarse_sample_idx: torch.Tensor | None = None,
+        dense_fm: torch.Tensor | None = None,
+        return_details: bool = False,
+    ) -> dict[str, Any]:
         """Poses of B instances of one object.
 
         pts (B,N,3) camera frame m; rgb (B,3,224,224) BGR ImageNet-normalised crops; rgb_choose (B,N)
@@ -392,43 +476,88 @@ class PoseEstimationModel(nn.Module):
             _check("rgb_choose", rgb_choose, (b, n))
             dense_fm = self.feature_extraction.point_features(rgb, rgb_choose)
         _check("dense_fm", dense_fm, (b, n, self.config.feat_dim))
-        scale = obj.radius + 1e-6                                                    # (Bo,)
+        scale = obj.radius + 1e-6  # (Bo,)
         dense_pm = pts.float() / scale[:, None, None]
         model_n = model_pts.float() / scale[:, None, None]
         obs = self.observe(dense_pm, dense_fm)
-        c_logits, cp = self.coarse(obs, obj, model_n, generator=generator, uniforms=uniforms,
-                                   sample_idx=coarse_sample_idx, return_details=return_details)
+        c_logits, cp = self.coarse(
+            obs,
+            obj,
+            model_n,
+            generator=generator,
+            uniforms=uniforms,
+            sample_idx=coarse_sample_idx,
+            return_details=return_details,
+        )
         f_logits, fp, f_extra = self.fine(obs, obj, model_n, cp.R, cp.t, return_details=return_details)
         valid = cp.valid & fp.valid
         # no fine foreground: keep the coarse hypothesis (its score stays the fine score, 0)
         pred_R = torch.where(fp.valid[:, None, None], fp.R, cp.R)
         pred_t = torch.where(fp.valid[:, None], fp.t, cp.t) * scale[:, None]
-        out: dict[str, Any] = {"pred_R": pred_R, "pred_t": pred_t, "pred_pose_score": fp.score,
-                               "init_R": cp.R, "init_t": cp.t, "valid": valid}
+        out: dict[str, Any] = {
+            "pred_R": pred_R,
+            "pred_t": pred_t,
+            "pred_pose_score": fp.score,
+            "init_R": cp.R,
+            "init_t": cp.t,
+            "valid": valid,
+        }
         if return_details:
-            out.update(radius=obj.radius, dense_pm=dense_pm, dense_fm=dense_fm, dense_po=obj.dense_po,
-                       fps_idx_m=obs.fps_idx, fps_idx_o=obj.fps_idx, sparse_pm=obs.sparse_pm,
-                       sparse_po=obj.sparse_po, geo_m=obs.geo, geo_o=obj.geo, coarse_logits=c_logits,
-                       coarse_score=cp.score, fine_logits=f_logits, fine_R=fp.R, fine_t_norm=fp.t,
-                       fine_pe_out_o=obj.fine_pe, **f_extra)
+            out.update(
+                radius=obj.radius,
+                dense_pm=dense_pm,
+                dense_fm=dense_fm,
+                dense_po=obj.dense_po,
+                fps_idx_m=obs.fps_idx,
+                fps_idx_o=obj.fps_idx,
+                sparse_pm=obs.sparse_pm,
+                sparse_po=obj.sparse_po,
+                geo_m=obs.geo,
+                geo_o=obj.geo,
+                coarse_logits=c_logits,
+                coarse_score=cp.score,
+                fine_logits=f_logits,
+                fine_R=fp.R,
+                fine_t_norm=fp.t,
+                fine_pe_out_o=obj.fine_pe,
+                **f_extra,
+            )
             out.update({f"coarse_{k}": v for k, v in (cp.details or {}).items()})
             out.update({f"fine_{k}": v for k, v in (fp.details or {}).items()})
         return out
 
-    def forward(self, batch: dict[str, torch.Tensor], *, generator: torch.Generator | None = None,
-                uniforms: torch.Tensor | None = None, return_details: bool = False) -> dict[str, Any]:
+    def forward(
+        self,
+        batch: dict[str, torch.Tensor],
+        *,
+        generator: torch.Generator | None = None,
+        uniforms: torch.Tensor | None = None,
+        return_details: bool = False,
+    ) -> dict[str, Any]:
         """Official input dict {pts, rgb, rgb_choose, model, dense_po, dense_fo} (object tensors batch B or 1)."""
         missing = {"pts", "rgb", "rgb_choose", "model", "dense_po", "dense_fo"} - set(batch)
         if missing:
             raise InputError(f"PEM input dict lacks {sorted(missing)}")
         obj = self.prepare_object(batch["dense_po"], batch["dense_fo"])
-        return self.estimate(batch["pts"], batch["rgb"], batch["rgb_choose"], batch["model"], obj,
-                             generator=generator, uniforms=uniforms, return_details=return_details)
-
+        return self.estimate(
+            batch["pts"],
+            batch["rgb"],
+            batch["rgb_choose"],
+            batch["model"],
+            obj,
+            generator=generator,
+            uniforms=uniforms,
+            return_details=return_details,
+        )
 
     # --- training ----------------------------------------------------------------------------
-    def train_forward(self, batch: dict[str, torch.Tensor], init_pose: InitPose | tuple[torch.Tensor, torch.Tensor],
-                      *, return_details: bool = False) -> TrainOutput:
+    def train_forward(
+        self,
+        batch: dict[str, torch.Tensor],
+        init_pose: InitPose | tuple[torch.Tensor, torch.Tensor],
+        *,
+        return_details: bool = False,
+    ) -> TrainOutput:
         """The official train-mode forward (`Net.forward` in `model.train()`), per-block similarities out.
 
         batch: pts (B,N,3) camera frame m; rgb (B,3,224,224) BGR-normalised crop; rgb_choose (B,N);
@@ -452,31 +581,31 @@ class PoseEstimationModel(nn.Module):
         pts = batch["pts"].float()
         _check("pts", pts, (None, None, 3))
         b, n = pts.shape[:2]
-        tem_pts = torch.cat([batch[f"tem{k}_pts"].float() for k in views], dim=1)          # (B,V·P,3)
-        tem_choose = torch.cat([batch[f"tem{k}_choose"] for k in views], dim=1).long()     # (B,V·P)
+        tem_pts = torch.cat([batch[f"tem{k}_pts"].float() for k in views], dim=1)  # (B,V·P,3)
+        tem_choose = torch.cat([batch[f"tem{k}_choose"] for k in views], dim=1).long()  # (B,V·P)
         p = batch[f"tem{views[0]}_pts"].shape[1]
         if tem_pts.shape[1] != p * len(views):
             raise InputError("every template view must have the same number of points")
-        radius = torch.linalg.norm(tem_pts, dim=2).amax(dim=1)                               # (B,) m
+        radius = torch.linalg.norm(tem_pts, dim=2).amax(dim=1)  # (B,) m
         scale = radius + 1e-6
         dense_pm = pts / scale[:, None, None]
         tem_norm = tem_pts / scale[:, None, None]
         gt_R = batch["rotation_label"].float()
         gt_t = batch["translation_label"].float() / scale[:, None]
         with torch.autocast(pts.device.type, enabled=False):
-            fps_t = furthest_point_sample(tem_norm, cfg.fine_npoint)                         # (B,Nf)
+            fps_t = furthest_point_sample(tem_norm, cfg.fine_npoint)  # (B,Nf)
         dense_po = gather_tokens(tem_norm, fps_t)
         # one ViT pass over the observed and template crops; features only where they are used
         fe = self.feature_extraction
-        images = torch.cat([batch["rgb"]] + [batch[f"tem{k}_rgb"] for k in views], dim=0)   # ((1+V)·B,3,H,W)
+        images = torch.cat([batch["rgb"]] + [batch[f"tem{k}_rgb"] for k in views], dim=0)  # ((1+V)·B,3,H,W)
         fe._check_choose(batch["rgb"], batch["rgb_choose"])
         ar = torch.arange(b, device=pts.device)
-        view = torch.div(fps_t, p, rounding_mode="floor")                                    # 0-based view
+        view = torch.div(fps_t, p, rounding_mode="floor")  # 0-based view
         image = torch.cat([ar.repeat_interleave(n), ((1 + view) * b + ar[:, None]).reshape(-1)])
         pix = torch.cat([batch["rgb_choose"].long().reshape(-1), torch.gather(tem_choose, 1, fps_t).reshape(-1)])
         feats = fe.rgb_net.features_at(images, image, pix)
         dense_fm = feats[: b * n].view(b, n, -1)
-        dense_fo = feats[b * n:].view(b, fps_t.shape[1], -1)
+        dense_fo = feats[b * n :].view(b, fps_t.shape[1], -1)
         # coarse stage, similarity after every block
         obs = self.observe(dense_pm, dense_fm)
         fps_o = self._sample(dense_po, None)
@@ -494,17 +623,40 @@ class PoseEstimationModel(nn.Module):
         p1_ = (dense_pm - init_t.unsqueeze(1)) @ init_R
         pe_m = fpm.PE(p1_)
         pe_o = fpm.PE(dense_po)
-        fine_logits = fpm.block_logits(fpm.tokens(dense_fm, pe_m), obs.geo, obs.fps_idx,
-                                       fpm.tokens(dense_fo, pe_o), geo_o, fps_o)
+        fine_logits = fpm.block_logits(
+            fpm.tokens(dense_fm, pe_m), obs.geo, obs.fps_idx, fpm.tokens(dense_fo, pe_o), geo_o, fps_o
+        )
         details: dict[str, torch.Tensor] = {}
         if return_details:
-            details = {"radius": radius, "dense_fm": dense_fm, "dense_fo": dense_fo, "tem_fps_idx": fps_t,
-                       "fps_idx_m": obs.fps_idx, "fps_idx_o": fps_o, "sparse_fm": obs.sparse_fm,
-                       "sparse_fo": sparse_fo, "geo_m": obs.geo, "geo_o": geo_o, "fine_pe_in_m": p1_,
-                       "fine_pe_out_m": pe_m, "fine_pe_out_o": pe_o}
-        return TrainOutput(scale=scale, dense_pm=dense_pm, dense_po=dense_po, sparse_pm=obs.sparse_pm,
-                           sparse_po=sparse_po, gt_R=gt_R, gt_t=gt_t, init_R=init_R, init_t=init_t,
-                           coarse_logits=coarse_logits, fine_logits=fine_logits, details=details)
+            details = {
+                "radius": radius,
+                "dense_fm": dense_fm,
+                "dense_fo": dense_fo,
+                "tem_fps_idx": fps_t,
+                "fps_idx_m": obs.fps_idx,
+                "fps_idx_o": fps_o,
+                "sparse_fm": obs.sparse_fm,
+                "sparse_fo": sparse_fo,
+                "geo_m": obs.geo,
+                "geo_o": geo_o,
+                "fine_pe_in_m": p1_,
+                "fine_pe_out_m": pe_m,
+                "fine_pe_out_o": pe_o,
+            }
+        return TrainOutput(
+            scale=scale,
+            dense_pm=dense_pm,
+            dense_po=dense_po,
+            sparse_pm=obs.sparse_pm,
+            sparse_po=sparse_po,
+            gt_R=gt_R,
+            gt_t=gt_t,
+            init_R=init_R,
+            init_t=init_t,
+            coarse_logits=coarse_logits,
+            fine_logits=fine_logits,
+            details=details,
+        )
 
 
 def build_pem(config: PemConfig = PemConfig()) -> PoseEstimationModel:

@@ -5,14 +5,22 @@ furthest_point_sample, gather_operation, ball_query, QueryAndGroup) so the relea
 farthest point sampling, gather, ball query and grouping, plus the official squared-distance
 expansion. Device and dtype follow the inputs.
 """
+
 from __future__ import annotations
 
 import torch
 
 from sam6d.errors import InputError
 
-__all__ = ["pairwise_sq_distance", "furthest_point_sample", "gather_points", "ball_query", "ball_query_multi",
-           "group_points", "query_and_group"]
+__all__ = [
+    "pairwise_sq_distance",
+    "furthest_point_sample",
+    "gather_points",
+    "ball_query",
+    "ball_query_multi",
+    "group_points",
+    "query_and_group",
+]
 
 # Elements of the (B, chunk, N) distance tensor in ball_query (16 MB of float32).
 _BALL_QUERY_CHUNK_ELEMENTS = 1 << 22
@@ -37,11 +45,13 @@ def pairwise_sq_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     that is kept on purpose, the weights were trained with it.
     """
     if x.shape[-1] != y.shape[-1]:
-        raise InputError(f"pairwise_sq_distance: last dims differ ({x.shape[-1]} vs {y.shape[-1]}); "
-                         "pass points of the same dimension")
+        raise InputError(
+            f"pairwise_sq_distance: last dims differ ({x.shape[-1]} vs {y.shape[-1]}); "
+            "pass points of the same dimension"
+        )
     xy = torch.matmul(x, y.transpose(-1, -2))
-    x2 = torch.sum(x ** 2, dim=-1).unsqueeze(-1)
-    y2 = torch.sum(y ** 2, dim=-1).unsqueeze(-2)
+    x2 = torch.sum(x**2, dim=-1).unsqueeze(-1)
+    y2 = torch.sum(y**2, dim=-1).unsqueeze(-2)
     return (x2 - 2 * xy + y2).clamp(min=0.0)
 
 
@@ -61,9 +71,14 @@ def furthest_point_sample(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
     if int(npoint) < 1:
         raise InputError(f"furthest_point_sample: npoint must be >= 1, got {npoint}")
     npoint = int(npoint)
-    if xyz.device.type == "cpu" and xyz.dtype in (torch.float32, torch.float64) and N >= _FPS_BLOCKED_MIN_POINTS \
-            and bool(torch.isfinite(xyz).all()):
+    if (
+        xyz.device.type == "cpu"
+        and xyz.dtype in (torch.float32, torch.float64)
+        and N >= _FPS_BLOCKED_MIN_POINTS
+        and bool(torch.isfinite(xyz).all())
+    ):
         from .fps_cpu import furthest_point_sample_blocked
+
         clouds = xyz.detach().numpy()
         return torch.stack([torch.from_numpy(furthest_point_sample_blocked(c, npoint)) for c in clouds])
     # Coordinates as three contiguous (B, N) planes: each step is then a few passes over N floats.
@@ -90,8 +105,9 @@ def furthest_point_sample(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
 def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """Rows of x (B, N, C) at idx (B, M) -> (B, M, C) (the official gather_operation, channels last)."""
     if x.dim() != 3 or idx.dim() != 2 or idx.shape[0] != x.shape[0]:
-        raise InputError(f"gather_points: expected x (B, N, C) and idx (B, M), "
-                         f"got {tuple(x.shape)} and {tuple(idx.shape)}")
+        raise InputError(
+            f"gather_points: expected x (B, N, C) and idx (B, M), got {tuple(x.shape)} and {tuple(idx.shape)}"
+        )
     return torch.gather(x, 1, idx.long().unsqueeze(-1).expand(-1, -1, x.shape[-1]))
 
 
@@ -112,8 +128,9 @@ def ball_query_multi(centres: torch.Tensor, xyz: torch.Tensor, specs: list[tuple
     _check_points("centres", centres)
     _check_points("xyz", xyz)
     if centres.shape[0] != xyz.shape[0]:
-        raise InputError(f"ball_query: batch sizes differ (centres {centres.shape[0]}, xyz {xyz.shape[0]}); "
-                         "pass matching batches")
+        raise InputError(
+            f"ball_query: batch sizes differ (centres {centres.shape[0]}, xyz {xyz.shape[0]}); pass matching batches"
+        )
     if any(int(ns) < 1 for _, ns in specs):
         raise InputError(f"ball_query: nsample must be >= 1, got {[ns for _, ns in specs]}")
     B, M, _ = centres.shape
@@ -132,7 +149,7 @@ def ball_query_multi(centres: torch.Tensor, xyz: torch.Tensor, specs: list[tuple
         for k, p in enumerate(planes):
             diff = c[:, :, k : k + 1] - p[:, None, :]
             d = diff * diff if d is None else d + diff * diff
-        assert d is not None        # points are (B, N, 3): three planes
+        assert d is not None  # points are (B, N, 3): three planes
         for out, thr, (_, ns) in zip(outs, thrs, specs):
             out[:, s : s + cm] = _first_hits((d < thr).view(B * cm, N), int(ns)).view(B, cm, -1)
     return outs
@@ -141,7 +158,7 @@ def ball_query_multi(centres: torch.Tensor, xyz: torch.Tensor, specs: list[tuple
 def _first_hits(inside: torch.Tensor, nsample: int) -> torch.Tensor:
     """Rows (R, N) bool -> (R, nsample): the first nsample True columns, padded with the first (0 if none)."""
     R = inside.shape[0]
-    row, col = inside.nonzero(as_tuple=True)              # row-major: columns ascend within a row
+    row, col = inside.nonzero(as_tuple=True)  # row-major: columns ascend within a row
     counts = torch.bincount(row, minlength=R)
     rank = torch.arange(row.numel(), device=inside.device) - (torch.cumsum(counts, 0) - counts)[row]
     keep = rank < nsample
@@ -163,5 +180,5 @@ def query_and_group(xyz: torch.Tensor, centres: torch.Tensor, radius: float, nsa
 
     The official ``QueryAndGroup(radius, nsample, use_xyz=True)(xyz, centres, xyz^T)``.
     """
-    idx = ball_query(centres, xyz, radius, nsample)                 # (B, M, S)
+    idx = ball_query(centres, xyz, radius, nsample)  # (B, M, S)
     return group_points(xyz, centres, idx).permute(0, 3, 1, 2).contiguous()

@@ -13,6 +13,7 @@ Semantics follow the official custom demo (``PEM/run_inference_custom.py`` ``get
 Units are metres throughout. Randomness comes only from the ``torch.Generator`` passed in
 (the official code uses the unseeded numpy global RNG, so its samples are not reproducible).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -26,8 +27,16 @@ from ...errors import InputError
 from ...geometry.camera import backproject
 from ...types import ObjectTemplates, Observation
 
-__all__ = ["PemInstance", "square_bbox", "resize_choose", "sample_indices", "crop_rgb",
-           "prepare_instance", "prepare_templates", "stack_instances"]
+__all__ = [
+    "PemInstance",
+    "square_bbox",
+    "resize_choose",
+    "sample_indices",
+    "crop_rgb",
+    "prepare_instance",
+    "prepare_templates",
+    "stack_instances",
+]
 
 
 @dataclass
@@ -131,9 +140,18 @@ def crop_rgb(rgb: np.ndarray, mask: np.ndarray, bbox, size: int = 224) -> torch.
     return _normalise(_crop_bgr_u8(rgb, mask, bbox, size))
 
 
-def prepare_instance(obs: Observation, mask: np.ndarray, model_radius: float, *,
-                     generator: torch.Generator, n_points: int = 2048, outlier_factor: float = 1.2,
-                     min_pixels: int = 32, min_points: int = 4, img_size: int = 224) -> PemInstance | None:
+def prepare_instance(
+    obs: Observation,
+    mask: np.ndarray,
+    model_radius: float,
+    *,
+    generator: torch.Generator,
+    n_points: int = 2048,
+    outlier_factor: float = 1.2,
+    min_pixels: int = 32,
+    min_points: int = 4,
+    img_size: int = 224,
+) -> PemInstance | None:
     """Points and crop of one detected instance (official ``get_test_data``), or None if unusable.
 
     mask (H, W) bool detection mask; model_radius in m. Steps: valid = mask AND depth > 0, need
@@ -149,8 +167,10 @@ def prepare_instance(obs: Observation, mask: np.ndarray, model_radius: float, *,
     """
     mask = np.asarray(mask)
     if mask.shape != obs.depth.shape:
-        raise InputError(f"mask has shape {mask.shape} but the image is {obs.depth.shape}; "
-                         "pass one (H, W) bool mask per detection at the image resolution")
+        raise InputError(
+            f"mask has shape {mask.shape} but the image is {obs.depth.shape}; "
+            "pass one (H, W) bool mask per detection at the image resolution"
+        )
     if not np.isfinite(model_radius) or model_radius <= 0:
         raise InputError(f"model_radius must be a positive number of metres, got {model_radius}")
     valid = mask.astype(bool) & (obs.depth > 0)
@@ -181,8 +201,9 @@ def prepare_instance(obs: Observation, mask: np.ndarray, model_radius: float, *,
     )
 
 
-def prepare_templates(templates: ObjectTemplates, *, generator: torch.Generator, n_points: int = 5000,
-                      img_size: int = 224) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def prepare_templates(
+    templates: ObjectTemplates, *, generator: torch.Generator, n_points: int = 5000, img_size: int = 224
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Template crops and points (official ``_get_template`` for every view, in view order).
 
     Returns tem_rgb (V, 3, S, S) float32 normalised BGR crops, tem_pts (V, n_points, 3) float32
@@ -194,15 +215,19 @@ def prepare_templates(templates: ObjectTemplates, *, generator: torch.Generator,
     if V == 0:
         raise InputError("templates have no views; onboard the object first")
     if templates.mask.shape[:3] != templates.rgb.shape[:3] or templates.xyz.shape[:3] != templates.rgb.shape[:3]:
-        raise InputError(f"template rgb {templates.rgb.shape}, mask {templates.mask.shape} and xyz "
-                         f"{templates.xyz.shape} must share (V, h, w)")
+        raise InputError(
+            f"template rgb {templates.rgb.shape}, mask {templates.mask.shape} and xyz "
+            f"{templates.xyz.shape} must share (V, h, w)"
+        )
     crops = np.empty((V, img_size, img_size, 3), np.uint8)
     pts, chooses = [], []
     for v in range(V):
         mask = np.asarray(templates.mask[v]).astype(bool)
         if not mask.any():
-            raise InputError(f"template view {v} has an empty mask; re-render the templates "
-                             "(the object must be visible in every view)")
+            raise InputError(
+                f"template view {v} has an empty mask; re-render the templates "
+                "(the object must be visible in every view)"
+            )
         bbox = square_bbox(mask)
         y1, y2, x1, x2 = bbox
         crop_mask = mask[y1:y2, x1:x2]

@@ -7,6 +7,7 @@ the same poses;
 what differs is memory (distance tensors are chunked) and degenerate inputs (no NaN, no crash:
 a ``valid`` flag and a finite fallback pose instead).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -45,8 +46,13 @@ class FinePose:
     details: dict[str, torch.Tensor] | None = None
 
 
-def weighted_procrustes(src: torch.Tensor, ref: torch.Tensor, weights: torch.Tensor | None = None,
-                        weight_thresh: float = 0.0, eps: float = 1e-5) -> tuple[torch.Tensor, torch.Tensor]:
+def weighted_procrustes(
+    src: torch.Tensor,
+    ref: torch.Tensor,
+    weights: torch.Tensor | None = None,
+    weight_thresh: float = 0.0,
+    eps: float = 1e-5,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Rigid fit ``ref ≈ R src + t``: src, ref (..., N, 3), weights (..., N) -> R (..., 3, 3), t (..., 3).
 
     Official steps: weights below ``weight_thresh`` are zeroed and the rest divided by
@@ -54,18 +60,20 @@ def weighted_procrustes(src: torch.Tensor, ref: torch.Tensor, weights: torch.Ten
     Unbatched (N, 3) input gives (3, 3) and (3,).
     """
     if src.shape != ref.shape or src.dim() < 2 or src.shape[-1] != 3:
-        raise InputError(f"weighted_procrustes: src and ref must both be (..., N, 3), "
-                         f"got {tuple(src.shape)} and {tuple(ref.shape)}")
+        raise InputError(
+            f"weighted_procrustes: src and ref must both be (..., N, 3), got {tuple(src.shape)} and {tuple(ref.shape)}"
+        )
     lead, n = src.shape[:-2], src.shape[-2]
     if weights is not None and tuple(weights.shape) != tuple(src.shape[:-1]):
-        raise InputError(f"weighted_procrustes: weights must be (..., N) = {tuple(src.shape[:-1])}, "
-                         f"got {tuple(weights.shape)}")
+        raise InputError(
+            f"weighted_procrustes: weights must be (..., N) = {tuple(src.shape[:-1])}, got {tuple(weights.shape)}"
+        )
     src = src.reshape(-1, n, 3)
     ref = ref.reshape(-1, n, 3)
     w = torch.ones_like(src[..., 0]) if weights is None else weights.reshape(-1, n).to(src.dtype)
     w = torch.where(w < weight_thresh, torch.zeros_like(w), w)
-    w = (w / (w.sum(dim=1, keepdim=True) + eps)).unsqueeze(2)          # (B, N, 1)
-    src_centroid = (src * w).sum(dim=1, keepdim=True)                   # (B, 1, 3)
+    w = (w / (w.sum(dim=1, keepdim=True) + eps)).unsqueeze(2)  # (B, N, 1)
+    src_centroid = (src * w).sum(dim=1, keepdim=True)  # (B, 1, 3)
     ref_centroid = (ref * w).sum(dim=1, keepdim=True)
     H = (src - src_centroid).transpose(1, 2) @ (w * (ref - ref_centroid))
     U, _, Vh = torch.linalg.svd(H)
@@ -93,8 +101,9 @@ def _per_batch(name: str, x: torch.Tensor, B: int, n: int | None = None) -> torc
     """(B or 1, n, 3) -> (B, n, 3)."""
     if x.dim() != 3 or x.shape[-1] != 3 or x.shape[0] not in (1, B) or (n is not None and x.shape[1] != n):
         want = f"({B} or 1, {n if n is not None else 'M'}, 3)"
-        raise InputError(f"{name} must be {want}, got {tuple(x.shape)}; "
-                         "check the logits and point sets belong together")
+        raise InputError(
+            f"{name} must be {want}, got {tuple(x.shape)}; check the logits and point sets belong together"
+        )
     return x.expand(B, -1, -1)
 
 
@@ -106,13 +115,13 @@ def _nearest_model_distance(q: torch.Tensor, model: torch.Tensor) -> torch.Tenso
     """
     H, N, _ = q.shape
     step = max(1, _SCORE_CHUNK_ELEMENTS // max(1, N * model.shape[0]))
-    y2 = torch.sum(model ** 2, dim=-1)
+    y2 = torch.sum(model**2, dim=-1)
     mt = model.transpose(0, 1)
     out = []
     for s in range(0, H, step):
         x = q[s : s + step]
-        d = torch.matmul(x, mt).mul_(2)                                   # 2 x.y
-        torch.sub(torch.sum(x ** 2, dim=-1, keepdim=True), d, out=d).add_(y2)
+        d = torch.matmul(x, mt).mul_(2)  # 2 x.y
+        torch.sub(torch.sum(x**2, dim=-1, keepdim=True), d, out=d).add_(y2)
         out.append(d.amin(dim=2))
     return torch.cat(out).clamp(min=0.0).sqrt()
 
@@ -125,12 +134,15 @@ def _triangle_degenerate(p: torch.Tensor) -> torch.Tensor:
     return ~(area > _DEGENERATE_REL_AREA * size)
 
 
-def _or_fallback(valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, model: torch.Tensor
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
+def _or_fallback(
+    valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor, obs: torch.Tensor, model: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """R, t where ``valid``; elsewhere the identity rotation with the model centroid on the observed one."""
     eye = torch.eye(3, dtype=R.dtype, device=R.device).expand_as(R)
-    return (torch.where(valid[:, None, None], R, eye),
-            torch.where(valid[:, None], t, obs.mean(dim=1) - model.mean(dim=1)))
+    return (
+        torch.where(valid[:, None, None], R, eye),
+        torch.where(valid[:, None], t, obs.mean(dim=1) - model.mean(dim=1)),
+    )
 
 
 def _normalised_cdf(P: torch.Tensor) -> torch.Tensor:
@@ -139,8 +151,13 @@ def _normalised_cdf(P: torch.Tensor) -> torch.Tensor:
     return cdf / (cdf[:, -1:] + 1e-8)
 
 
-def _inverse_cdf_sample(P: torch.Tensor, n: int | None = None, *, generator: torch.Generator | None = None,
-                        uniforms: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def _inverse_cdf_sample(
+    P: torch.Tensor,
+    n: int | None = None,
+    *,
+    generator: torch.Generator | None = None,
+    uniforms: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Official inverse-CDF draw: P (B, K) -> (cdf (B, K), flat indices (B, n) int64, not clamped).
 
     ``uniforms`` (B, n) replaces ``torch.rand(B, n, generator=generator)`` (same shape and order
@@ -160,10 +177,19 @@ def _inverse_cdf_sample(P: torch.Tensor, n: int | None = None, *, generator: tor
     return cdf, idx
 
 
-def coarse_pose(logits: torch.Tensor, sparse_pm: torch.Tensor, sparse_po: torch.Tensor, model_pts: torch.Tensor,
-                n_proposal1: int = 6000, n_proposal2: int = 300, *, generator: torch.Generator | None = None,
-                uniforms: torch.Tensor | None = None, sample_idx: torch.Tensor | None = None,
-                return_details: bool = False) -> CoarsePose:
+def coarse_pose(
+    logits: torch.Tensor,
+    sparse_pm: torch.Tensor,
+    sparse_po: torch.Tensor,
+    model_pts: torch.Tensor,
+    n_proposal1: int = 6000,
+    n_proposal2: int = 300,
+    *,
+    generator: torch.Generator | None = None,
+    uniforms: torch.Tensor | None = None,
+    sample_idx: torch.Tensor | None = None,
+    return_details: bool = False,
+) -> CoarsePose:
     """Official coarse hypothesis generation and selection (Official: PEM/utils/model_utils.py:compute_coarse_Rt).
 
     logits (B, N1+1, N2+1) coarse similarity; sparse_pm (B, N1, 3) observed points, sparse_po
@@ -198,33 +224,34 @@ def coarse_pose(logits: torch.Tensor, sparse_pm: torch.Tensor, sparse_po: torch.
         cdf, sample_idx = _inverse_cdf_sample(P, 3 * n1, generator=generator, uniforms=uniforms)
     else:
         if tuple(sample_idx.shape) != (B, 3 * n1):
-            raise InputError(f"coarse_pose: sample_idx must be (B, 3*n_proposal1) = {(B, 3 * n1)}, "
-                             f"got {tuple(sample_idx.shape)}")
+            raise InputError(
+                f"coarse_pose: sample_idx must be (B, 3*n_proposal1) = {(B, 3 * n1)}, got {tuple(sample_idx.shape)}"
+            )
         cdf = _normalised_cdf(P)
     sample_idx = sample_idx.to(device=device, dtype=torch.int64)
     rows = torch.div(sample_idx, N2, rounding_mode="floor").clamp(max=N1 - 1)
     cols = (sample_idx % N2).clamp(max=N2 - 1)
 
-    p1 = torch.gather(pm, 1, rows.unsqueeze(2).expand(-1, -1, 3)).reshape(B, n1, 3, 3)   # observed
-    p2 = torch.gather(po, 1, cols.unsqueeze(2).expand(-1, -1, 3)).reshape(B, n1, 3, 3)   # template
-    Rh, th = weighted_procrustes(p2, p1)                                 # (B,n1,3,3), (B,n1,3)
-    th = th.unsqueeze(2)                                                 # (B,n1,1,3)
-    residual = torch.norm((p1 - th) @ Rh - p2, dim=3).mean(2)            # (B,n1)
-    top_idx = torch.topk(residual, n2, dim=1, largest=False)[1]          # (B,n2)
+    p1 = torch.gather(pm, 1, rows.unsqueeze(2).expand(-1, -1, 3)).reshape(B, n1, 3, 3)  # observed
+    p2 = torch.gather(po, 1, cols.unsqueeze(2).expand(-1, -1, 3)).reshape(B, n1, 3, 3)  # template
+    Rh, th = weighted_procrustes(p2, p1)  # (B,n1,3,3), (B,n1,3)
+    th = th.unsqueeze(2)  # (B,n1,1,3)
+    residual = torch.norm((p1 - th) @ Rh - p2, dim=3).mean(2)  # (B,n1)
+    top_idx = torch.topk(residual, n2, dim=1, largest=False)[1]  # (B,n2)
     Rk = torch.gather(Rh, 1, top_idx[:, :, None, None].expand(-1, -1, 3, 3))
     tk = torch.gather(th, 1, top_idx[:, :, None, None].expand(-1, -1, 1, 3))
     degenerate = torch.gather(_triangle_degenerate(p1) | _triangle_degenerate(p2), 1, top_idx)
 
     w1f = w1.to(dtype)
     scores = torch.empty(B, n2, dtype=dtype, device=device)
-    for b in range(B):        # per instance: the (n2, N1, M) distances never exist at once
-        q = (pm[b].unsqueeze(0) - tk[b]) @ Rk[b]                         # (n2, N1, 3) model frame
+    for b in range(B):  # per instance: the (n2, N1, M) distances never exist at once
+        q = (pm[b].unsqueeze(0) - tk[b]) @ Rk[b]  # (n2, N1, 3) model frame
         dist = _nearest_model_distance(q, model[b])
         scores[b] = w1f[b].sum() / ((dist * w1f[b]).sum(1) + 1e-8)
     # Official pick: first argmax. Degenerate hypotheses only win when nothing else is left.
     well_posed = ~degenerate
     ranked = torch.where(well_posed | ~well_posed.any(1, keepdim=True), scores, torch.full_like(scores, -float("inf")))
-    best = ranked.argmax(dim=1)                                          # (B,)
+    best = ranked.argmax(dim=1)  # (B,)
     ar = torch.arange(B, device=device)
     R, t, score = Rk[ar, best], tk[ar, best, 0], scores[ar, best]
     valid = w1.any(1) & w2.any(1) & (P.sum(1) > 0) & well_posed[ar, best]
@@ -233,13 +260,28 @@ def coarse_pose(logits: torch.Tensor, sparse_pm: torch.Tensor, sparse_po: torch.
     score = torch.where(valid, score, torch.zeros_like(score))
     details = None
     if return_details:
-        details = {"w1": w1, "w2": w2, "P": P, "cdf": cdf, "sample_idx": sample_idx,
-                   "triplet_residual": residual, "top_idx": top_idx, "scores": scores}
+        details = {
+            "w1": w1,
+            "w2": w2,
+            "P": P,
+            "cdf": cdf,
+            "sample_idx": sample_idx,
+            "triplet_residual": residual,
+            "top_idx": top_idx,
+            "scores": scores,
+        }
     return CoarsePose(R=R, t=t, score=score, valid=valid, details=details)
 
 
-def fine_pose(logits: torch.Tensor, p1: torch.Tensor, p2: torch.Tensor, model_pts: torch.Tensor,
-              dist_thresh: float = 0.15, *, return_details: bool = False) -> FinePose:
+def fine_pose(
+    logits: torch.Tensor,
+    p1: torch.Tensor,
+    p2: torch.Tensor,
+    model_pts: torch.Tensor,
+    dist_thresh: float = 0.15,
+    *,
+    return_details: bool = False,
+) -> FinePose:
     """Official fine pose and score from soft correspondences (Official: PEM/utils/model_utils.py:compute_fine_Rt).
 
     logits (B, N1+1, N2+1); p1 (B, N1, 3) observed points (normalised, camera frame, not moved by
@@ -265,7 +307,7 @@ def fine_pose(logits: torch.Tensor, p1: torch.Tensor, p2: torch.Tensor, model_pt
         S = soft_assignment(logits[b : b + 1])
         l1, l2 = _foreground(S)
         M = S[:, 1:, 1:] * (l1 > 0).to(dtype).unsqueeze(2) * (l2 > 0).to(dtype).unsqueeze(1)
-        w = M.sum(2)                                                     # (1, N1)
+        w = M.sum(2)  # (1, N1)
         corrs.append((M @ p2[b : b + 1]) / (w.unsqueeze(2) + 1e-6))
         weight_list.append(w)
         label1s.append(l1)
