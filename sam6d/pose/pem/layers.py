@@ -205,11 +205,11 @@ class RPEMultiHeadAttention(MultiHeadAttention):
         scores = torch.matmul(embed_qk, qw)  # (B,N,M,h)
         return scores.permute(0, 3, 1, 2) + qb
 
-    def forward(
+    def forward(  # type: ignore[override]
         self,
         input_q: torch.Tensor,
         input_k: torch.Tensor,
-        input_v: torch.Tensor,  # type: ignore[override]
+        input_v: torch.Tensor,
         embed_qk: torch.Tensor,
     ) -> torch.Tensor:
         h = self.num_heads
