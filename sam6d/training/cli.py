@@ -3,6 +3,7 @@
     sam6d train pem --data DIR --out runs/pem [--config train.toml] [--set key=value ...]
                     [--model base|small|tiny] [--init pem:PATH|mae:PATH] [--batch-size 28]
                     [--grad-accum 1] [--steps 600000] [--amp bf16] [--workers 4] [--resume PATH]
+                    [--val-every N --val-dataset BOP_DIR [--val-split S] [--val-preset P] [--val-set K=V]]
 
 Run it under ``torchrun --nproc_per_node N`` for N processes (DDP). Settings: the config file
 first, then the named options, then ``--set`` (names of `TrainConfig`).
@@ -44,6 +45,15 @@ def _add_train_parser(sub) -> None:
     s.add_argument("--resume", default=None, help="checkpoint file, or a run folder (its newest checkpoint)")
     s.add_argument("--tensorboard", action="store_true", help="also log to OUT/tensorboard")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.add_argument(
+        "--val-every", type=int, default=None, help="run `sam6d eval` on --val-dataset every N steps, log AR (rank 0)"
+    )
+    s.add_argument("--val-dataset", default=None, help="small BOP folder to validate on (models/ + a split with GT)")
+    s.add_argument("--val-split", default=None, help="its split folder (default: the BOP reader's)")
+    s.add_argument("--val-preset", default=None, help="pipeline preset of the validation (default builtin-pem)")
+    s.add_argument(
+        "--val-set", action="append", default=None, metavar="KEY=VALUE", help="pipeline setting of the validation"
+    )
 
 
 def cmd_train(args) -> int:
@@ -66,6 +76,11 @@ def cmd_train(args) -> int:
         "num_workers": args.workers,
         "device": args.device,
         "seed": args.seed,
+        "val_every": args.val_every,
+        "val_data": args.val_dataset,
+        "val_split": args.val_split,
+        "val_preset": args.val_preset,
+        "val_settings": args.val_set,
     }
     if args.tensorboard:
         named["tensorboard"] = True

@@ -57,6 +57,11 @@ _RESUME_FREE = {
     "progress",
     "device",
     "init",
+    "val_every",
+    "val_data",
+    "val_split",
+    "val_preset",
+    "val_settings",
 }
 
 
@@ -103,6 +108,12 @@ class TrainConfig:
     tensorboard: bool = False
     progress: bool = True
     device: str = ""  # "" = cuda if available else cpu
+    # validation: `sam6d eval` (sam6d.eval.runner.run_dataset) on a small BOP set, rank 0 (validate.py)
+    val_every: int = 0  # every N steps; 0 = never
+    val_data: str = ""  # BOP folder (models/ + a split with ground truth)
+    val_split: str | None = None  # its split (default: the BopDataset default)
+    val_preset: str = "builtin-pem"  # pipeline preset; its pose stage gets the current weights
+    val_settings: tuple[str, ...] = ()  # extra dotted pipeline settings, e.g. ("pose.chunk_size=4",)
 
     @classmethod
     def load(cls, path: str | Path | None = None, **overrides: Any) -> TrainConfig:
@@ -132,8 +143,9 @@ class TrainConfig:
         vals = {}
         for k, v in raw.items():
             default = getattr(cfg, k)
-            if isinstance(default, tuple) and isinstance(v, (list, tuple)):
-                v = tuple(type(default[0])(x) for x in v) if default else tuple(v)
+            if isinstance(default, tuple) and isinstance(v, (list, tuple, str)):
+                items = [v] if isinstance(v, str) else v  # one value from the CLI (`--set key=value`)
+                v = tuple(type(default[0])(x) for x in items) if default else tuple(items)
             elif isinstance(default, bool) and isinstance(v, str):
                 v = v.lower() in ("1", "true", "yes", "on")
             elif isinstance(default, (int, float)) and not isinstance(default, bool) and isinstance(v, str):
@@ -150,6 +162,10 @@ class TrainConfig:
             raise InputError(f"amp must be none, bf16 or fp16, got {self.amp!r}")
         if self.batch_size < 1 or self.grad_accum < 1 or self.max_steps < 1:
             raise InputError("batch_size, grad_accum and max_steps must be positive")
+        if self.val_every < 0:
+            raise InputError(f"val_every must be >= 0, got {self.val_every}")
+        if self.val_every and not self.val_data:
+            raise InputError("val_every needs val_data: a small BOP dataset folder to validate on")
         if self.init and self.init.split(":", 1)[0] not in ("mae", "pem"):
             raise InputError(f"init must be 'mae:PATH' or 'pem:PATH', got {self.init!r}")
 

@@ -18,6 +18,12 @@
   folder) and refuses a config that changes the trajectory, naming the settings that differ.
 * **Logs**: `log.csv` (one row per `log_every` steps: loss, every term, accuracies, lr, replaced
   samples, samples/s), a tqdm bar, TensorBoard when asked and installed.
+* **Validation** (`val_every` N > 0): after every N-th step rank 0 writes the weights to
+  `OUT/val/step{N:07d}/weights.pth` (removed afterwards) and runs `sam6d eval` on `val_data` with
+  them in the `sam6d` pose backend (`validate.validate`, results in `OUT/val/step{N:07d}/eval/`);
+  AR and its VSD / MSSD / MSPD parts go to that step's `log.csv` row (`val_ar`, `val_ar_vsd`, ...)
+  and TensorBoard (`val/ar`, ...). The other ranks wait; every RNG state is restored afterwards, so
+  validation does not change the trajectory. A validation that fails is reported and training goes on.
 """
 
 from __future__ import annotations
@@ -62,6 +68,7 @@ _LOG_KEYS = (
     "coarse_dis",
     "fine_dis",
 )
+_VAL_KEYS = ("val_ar", "val_ar_vsd", "val_ar_mssd", "val_ar_mspd")
 
 
 class StepBatchSampler(Sampler):
@@ -190,6 +197,38 @@ def _worker_init(_: int) -> None:
     torch.set_num_threads(1)
 
 
+def _validate(cfg: TrainConfig, net: nn.Module, step: int, out: Path, device: torch.device) -> dict[str, float]:
+    """The validation hook (rank 0): {val_ar, val_ar_vsd, ...} of the weights after `step` steps."""
+    from .validate import save_weights, validate
+
+    folder = out / "val" / f"step{step:07d}"
+    weights = folder / "weights.pth"
+    rng = _rng_state()
+    try:
+        save_weights(weights, net, cfg.to_dict())
+        res = validate(
+            weights,
+            cfg.val_data,
+            folder / "eval",
+            preset=cfg.val_preset,
+            settings=cfg.val_settings,
+            split=cfg.val_split,
+            device=str(device),
+        )
+    except Exception as exc:  # a broken validation must not end a long training run
+        print(f"sam6d train: validation after step {step} failed: {type(exc).__name__}: {exc}")
+        return {}
+    finally:
+        _set_rng_state(rng)
+        weights.unlink(missing_ok=True)  # the checkpoints keep weights; one copy per validation would add up
+    parts = " ".join(f"{k[3:]}={res[k]:.4f}" for k in ("ar_vsd", "ar_mssd", "ar_mspd") if k in res)
+    print(
+        f"sam6d train: validation after step {step}: AR {res['ar']:.4f} ({parts}) on {res['n_images']} images "
+        f"in {res['seconds']:.0f} s -> {folder / 'eval'}"
+    )
+    return {f"val_{k}": float(v) for k, v in res.items() if k.startswith("ar")}
+
+
 def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> TrainResult:
     """Train (or continue) the PEM as `cfg` says; returns the final step, checkpoint and the logged rows.
 
@@ -250,6 +289,10 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> Tr
                 "no training data: set data (a BOP folder such as `sam6d synth` output, or MegaPose shards)"
             )
         source = open_train_source(cfg.data, cfg.split)
+    if cfg.val_every:
+        from .validate import check_val_dataset
+
+        check_val_dataset(cfg.val_data, cfg.val_split)  # before any training: a bad folder fails at once
     if hasattr(source.templates, "prepare"):
         if rank == 0:
             source.templates.prepare()
@@ -278,7 +321,9 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> Tr
                 rows = [r for r in csv.DictReader(f) if int(r["step"]) < start]
         f_log = open(log_path, "w", newline="")
         writer = csv.DictWriter(
-            f_log, fieldnames=["step", "epoch", "lr", *_LOG_KEYS, "n_replaced", "samples_per_s"], extrasaction="ignore"
+            f_log,
+            fieldnames=["step", "epoch", "lr", *_LOG_KEYS, "n_replaced", "samples_per_s", *_VAL_KEYS],
+            extrasaction="ignore",
         )
         writer.writeheader()
         writer.writerows(rows)
@@ -346,11 +391,19 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> Tr
         }
         history.append(row)
         done = step + 1
+        validated = bool(cfg.val_every) and done % cfg.val_every == 0
+        if validated:
+            if rank == 0:
+                t_val = time.perf_counter()
+                row.update(_validate(cfg, net, done, out, device))
+                t_last += time.perf_counter() - t_val  # samples/s counts training only
+            if world > 1:
+                dist.barrier()
         if rank == 0:
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{row['loss']:.3f}", fine_acc=f"{row.get('fine_acc', 0):.3f}", lr=f"{lr:.2e}")
-            if done % cfg.log_every == 0 or done == stop:
+            if done % cfg.log_every == 0 or done == stop or validated:
                 now = time.perf_counter()
                 row["samples_per_s"] = n_last / max(now - t_last, 1e-9)
                 t_last, n_last = now, 0
@@ -360,7 +413,7 @@ def train(cfg: TrainConfig, resume: str | Path | None = None, source=None) -> Tr
                 if tb is not None:
                     for k, v in row.items():
                         if k not in ("step", "epoch"):
-                            tb.add_scalar(f"train/{k}", v, step)
+                            tb.add_scalar(f"val/{k[4:]}" if k.startswith("val_") else f"train/{k}", v, step)
         if done % cfg.ckpt_every == 0 or done == stop:
             if rank == 0:
                 last_ckpt = _save(
