@@ -11,7 +11,7 @@
    sample) on CPU: Adam + warm-up cosine, the official loss. OUT/run/ holds log.csv and the checkpoint.
 3. Pose error of both weights on every held-out instance (visib_fract >= 0.1), through the real
    inference path: the `sam6d` pose backend's `PemPoseEstimator` with the model loaded by
-   `load_pem_checkpoint` (via `sam6d.training.validate.load_trained_pem`), the object onboarded by
+   `load_pem_checkpoint` (the architecture preset the checkpoint records), the object onboarded by
    the `builtin-pem` pipeline, and the ground-truth visible mask as the detection (so the numbers
    measure the PEM, not the segmentation). Errors: rotation (deg), translation (mm), MSSD / diameter.
 4. With --ar (default on), `sam6d eval` AR of both weights on the held-out set through the
@@ -75,12 +75,11 @@ def pose_errors(weights: Path, heldout: Path, cache: Path, settings: list[str]) 
     from sam6d.eval.symmetry import symmetry_transforms
     from sam6d.io.bop_dataset import VISIB_MIN, BopDataset
     from sam6d.pipeline import SAM6D
-    from sam6d.training.validate import trained_pose_backend, validation_settings
+    from sam6d.training.validate import validation_settings
 
     ds = BopDataset(heldout, "test")
     t0 = time.perf_counter()
-    with trained_pose_backend():
-        pipe = SAM6D.from_preset("builtin-pem", settings=validation_settings(weights, settings))
+    pipe = SAM6D.from_preset("builtin-pem", settings=validation_settings(weights, settings))
     est = pipe.pose_estimator
     templates: dict = {}
     rows: list[dict[str, Any]] = []
@@ -178,7 +177,7 @@ def _fmt_err(e: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=ROOT / "out" / "train_smoke")
-    p.add_argument("--model", default="tiny", help="model preset (sam6d.training.config.MODEL_PRESETS)")
+    p.add_argument("--model", default="tiny", help="model preset (sam6d.pose.pem.config.PEM_PRESETS)")
     p.add_argument("--steps", type=int, default=320)
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--lr", type=float, default=4e-3)

@@ -37,7 +37,6 @@ def sets(tmp_path_factory):
 def test_validation_hook_logs_ar(sets, tmp_path):
     """2 steps through `sam6d train pem --val-every 2 --val-dataset`: one validation, AR in [0, 1] logged."""
     from sam6d.cli import main
-    from sam6d.stages import POSE_ESTIMATORS
 
     train, val = sets
     torch.set_num_threads(1)  # robust on a shared 2-core machine
@@ -83,7 +82,6 @@ def test_validation_hook_logs_ar(sets, tmp_path):
     assert float(last["val_ar"]) == pytest.approx(sum(parts) / 3)
     ev = out / "val" / "step0000002"
     assert (ev / "eval" / "scores.json").is_file() and not (ev / "weights.pth").exists()
-    assert "sam6d-trained" not in POSE_ESTIMATORS.names()  # registered only while validating
     # the hook does not change the trajectory: the same run without it ends with the same weights
     from sam6d.training.trainer import train as run
 
@@ -106,19 +104,28 @@ def test_validation_hook_logs_ar(sets, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_trained_checkpoint_runs_in_the_stock_backend_settings(sets, tmp_path):
-    """A base-preset weights file is validated through the stock `sam6d` backend (pose.checkpoint=)."""
+def test_trained_checkpoint_runs_in_the_stock_backend(sets, tmp_path):
+    """A weights file of any architecture preset goes through the stock `sam6d` backend
+    (pose.checkpoint=): load_pem_checkpoint builds the preset the file records."""
+    from sam6d.pose.pem.checkpoint import load_pem_checkpoint
+    from sam6d.pose.pem.config import PEM_PRESETS, PemConfig
+    from sam6d.pose.pem.model import build_pem
+    from sam6d.stages import POSE_ESTIMATORS, StageSpec
     from sam6d.training.validate import save_weights, validation_settings
 
-    net = torch.nn.Linear(1, 1)
-    base = save_weights(tmp_path / "base.pth", net, TrainConfig().to_dict())
+    net = build_pem(PemConfig(**PEM_PRESETS["tiny"]))
     tiny = save_weights(tmp_path / "tiny.pth", net, TrainConfig(model="tiny").to_dict())
-    assert validation_settings(base) == [f"pose.checkpoint={base.resolve()}"]
     assert validation_settings(tiny, ["pose.chunk_size=4"]) == [
-        "pose=sam6d-trained",
         f"pose.checkpoint={tiny.resolve()}",
         "pose.chunk_size=4",
     ]
+    loaded = load_pem_checkpoint(tiny)
+    assert all(torch.equal(loaded.state_dict()[k], v) for k, v in net.state_dict().items())
+    stage = POSE_ESTIMATORS.build(StageSpec("sam6d", (("checkpoint", str(tiny)),)))
+    assert sum(p.numel() for p in stage.model.parameters()) == sum(p.numel() for p in net.parameters())
+    wrong = save_weights(tmp_path / "wrong.pth", net, TrainConfig().to_dict())  # says base, holds tiny
+    with pytest.raises(InputError, match="does not match the PEM model"):
+        load_pem_checkpoint(wrong)
 
 
 def test_validation_settings_are_checked_before_training(sets, tmp_path):

@@ -14,36 +14,10 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
+from ..pose.pem.config import PEM_PRESETS
 
-__all__ = ["TrainConfig", "MODEL_PRESETS", "pem_config", "sample_config", "resume_mismatch"]
+__all__ = ["TrainConfig", "pem_config", "sample_config", "resume_mismatch"]
 
-# Architecture presets: "base" is the released model; "small" is the golden-vector config (a 4-block
-# ViT of width 48, 32-d matching, 2+2 blocks); "tiny" is "small" on fewer points (tests, smoke runs).
-MODEL_PRESETS: dict[str, dict[str, Any]] = {
-    "base": {},
-    "small": dict(
-        vit_depth=4,
-        vit_heads=3,
-        vit_embed_dim=48,
-        feat_dim=32,
-        hidden_dim=32,
-        out_dim=32,
-        coarse_nblock=2,
-        fine_nblock=2,
-    ),
-    "tiny": dict(
-        vit_depth=4,
-        vit_heads=3,
-        vit_embed_dim=48,
-        feat_dim=32,
-        hidden_dim=32,
-        out_dim=32,
-        coarse_nblock=2,
-        fine_nblock=2,
-        coarse_npoint=64,
-        fine_npoint=256,
-    ),
-}
 _TINY_POINTS = {"n_sample_observed_point": 256, "n_sample_template_point": 500}
 
 # Settings that may change on --resume (they do not change the trajectory).
@@ -72,7 +46,7 @@ class TrainConfig:
     data: str = ""  # BOP folder (e.g. `sam6d synth` output) or MegaPose shard folder
     split: str | None = None  # BOP split (default: train_pbr, train, test, first present)
     out: str = "runs/pem"
-    model: str = "base"  # MODEL_PRESETS key
+    model: str = "base"  # architecture: a sam6d.pose.pem.config.PEM_PRESETS key
     init: str = ""  # "", "mae:PATH" (MAE ViT-B) or "pem:PATH" (released PEM, fine-tuning)
     seed: int = 1
     # optimisation (Official: PEM/config/base.yaml optimizer / lr_scheduler)
@@ -156,8 +130,8 @@ class TrainConfig:
         return out
 
     def validate(self) -> None:
-        if self.model not in MODEL_PRESETS:
-            raise InputError(f"unknown model preset {self.model!r}; use one of {sorted(MODEL_PRESETS)}")
+        if self.model not in PEM_PRESETS:
+            raise InputError(f"unknown model preset {self.model!r}; use one of {sorted(PEM_PRESETS)}")
         if self.amp not in ("none", "bf16", "fp16"):
             raise InputError(f"amp must be none, bf16 or fp16, got {self.amp!r}")
         if self.batch_size < 1 or self.grad_accum < 1 or self.max_steps < 1:
@@ -176,7 +150,7 @@ class TrainConfig:
 def pem_config(cfg: TrainConfig):
     from ..pose.pem.config import PemConfig
 
-    return PemConfig(**MODEL_PRESETS[cfg.model])
+    return PemConfig(**PEM_PRESETS[cfg.model])
 
 
 def sample_config(cfg: TrainConfig):

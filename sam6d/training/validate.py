@@ -6,14 +6,9 @@
 
 `validate` runs `sam6d.eval.runner.run_dataset` (onboarding, every target image through the whole
 pipeline, the BOP19 CSV, scoring) on a small BOP set with the weights of one checkpoint in the
-`sam6d` pose backend (`PemPoseEstimator`), preset `builtin-pem` unless told otherwise:
-
-* a checkpoint of the released architecture (model preset "base") runs through the stock backend
-  exactly as a user would: ``--preset builtin-pem --set pose.checkpoint=PATH``;
-* the stock backend builds the released architecture, so a checkpoint of a smaller preset
-  ("small", "tiny") runs through ``pose=sam6d-trained``: the same `PemPoseEstimator`, with the model
-  built from the preset recorded in the checkpoint (`load_trained_pem`). That backend is registered
-  only while `validate` runs (`trained_pose_backend`), so the registry users see is unchanged.
+`sam6d` pose backend (`PemPoseEstimator`), preset `builtin-pem` unless told otherwise, exactly as a
+user would: ``--preset builtin-pem --set pose.checkpoint=PATH`` (`load_pem_checkpoint` builds the
+architecture preset the checkpoint records).
 
 `trainer.train` calls `validate` every `val_every` steps on rank 0 (the other ranks wait), on a
 weights file `OUT/val/step{N:07d}/weights.pth` (removed afterwards), and saves / restores every RNG state around it,
@@ -23,9 +18,7 @@ so a run with validation follows the same trajectory as one without.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
-from dataclasses import replace
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -34,23 +27,19 @@ import torch
 from ..errors import InputError
 
 __all__ = [
-    "TRAINED_BACKEND",
     "WEIGHTS_FORMAT",
-    "load_trained_pem",
     "save_weights",
-    "trained_pose_backend",
     "validation_settings",
     "validate",
     "check_val_dataset",
 ]
 
-TRAINED_BACKEND = "sam6d-trained"
 WEIGHTS_FORMAT = "sam6d-pem-weights-1"
 
 
 def save_weights(path: str | Path, net: torch.nn.Module, config: dict[str, Any]) -> Path:
     """`net`'s weights and the training config (its model preset) as a file `load_pem_checkpoint`
-    reads (`model` key) and `load_trained_pem` builds; written atomically."""
+    reads (`model` key, and the architecture preset from `config`); written atomically."""
     from .trainer import _save
 
     p = Path(path)
@@ -59,70 +48,9 @@ def save_weights(path: str | Path, net: torch.nn.Module, config: dict[str, Any])
     return _save(p, {"format": WEIGHTS_FORMAT, "model": state, "config": dict(config)})
 
 
-def _model_preset(ckpt: Any) -> str:
-    cfg = ckpt.get("config") if isinstance(ckpt, dict) else None
-    return str(cfg.get("model", "base")) if isinstance(cfg, dict) else "base"
-
-
-def load_trained_pem(path: str | Path):
-    """The PEM of a `sam6d train pem` checkpoint (or `save_weights` file) in eval mode: the
-    architecture of the model preset recorded in it (the released one without a record), the
-    weights through `load_pem_checkpoint`."""
-    from ..pose.pem.checkpoint import load_pem_checkpoint
-    from ..pose.pem.config import PemConfig
-    from .config import MODEL_PRESETS
-
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"trained PEM checkpoint not found: '{p}'")
-    ckpt = torch.load(p, map_location="cpu", weights_only=True, mmap=True)
-    preset = _model_preset(ckpt)
-    if preset not in MODEL_PRESETS:
-        raise InputError(f"'{p}' was trained with model preset {preset!r}, unknown here ({sorted(MODEL_PRESETS)})")
-    return load_pem_checkpoint(ckpt, config=PemConfig(**MODEL_PRESETS[preset]))
-
-
-def _build_trained(context, variant, config):
-    from ..pose.pem.estimator import PemPoseEstimator
-
-    if not config.checkpoint:
-        raise InputError(f"pose '{TRAINED_BACKEND}' needs pose.checkpoint=PATH (a `sam6d train pem` checkpoint)")
-    model = load_trained_pem(config.checkpoint)
-    return PemPoseEstimator(
-        replace(config, weights_dir=context.weights_dir, precision=context.precision),
-        device=context.device,
-        model=model,
-    )
-
-
-@contextmanager
-def trained_pose_backend() -> Iterator[str]:
-    """Registers the pose backend `sam6d-trained` (see the module doc) for the duration of the block."""
-    from ..pose.pem.estimator import PemEstimatorConfig
-    from ..stages import POSE_ESTIMATORS
-
-    POSE_ESTIMATORS.backends()  # the stock backends first (their import order stays theirs)
-    added = TRAINED_BACKEND not in POSE_ESTIMATORS._backends
-    if added:
-        POSE_ESTIMATORS.register(
-            TRAINED_BACKEND,
-            config=PemEstimatorConfig,
-            requires="a `sam6d train pem` checkpoint (pose.checkpoint=PATH)",
-            summary="the SAM-6D PEM from a `sam6d train pem` checkpoint of any model preset",
-        )(_build_trained)
-    try:
-        yield TRAINED_BACKEND
-    finally:
-        if added:
-            POSE_ESTIMATORS._backends.pop(TRAINED_BACKEND, None)
-
-
 def validation_settings(checkpoint: str | Path, extra: Sequence[str] = ()) -> list[str]:
-    """The pipeline settings that put `checkpoint` in the `sam6d` pose stage (see the module doc)."""
-    p = Path(checkpoint).resolve()
-    ckpt = torch.load(p, map_location="cpu", weights_only=True, mmap=True)  # the config only: nothing is read
-    head = [] if _model_preset(ckpt) == "base" else [f"pose={TRAINED_BACKEND}"]
-    return [*head, f"pose.checkpoint={p}", *extra]
+    """The pipeline settings that put `checkpoint` in the `sam6d` pose stage."""
+    return [f"pose.checkpoint={Path(checkpoint).resolve()}", *extra]
 
 
 def check_val_dataset(root: str | Path, split: str | None = None):
@@ -158,18 +86,17 @@ def validate(
 
     ds = dataset if not isinstance(dataset, (str, Path)) else check_val_dataset(dataset, split)
     t0 = time.perf_counter()
-    with trained_pose_backend():
-        sets = validation_settings(checkpoint, settings)
-        paths = run_dataset(
-            ds,
-            out_dir,
-            preset=preset,
-            settings=sets,
-            overrides={"device": device},
-            metrics=tuple(metrics),
-            workers=1,
-            progress=progress,
-        )
+    sets = validation_settings(checkpoint, settings)
+    paths = run_dataset(
+        ds,
+        out_dir,
+        preset=preset,
+        settings=sets,
+        overrides={"device": device},
+        metrics=tuple(metrics),
+        workers=1,
+        progress=progress,
+    )
     bop = paths["summary"]["bop19"]
     out: dict[str, Any] = {"ar": float(bop["bop19_average_recall"])}
     for m in metrics:

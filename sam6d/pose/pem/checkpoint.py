@@ -106,6 +106,20 @@ def _resolve(path_or_state: Any, what: str, where: str) -> tuple[Any, str]:
     return path_or_state, f"the in-memory {what}"
 
 
+def _recorded_config(obj: Any) -> PemConfig:
+    """The architecture a `sam6d train pem` checkpoint records (its TrainConfig's `model` preset),
+    else the released one."""
+    from .config import PEM_PRESETS, PemConfig
+
+    recorded = obj.get("config") if isinstance(obj, Mapping) else None
+    name = recorded.get("model", "base") if isinstance(recorded, Mapping) else "base"
+    if not isinstance(name, str):  # e.g. an official config's `model` section: the released model
+        name = "base"
+    if name not in PEM_PRESETS:
+        raise InputError(f"the checkpoint was trained with model preset {name!r}, unknown here ({sorted(PEM_PRESETS)})")
+    return PemConfig(**PEM_PRESETS[name])
+
+
 def load_pem_checkpoint(
     path_or_state: str | os.PathLike | Mapping[str, Any],
     model: PoseEstimationModel | None = None,
@@ -114,7 +128,9 @@ def load_pem_checkpoint(
     """Load the official PEM weights into `model` (built from `config`, default: the released model).
 
     path_or_state: a `.pth` path or an already loaded checkpoint / state_dict. `config` is a
-    `PemConfig` or an official config dict (`PemConfig.from_official`). A model built here is
+    `PemConfig` or an official config dict (`PemConfig.from_official`); without one, a `sam6d train
+    pem` checkpoint builds the architecture preset it records (`config["model"]`, a `PEM_PRESETS`
+    key), any other the released model. A model built here is
     created without random init (every tensor comes from the checkpoint; a missing unused head is
     zero) and returned in eval mode. Raises InputError naming the file and the bad keys on any mismatch.
     """
@@ -125,7 +141,7 @@ def load_pem_checkpoint(
         from .model import PemConfig, build_pem
 
         if config is None:
-            config = PemConfig()
+            config = _recorded_config(obj)
         elif isinstance(config, Mapping):
             config = PemConfig.from_official(config)
         with torch.device("meta"):  # skip the random init of 108M parameters
