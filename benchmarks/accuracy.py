@@ -142,12 +142,20 @@ def dataset_stats(root: Path) -> dict:
     }
 
 
-def evaluate(root: Path, out: Path, pipeline: str, workers: int, device: str | None) -> dict:
-    """Run + score one pipeline preset on one dataset; the row of the table."""
+def evaluate(
+    root: Path, out: Path, pipeline: str, workers: int, device: str | None, settings: list[str] | None = None
+) -> dict:
+    """Run + score one pipeline preset (with dotted ``settings``) on one dataset; the row of the table."""
     from sam6d.eval.runner import run_dataset
 
     paths = run_dataset(
-        root, out, preset=pipeline, workers=workers, progress=False, overrides={"device": device} if device else None
+        root,
+        out,
+        preset=pipeline,
+        workers=workers,
+        progress=False,
+        overrides={"device": device} if device else None,
+        settings=settings or None,
     )
     bop, coco = paths["summary"]["bop19"], paths["summary"].get("coco") or {}
     return {
@@ -186,6 +194,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--images", type=int, default=3, help="images per scene (default 3)")
     ap.add_argument("--workers", type=int, default=1, help="processes for generation and evaluation")
     ap.add_argument("--device", default=None, help="torch device for the pipelines (default: the preset's)")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="pipeline setting applied to every pipeline (e.g. pose.keep_per_object=4); repeatable",
+    )
+    ap.add_argument("--label", default=None, help="name of the pipeline column when --set is given")
     ap.add_argument("--out", type=Path, default=Path("out/accuracy"))
     args = ap.parse_args(argv)
 
@@ -214,13 +230,15 @@ def main(argv: list[str] | None = None) -> int:
         stats[ds_name] = dataset_stats(root)
         print(f"  {ds_name}: {SYNTH_PRESETS[ds_name].stresses}; {json.dumps(stats[ds_name])}", flush=True)
         for pipe in args.pipelines:
-            ev = args.out / "eval" / ds_name / pipe
+            name = args.label or (f"{pipe}+" + "+".join(args.set) if args.set else pipe)
+            ev = args.out / "eval" / ds_name / name.replace("/", "_")
             if made and ev.exists():
                 shutil.rmtree(ev)  # results of an older version of this dataset
             t0 = time.perf_counter()
-            row = {"dataset": ds_name, "pipeline": pipe, **evaluate(root, ev, pipe, args.workers, args.device)}
+            scores = evaluate(root, ev, pipe, args.workers, args.device, args.set)
+            row = {"dataset": ds_name, "pipeline": name, **scores}
             rows.append(row)
-            print(f"  {ds_name} x {pipe}: AR {_f(row['AR'])} ({time.perf_counter() - t0:.0f}s)", flush=True)
+            print(f"  {ds_name} x {name}: AR {_f(row['AR'])} ({time.perf_counter() - t0:.0f}s)", flush=True)
     md = table(rows)
     print("\n" + md)
     res = {

@@ -55,6 +55,8 @@ class ScenePoseConfig:
     segments_per_object: int = 3  # best ISM detections of each object posed by template ICP
     min_segment_score: float = 0.3  # ... that reach this ISM score
     other_segments_per_object: int = 3  # ... plus the best detections of other labels that fit its size
+    ppf_segments_per_object: int | None = None  # PPF votes in this many own + ... (None: the same segments
+    ppf_other_segments_per_object: int | None = None  # ... fitting other-label ones as template ICP uses)
     segments: BuiltinPoseConfig = field(default_factory=lambda: SEGMENT_POSE)
     ppf: PpfConfig = PPF_CONFIG  # the PPF model (built at onboarding) and voting
     ppf_hypotheses: int = 24  # PPF pose clusters verified per object
@@ -153,19 +155,30 @@ class ScenePoseEstimator(PoseEstimator):
             prepare_ppf(templates, self.config.ppf)
 
     # -- hypotheses ----------------------------------------------------------------------------
-    def segments_for(self, obs: Observation, det: Detections, tpl: ObjectTemplates, cache: dict) -> np.ndarray:
-        """Detection indices this object is tried on: its best ISM detections, then the best-scoring
-        detections of any label whose 3D extent fits the object (ISM labels are evidence, not a gate)."""
+    def segments_for(
+        self,
+        obs: Observation,
+        det: Detections,
+        tpl: ObjectTemplates,
+        cache: dict,
+        n_own: int | None = None,
+        n_other: int | None = None,
+    ) -> np.ndarray:
+        """Detection indices this object is tried on: its best ISM detections (``n_own``, default
+        ``segments_per_object``), then the best-scoring detections of any label whose 3D extent fits the
+        object (``n_other``, default ``other_segments_per_object``): ISM labels are evidence, not a gate."""
         cfg = self.config
+        n_own = cfg.segments_per_object if n_own is None else n_own
+        n_other = cfg.other_segments_per_object if n_other is None else n_other
         if "extent" not in cache:
             cache["extent"] = segment_extents(obs, det)
         ext = cache["extent"]
         d = tpl.object.diameter
         order = np.argsort(-det.scores, kind="stable")
         own = [i for i in order if det.object_ids[i] == tpl.object_id and det.scores[i] >= cfg.min_segment_score]
-        own = own[: cfg.segments_per_object]
+        own = own[:n_own]
         fits = [i for i in order if i not in own and 0.2 * d <= ext[i] <= 1.15 * d]
-        return np.array(own + fits[: cfg.other_segments_per_object], np.int64)
+        return np.array(own + fits[:n_other], np.int64)
 
     def _segment_hypotheses(
         self,
@@ -197,13 +210,20 @@ class ScenePoseEstimator(PoseEstimator):
     ):
         """(R (H,3,3), t (H,3), source (H,), detection (H,)) from every configured source."""
         Rs, ts, src, dets = [], [], [], []
+        cfg = self.config
         segs = self.segments_for(obs, det, tpl, scene_cache)
-        if "ppf" in self.config.sources:
+        if "ppf" in cfg.sources:
             from .ppf_source import ppf_pose_hypotheses
 
-            R, t = ppf_pose_hypotheses(
-                obs, tpl, scene_cache, self.config.ppf_hypotheses, det.select(segs), self.config.ppf
+            wide = cfg.ppf_segments_per_object is not None or cfg.ppf_other_segments_per_object is not None
+            ppf_segs = (
+                self.segments_for(
+                    obs, det, tpl, scene_cache, cfg.ppf_segments_per_object, cfg.ppf_other_segments_per_object
+                )
+                if wide
+                else segs
             )
+            R, t = ppf_pose_hypotheses(obs, tpl, scene_cache, cfg.ppf_hypotheses, det.select(ppf_segs), cfg.ppf)
             Rs.append(R)
             ts.append(t)
             src += ["ppf"] * len(R)
