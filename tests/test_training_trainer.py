@@ -204,3 +204,24 @@ def test_tiny_run_learns(synth_root, tmp_path):
     acc0 = sum(h["fine_acc"] for h in r.history[:3]) / 3
     acc1 = sum(h["fine_acc"] for h in r.history[-3:]) / 3
     assert acc1 > acc0
+
+
+def test_init_from_mae_weights(tmp_path):
+    """--init mae:PATH: the ViT gets the MAE encoder tensors (random ones in MAE's layout here), the rest
+    keeps its seeded init, and the unused head is frozen."""
+    from sam6d.training.trainer import build_model
+
+    cfg = TrainConfig(model="tiny", data=str(tmp_path), out=str(tmp_path / "o"))
+    plain = build_model(cfg)
+    vit = plain.feature_extraction.rgb_net.vit
+    g = torch.Generator().manual_seed(3)
+    mae = {k: torch.randn(v.shape, generator=g) for k, v in vit.state_dict().items() if not k.startswith("head.")}
+    torch.save({"model": mae}, tmp_path / "mae.pth")
+    net = build_model(
+        TrainConfig(model="tiny", data=str(tmp_path), out=str(tmp_path / "o"), init=f"mae:{tmp_path / 'mae.pth'}")
+    )
+    got = net.feature_extraction.rgb_net.vit.state_dict()
+    assert all(torch.equal(got[k], v) for k, v in mae.items())
+    rest = [k for k in net.state_dict() if not k.startswith("feature_extraction.rgb_net.vit.")]
+    assert rest and all(torch.equal(net.state_dict()[k], plain.state_dict()[k]) for k in rest)
+    assert not any(p.requires_grad for p in net.feature_extraction.rgb_net.vit.head.parameters())
