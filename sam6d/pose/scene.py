@@ -55,8 +55,11 @@ class ScenePoseConfig:
     segments_per_object: int = 3  # best ISM detections of each object posed by template ICP
     min_segment_score: float = 0.3  # ... that reach this ISM score
     other_segments_per_object: int = 3  # ... plus the best detections of other labels that fit its size
-    ppf_segments_per_object: int | None = None  # PPF votes in this many own + ... (None: the same segments
-    ppf_other_segments_per_object: int | None = None  # ... fitting other-label ones as template ICP uses)
+    # PPF votes in this many own + fitting other-label segments (None: the ones template ICP poses).
+    # Wider than template ICP's: on the hard sets AR 0.504 -> 0.543 (lmo-like), 0.178 -> 0.255 (tless-like),
+    # 0.259 -> 0.264 (ycbv-like); 8 + 14 was worse on lmo-like (0.488): more segments, more distractors
+    ppf_segments_per_object: int | None = 6
+    ppf_other_segments_per_object: int | None = 8
     segments: BuiltinPoseConfig = field(default_factory=lambda: SEGMENT_POSE)
     ppf: PpfConfig = PPF_CONFIG  # the PPF model (built at onboarding) and voting
     ppf_hypotheses: int = 24  # PPF pose clusters verified per object
