@@ -131,58 +131,26 @@ def test_toy_segmenter_plugin_runs_through_the_cli(tmp_path, tiny_scene):
     save_mesh_ply(mesh, objects[0], units="mm")
     env = dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
     out = tmp_path / "out"
-    cmd = [
-        sys.executable,
-        "-m",
-        "sam6d.cli",
-        "run",
+    inputs = ["--rgb", str(rgb), "--depth", str(depth), "--camera", str(camera), "--mesh", str(mesh), "--out", str(out)]
+
+    def cli(*args: str) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, "-m", "sam6d.cli", "run", *args, *inputs]
+        return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+
+    proc = cli(
         "--plugin",
         "toy_near",
         "--segmenter",
         "toy-near",
         "--preset",
         "builtin-segments",
-        "--rgb",
-        str(rgb),
-        "--depth",
-        str(depth),
-        "--camera",
-        str(camera),
-        "--mesh",
-        str(mesh),
-        "--out",
-        str(out),
         "--set",
         "onboarding.image_size=256",
-    ]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    )
     assert proc.returncode == 0, proc.stderr
     n_proposals = int(proc.stdout.split(" proposals")[0].split()[-1])
     assert n_proposals >= 1 and (out / "sam6d_custom-test.csv").exists()
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "sam6d.cli",
-            "run",
-            "--segmenter",
-            "toy-near",
-            "--rgb",
-            str(rgb),
-            "--depth",
-            str(depth),
-            "--camera",
-            str(camera),
-            "--mesh",
-            str(mesh),
-            "--out",
-            str(out),
-        ],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    proc = cli("--segmenter", "toy-near")  # without the plugin the name is unknown
     assert proc.returncode == 2 and "unknown segmenter 'toy-near'" in proc.stderr
 
 

@@ -129,28 +129,11 @@ class PemConfig:
 # Architecture presets (PemConfig overrides): "base" is the released model; "small" is the golden-vector
 # config (a 4-block ViT of width 48, 32-d matching, 2+2 blocks); "tiny" is "small" on fewer points (tests,
 # smoke runs). `sam6d train pem --model NAME` trains one; load_pem_checkpoint builds the one a checkpoint records.
+_SMALL: dict[str, Any] = dict(
+    vit_depth=4, vit_heads=3, vit_embed_dim=48, feat_dim=32, hidden_dim=32, out_dim=32, coarse_nblock=2, fine_nblock=2
+)
 PEM_PRESETS: dict[str, dict[str, Any]] = {
     "base": {},
-    "small": dict(
-        vit_depth=4,
-        vit_heads=3,
-        vit_embed_dim=48,
-        feat_dim=32,
-        hidden_dim=32,
-        out_dim=32,
-        coarse_nblock=2,
-        fine_nblock=2,
-    ),
-    "tiny": dict(
-        vit_depth=4,
-        vit_heads=3,
-        vit_embed_dim=48,
-        feat_dim=32,
-        hidden_dim=32,
-        out_dim=32,
-        coarse_nblock=2,
-        fine_nblock=2,
-        coarse_npoint=64,
-        fine_npoint=256,
-    ),
+    "small": _SMALL,
+    "tiny": {**_SMALL, "coarse_npoint": 64, "fine_npoint": 256},
 }
