@@ -78,7 +78,7 @@ def test_no_warning_where_bfloat16_is_native(monkeypatch, fresh_warning):
 def test_cli_resolves_auto_and_warns_in_one_line(monkeypatch, fresh_warning, capsys):
     from argparse import Namespace
 
-    from sam6d.cli import _precision
+    from sam6d.cli.common import _precision
 
     monkeypatch.setattr(P, "cpu_has_native_bf16", lambda: False)
     assert _precision(Namespace(precision="auto", device="cpu", command="run")) == "float32"
