@@ -1,6 +1,10 @@
 """Seconds per 640x480 image against the number of onboarded objects (1, 2, 4, 8).
 
     python benchmarks/scene_scaling.py [--presets builtin-scene builtin] [--images 2]
+    python benchmarks/scene_scaling.py --presets builtin builtin+pose.ppf_segments_per_object=null
+
+A preset may carry dotted settings after ``+`` (``sam6d.config.apply_settings``), so variants of one
+preset are timed in the same run.
 
 Uses an ``lmo-like`` synthetic scene (made once under out/scaling/data); objects beyond the
 preset's seven are taken from the ``tless-like`` set (absent from the scene: they cost the same
@@ -57,7 +61,8 @@ def main() -> None:
         + "   (s/image; per stage at the largest count)"
     )
     for name in args.presets:
-        model = SAM6D.from_preset(name)
+        base, *settings = name.split("+")
+        model = SAM6D.from_preset(base, settings=settings or None)
         tpls = [model.onboard(o, cache_dir=ROOT / "out" / "cache") for o in objects]
         model.run(frames[0].observation(), tpls[:1])  # warm-up: GL context, lazy imports
         cells, stages = [], {}
@@ -73,7 +78,7 @@ def main() -> None:
                         stages[k] = stages.get(k, 0.0) + v / len(frames)
             cells.append(float(np.mean(times)))
         per = " ".join(f"{k}={v:.2f}" for k, v in stages.items())
-        print(f"{name:16s} " + " ".join(f"{c:7.2f}" for c in cells) + f"   ({per})")
+        print(f"{name[:40]:16s} " + " ".join(f"{c:7.2f}" for c in cells) + f"   ({per})")
 
 
 if __name__ == "__main__":
