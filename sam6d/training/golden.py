@@ -1,4 +1,4 @@
-"""Parity of the training step with the official one (`pem_train.pt`, vectors README §6).
+"""Parity of the training step with the official one (`pem_train.pt`, tests/data/vectors/README.md §6).
 
     python -m sam6d.training.golden --make-subset SRC/pem_train.pt DST/pem_train_subset.pt
 
@@ -146,7 +146,7 @@ def _build(d: dict[str, Any]):
 
 
 def run_train_step(d: dict[str, Any]) -> StepResult:
-    """The official iteration (vectors README §6.1) on the stored batch, stored initial pose injected."""
+    """The official iteration (tests/data/vectors/README.md §6.1) on the stored batch, stored initial pose injected."""
     from .loss import PemLoss
     from .schedule import WarmupCosineLR, build_optimizer
 
@@ -180,7 +180,7 @@ def _ulp(x: torch.Tensor) -> torch.Tensor:
 
 
 def compare_train_step(d: dict[str, Any], res: StepResult) -> list[Check]:
-    """Every comparison of `res` with the stored iteration, README §6.7 tolerances."""
+    """Every comparison of `res` with the stored iteration, tests/data/vectors/README.md §6.7 tolerances."""
     from .noise import noisy_pose
 
     checks: list[Check] = []
