@@ -67,7 +67,7 @@ def cmd_synth(args) -> int:
     if args.preset is None and not args.meshes:
         raise InputError("sam6d synth needs --meshes (object mesh files) or --preset (e.g. --preset lmo-like)")
     if args.preset is not None:
-        from .data.synth_presets import preset_objects, synth_preset
+        from ..data.synth_presets import preset_objects, synth_preset
 
         base = synth_preset(args.preset, n_scenes=1, images_per_scene=4)
         objects = _load_objects(args.meshes, args.units) if args.meshes else preset_objects(args.preset)
