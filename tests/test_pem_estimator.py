@@ -23,9 +23,13 @@ def small_net(pem_small_net):
 
 
 @pytest.fixture(scope="module")
-def pem_pipeline(small_net):
-    model = SAM6D.from_preset("builtin")
-    model.pose_estimator = PemPoseEstimator(PemEstimatorConfig(chunk_size=2), model=small_net)
+def pem_pipeline(small_net, tmp_path_factory):
+    """The pipeline with the small PEM as its configured pose stage: the weights saved as a training
+    checkpoint of the "small" architecture, loaded through pose.checkpoint (config.pose says what runs)."""
+    path = tmp_path_factory.mktemp("pem") / "small.pth"
+    torch.save({"model": small_net.state_dict(), "config": {"model": "small"}}, path)
+    model = SAM6D.from_preset("builtin", pose={"name": "sam6d", "checkpoint": str(path), "chunk_size": 2})
+    assert model.config.pose.name == "sam6d" and isinstance(model.pose_estimator, PemPoseEstimator)
     return model
 
 
