@@ -54,6 +54,7 @@ __all__ = [
     "apply_options",
     "backend_table",
     "load_plugin",
+    "default_cache_key",
 ]
 
 
@@ -70,13 +71,19 @@ class StageContext:
     renderer: Callable[[], Any] | None = field(default=None, compare=False, repr=False)
 
 
+def default_cache_key(stage: Any) -> str:
+    """ "name:repr(config)": the cache key of a stage that defines none (also for objects that do not
+    subclass the protocols)."""
+    return f"{stage.name}:{getattr(stage, 'config', None)!r}"
+
+
 class _Stage(Protocol):
     name: str
 
     @property
     def cache_key(self) -> str:
         """Text that changes whenever the stage's part of the onboarded templates would change."""
-        return f"{self.name}:{getattr(self, 'config', None)!r}"
+        return default_cache_key(self)
 
 
 @runtime_checkable

@@ -114,8 +114,9 @@ def depth_translation(
     """
     Q, H, W = masks.shape
     dev = masks.device
-    d = torch.as_tensor(depth, device=dev).double().reshape(H * W)
-    points = backproject(d.reshape(H, W), K).reshape(H * W, 3)
+    depth64 = torch.as_tensor(depth, device=dev).double()
+    points = backproject(depth64, K).reshape(H * W, 3)
+    d = depth64.reshape(H * W)
     basis = torch.cat([points, (d > 0).double()[:, None]], 1)
     if Q == 0:
         return masks.new_zeros((0, 3), dtype=torch.float32)

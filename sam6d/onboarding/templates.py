@@ -112,7 +112,9 @@ def _tilt_edge_on_views(
 
 def component_key(component) -> str:
     """Cache-key text of a stage backend: its ``cache_key`` if it has one, else "name:repr(config)"."""
-    return getattr(component, "cache_key", None) or f"{component.name}:{getattr(component, 'config', None)!r}"
+    from ..stages import default_cache_key
+
+    return getattr(component, "cache_key", None) or default_cache_key(component)
 
 
 def cache_key(model: ObjectModel, config: OnboardingConfig, descriptor, extra_key: str = "") -> str:

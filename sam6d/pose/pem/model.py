@@ -163,19 +163,22 @@ class CoarsePointMatching(nn.Module):
     def forward(
         self, tokens_m: torch.Tensor, geo_m: torch.Tensor, tokens_o: torch.Tensor, geo_o: torch.Tensor
     ) -> torch.Tensor:
-        f1, f2 = tokens_m, tokens_o
-        for block in self.transformers:
-            f1, f2 = block(f1, geo_m, f2, geo_o)
-        return feature_similarity(self.out_proj(f1), self.out_proj(f2), self.temp)
+        return self.block_logits(tokens_m, geo_m, tokens_o, geo_o, every_block=False)[0]
 
     def block_logits(
-        self, tokens_m: torch.Tensor, geo_m: torch.Tensor, tokens_o: torch.Tensor, geo_o: torch.Tensor
+        self,
+        tokens_m: torch.Tensor,
+        geo_m: torch.Tensor,
+        tokens_o: torch.Tensor,
+        geo_o: torch.Tensor,
+        every_block: bool = True,
     ) -> list[torch.Tensor]:
-        """Training: the similarity (B,1+S,1+S) after every block (the last one equals `forward`)."""
+        """The similarity (B,1+S,1+S) after every block (training), or only after the last one."""
         f1, f2, out = tokens_m, tokens_o, []
-        for block in self.transformers:
+        for k, block in enumerate(self.transformers):
             f1, f2 = block(f1, geo_m, f2, geo_o)
-            out.append(feature_similarity(self.out_proj(f1), self.out_proj(f2), self.temp))
+            if every_block or k == len(self.transformers) - 1:
+                out.append(feature_similarity(self.out_proj(f1), self.out_proj(f2), self.temp))
         return out
 
 
@@ -210,10 +213,7 @@ class FinePointMatching(nn.Module):
         geo_o: torch.Tensor,
         fps_idx_o: torch.Tensor,
     ) -> torch.Tensor:
-        f1, f2 = tokens_m, tokens_o
-        for block in self.transformers:
-            f1, f2 = block(f1, geo_m, fps_idx_m, f2, geo_o, fps_idx_o)
-        return feature_similarity(self.out_proj(f1), self.out_proj(f2), self.temp)
+        return self.block_logits(tokens_m, geo_m, fps_idx_m, tokens_o, geo_o, fps_idx_o, every_block=False)[0]
 
     def block_logits(
         self,
@@ -223,12 +223,14 @@ class FinePointMatching(nn.Module):
         tokens_o: torch.Tensor,
         geo_o: torch.Tensor,
         fps_idx_o: torch.Tensor,
+        every_block: bool = True,
     ) -> list[torch.Tensor]:
-        """Training: the similarity (B,1+N,1+N) after every block (the last one equals `forward`)."""
+        """The similarity (B,1+N,1+N) after every block (training), or only after the last one."""
         f1, f2, out = tokens_m, tokens_o, []
-        for block in self.transformers:
+        for k, block in enumerate(self.transformers):
             f1, f2 = block(f1, geo_m, fps_idx_m, f2, geo_o, fps_idx_o)
-            out.append(feature_similarity(self.out_proj(f1), self.out_proj(f2), self.temp))
+            if every_block or k == len(self.transformers) - 1:
+                out.append(feature_similarity(self.out_proj(f1), self.out_proj(f2), self.temp))
         return out
 
 
