@@ -119,7 +119,7 @@ class StepResult:
     """One training iteration: the net after the step, the loss output, gradients and learning rates."""
 
     net: torch.nn.Module
-    out: Any  # model.TrainOutput
+    out: Any  # train_forward.TrainOutput
     loss: Any  # loss.LossOutput
     grads: dict[str, torch.Tensor | None]
     grad_norm: float

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 if TYPE_CHECKING:
-    from ..pose.pem.model import TrainOutput
+    from ..pose.pem.train_forward import TrainOutput
 
 __all__ = ["StageLabels", "correspondence_labels", "stage_loss", "clamp_total", "PemLoss", "LossOutput"]
 
