@@ -142,6 +142,32 @@ def test_scene_cloud_of_a_tilted_plane():
     assert clouds.get(0.02)[0].shape[0] < len(p) / 2
 
 
+def test_scene_cloud_keeps_creases_and_a_thin_jump_margin():
+    # a roof: two planes at +-30 deg meeting in a ridge along the image column u = W / 2 (z = 0.7 m
+    # there), and the right third stepped 10 cm back (a depth jump at u = 2W/3)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    x_ray = (u - K[0, 2]) / K[0, 0]
+    s = math.tan(math.radians(30))
+    depth = 0.7 / (1 + s * np.abs(x_ray))  # z = 0.7 - s |x| on the ray x = x_ray z
+    depth[:, 2 * W // 3 :] += 0.1
+    depth = depth.astype(np.float32)
+    voxel = 0.01
+
+    def near(p, x0, z, band):  # points within ``band`` m of the line x = x0 at depth z
+        return int((np.abs(p[:, 0] - x0 * z / 0.7) < band).sum())
+
+    kept, _ = scene_cloud(depth, K, voxel)
+    cut, _ = scene_cloud(depth, K, voxel, crease_deg=20.0)
+    assert near(kept, 0.0, 0.7, 0.006) >= 10  # the ridge is kept by default ...
+    assert near(cut, 0.0, 0.7, 0.006) == 0  # ... and dropped with a crease angle
+    x_jump = float(x_ray[0, 2 * W // 3]) * float(depth[0, 2 * W // 3 - 1])
+    thin, _ = scene_cloud(depth, K, voxel, jump_margin_px=1)
+    wide, _ = scene_cloud(depth, K, voxel, jump_margin_px=3)
+    gap = lambda p: np.abs(p[:, 0] - x_jump).min()  # noqa: E731
+    assert gap(thin) < gap(wide)  # a wider margin leaves a wider gap at the jump
+    assert len(thin) > len(wide)
+
+
 def _render_scene(renderer, target, with_target: bool = True, seed: int = 0):
     """Table + two distractors (+ the upright target); returns (depth, R_gt, t_gt, visible mask)."""
     from sam6d.data import procedural
@@ -208,6 +234,34 @@ def test_hypotheses_find_the_rendered_object(toolbox_case, noise):
     assert good.any(), (rot, trans)
     best = int(np.argmax(good))
     assert rot[best] < 6 and trans[best] < 0.05
+
+
+def test_grouped_references_cluster_each_region_apart(toolbox_case):
+    obj, model, depth, _, R_gt, t_gt, visible = toolbox_case
+    cfg = PpfConfig(mask_ref_stride=4)
+    pts, nrm = scene_cloud(depth, K, cfg.sampling * model.diameter)
+    on_obj = _masks(pts, cv2.dilate(visible.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0)
+    around = _masks(pts, cv2.dilate(visible.astype(np.uint8), np.ones((61, 61), np.uint8)) > 0)
+    rest = around & ~on_obj  # the table and clutter around it: another, larger region
+    assert rest.sum() > on_obj.sum()
+    everywhere = on_obj | rest
+
+    def run(groups, per_group):
+        return ppf_hypotheses(
+            model, pts, nrm, cfg, ref_mask=everywhere, pair_mask=everywhere, ref_groups=groups, per_group=per_group
+        )
+
+    R, t, votes = run(np.stack([on_obj, rest]), 2)
+    assert 2 <= len(R) <= 4  # each region gives at most its 2 best clusters
+    first = slice(0, 2)  # round-robin: the best cluster of each region comes first
+    rot, trans = rotation_angle_deg(R[first], R_gt[None]), np.linalg.norm(t[first] - t_gt, axis=1)
+    good = (rot < 10) & (trans < 0.1 * obj.diameter)
+    assert good.any()  # the object's own region keeps its best cluster whatever the table votes
+    assert np.linalg.norm(t[0] - t[1]) > 0.1 * obj.diameter  # ... and the other region its own
+    assert np.all(votes > 0)
+    # a region without references contributes nothing
+    R1, _, _ = run(np.stack([np.zeros(len(pts), bool), on_obj]), 3)
+    assert 1 <= len(R1) <= 3
 
 
 def test_absent_object_gets_fewer_votes(toolbox_case):

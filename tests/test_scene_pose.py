@@ -105,3 +105,24 @@ def test_scene_preset_finds_present_objects_and_not_an_absent_one(tiny_scene, ti
     assert len(res.instance_detections) == len(res.poses)
     assert np.all(res.poses.scores >= model.config.pose_threshold)
     assert all(m.sum() > 50 for m in res.poses.masks)
+
+
+def test_object_without_depth_is_not_posed_and_the_others_still_are(tiny_scene, tiny_templates):
+    """A black or shiny object returns no depth: nothing may be posed from nothing, nothing may crash."""
+    from sam6d import SAM6D
+    from sam6d.testing import mssd_reference as mssd
+
+    objects, image = tiny_scene
+    toolbox = next(g for g in image.gt if g.obj_id == 1)
+    depth = image.depth.copy()
+    depth[toolbox.mask_visib] = 0.0  # the toolbox's visible pixels lose their depth
+    model = SAM6D.from_preset("builtin-scene")
+    templates = [model.onboard(o) for o in objects]
+    res = model.run(Observation(image.rgb, depth, image.K), templates)
+    assert 1 not in set(res.poses.object_ids.tolist())
+    bracket = next(o for o in objects if o.object_id == 3)
+    for g in (g for g in image.gt if g.obj_id == 3):
+        cand = np.nonzero(res.poses.object_ids == 3)[0]
+        assert len(cand), "the bracket, which has depth, is still found"
+        err = min(mssd(res.poses.R[j], res.poses.t[j], g.R, g.t, bracket.points) for j in cand)
+        assert err < 0.1 * bracket.diameter

@@ -18,7 +18,7 @@ unmasked scene of a table top takes seconds (the table's coplanar pairs hit the 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -374,6 +374,8 @@ def ppf_hypotheses(
     ref_mask: np.ndarray | None = None,
     pair_mask: np.ndarray | None = None,
     generator: np.random.Generator | None = None,
+    ref_groups: np.ndarray | None = None,
+    per_group: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pose hypotheses of ``model`` in a scene cloud (N, 3) m with unit normals (N, 3).
 
@@ -383,6 +385,11 @@ def ppf_hypotheses(
     where ``pair_mask`` (N,) bool is true, when given: e.g. a dilated detection mask). Returns R (H, 3, 3) float64
     object -> camera, t (H, 3) m and cluster votes (H,), best first, H <= ``config.max_hypotheses``;
     empty arrays when the scene or the model has too few points.
+
+    ``ref_groups`` (G, N) bool marks regions of the scene (e.g. segments, which may overlap) whose
+    references are clustered apart: each region returns its ``per_group`` best clusters, so one large
+    or busy region cannot take every hypothesis. The best cluster of every region comes first (by
+    votes), then all the other clusters by votes.
     """
     empty = np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0)
     pts = np.asarray(scene_pts, np.float32)
@@ -407,4 +414,16 @@ def ppf_hypotheses(
         return empty
     R = np.transpose(Gs[ref_i], (0, 2, 1)).astype(np.float64) @ _rot_x(alpha) @ model.frames[m_r].astype(np.float64)
     t = pts[ref_i].astype(np.float64) - np.einsum("nij,nj->ni", R, model.points[m_r].astype(np.float64))
-    return _cluster(R, t, votes, config, model.diameter)
+    if ref_groups is None:
+        return _cluster(R, t, votes, config, model.diameter)
+    quota = replace(config, max_hypotheses=per_group or config.max_hypotheses)
+    parts = []
+    for member in np.asarray(ref_groups, bool)[:, ref_i]:
+        if member.any():
+            parts.append(_cluster(R[member], t[member], votes[member], quota, model.diameter))
+    if not parts:
+        return empty
+    rank = np.concatenate([np.arange(len(p[2])) for p in parts])
+    score = np.concatenate([p[2] for p in parts])
+    order = np.lexsort((-score, rank > 0))  # every region's best first, then the rest by votes
+    return np.concatenate([p[0] for p in parts])[order], np.concatenate([p[1] for p in parts])[order], score[order]

@@ -11,8 +11,9 @@ from .ppf import PpfConfig, PpfModel, ppf_hypotheses
 from .scene_cloud import SceneClouds
 
 PPF_KEY = "ppf_model"
-# references: one point in 4 of the object's candidate segments
-PPF_CONFIG = PpfConfig(mask_ref_stride=4)
+# references: one point in 8 of the object's candidate segments (with the denser scene cloud of
+# scene_cloud, 8 scored as 4 had on the hard sets, AR 0.391 vs 0.395 over the three, in less time)
+PPF_CONFIG = PpfConfig(mask_ref_stride=8)
 MODEL_SAMPLES = 20000  # dense surface samples the model table is subsampled from
 
 
@@ -37,24 +38,33 @@ def _cached_model(templates: ObjectTemplates, cache: dict, config: PpfConfig) ->
     return models[key]
 
 
-def _foreground(det: Detections) -> np.ndarray | None:
-    """(H, W) bool union of the given detections' masks, dilated by 4 px (None without any)."""
+def _regions(det: Detections) -> np.ndarray | None:
+    """(N, H, W) bool masks of the given detections, each dilated by 4 px (None without any)."""
     import cv2
 
     if not len(det):
         return None
-    fg = np.logical_or.reduce(det.masks, axis=0)
-    return cv2.dilate(fg.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    k = np.ones((9, 9), np.uint8)
+    return np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in det.masks])
 
 
 def ppf_pose_hypotheses(
-    obs: Observation, tpl: ObjectTemplates, cache: dict, n: int, det: Detections, config: PpfConfig = PPF_CONFIG
+    obs: Observation,
+    tpl: ObjectTemplates,
+    cache: dict,
+    n: int,
+    det: Detections,
+    config: PpfConfig = PPF_CONFIG,
+    per_segment: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Up to n PPF pose clusters (R (n,3,3), t (n,3) m) of one object, best voted first.
 
     References and their pair partners are the scene points inside the (dilated) masks of ``det``
     (the segments this object is tried on), one reference in ``mask_ref_stride``; none without
     segments (voting over the whole scene takes seconds per object and lets the table win).
+    ``per_segment``: the votes of each segment are clustered apart and each gives up to
+    ``per_segment`` clusters; every segment's best comes first, so each gets a say, then the rest by
+    votes. None: one clustering of all.
     """
     model = _cached_model(tpl, cache, config)
     clouds = cache.setdefault("clouds", SceneClouds(obs.depth, obs.K))
@@ -62,14 +72,26 @@ def ppf_pose_hypotheses(
     if len(pts) < 3:
         return np.zeros((0, 3, 3)), np.zeros((0, 3))
     rng = np.random.default_rng([config.seed, tpl.object_id])
-    fg = _foreground(det)
-    if fg is None:
+    regions = _regions(det)
+    if regions is None:
         return np.zeros((0, 3, 3)), np.zeros((0, 3))
     K = obs.K
-    u = np.clip(np.rint(pts[:, 0] / pts[:, 2] * K[0, 0] + K[0, 2]).astype(np.int64), 0, fg.shape[1] - 1)
-    v = np.clip(np.rint(pts[:, 1] / pts[:, 2] * K[1, 1] + K[1, 2]).astype(np.int64), 0, fg.shape[0] - 1)
-    inside = fg[v, u]
+    u = np.clip(np.rint(pts[:, 0] / pts[:, 2] * K[0, 0] + K[0, 2]).astype(np.int64), 0, regions.shape[2] - 1)
+    v = np.clip(np.rint(pts[:, 1] / pts[:, 2] * K[1, 1] + K[1, 2]).astype(np.int64), 0, regions.shape[1] - 1)
+    member = regions[:, v, u]  # (S, N): scene point in segment
+    inside = member.any(0)
     if inside.sum() < 10:
         return np.zeros((0, 3, 3)), np.zeros((0, 3))
-    R, t, _ = ppf_hypotheses(model, pts, nrm, config, ref_mask=inside, pair_mask=inside, generator=rng)
+    groups = member if per_segment is not None else None
+    R, t, _ = ppf_hypotheses(
+        model,
+        pts,
+        nrm,
+        config,
+        ref_mask=inside,
+        pair_mask=inside,
+        generator=rng,
+        ref_groups=groups,
+        per_group=per_segment,
+    )
     return R[:n], t[:n]

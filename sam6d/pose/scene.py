@@ -54,7 +54,9 @@ class ScenePoseConfig:
     sources: tuple[str, ...] = ("ppf", "segments")  # hypothesis sources, see ScenePoseEstimator
     segments_per_object: int = 3  # best ISM detections of each object posed by template ICP
     min_segment_score: float = 0.3  # ... that reach this ISM score
-    other_segments_per_object: int = 3  # ... plus the best detections of other labels that fit its size
+    # ... plus the best detections of other labels that fit its size (1, not 3: PPF covers the others;
+    # hard sets AR 0.584 -> 0.597 lmo-like, 0.249 -> 0.247 tless-like, 0.363 -> 0.375 ycbv-like, faster)
+    other_segments_per_object: int = 1
     # PPF votes in this many own + fitting other-label segments (None: the ones template ICP poses).
     # Wider than template ICP's: on the hard sets AR 0.504 -> 0.543 (lmo-like), 0.178 -> 0.255 (tless-like),
     # 0.259 -> 0.264 (ycbv-like); 8 + 14 was worse on lmo-like (0.488): more segments, more distractors
@@ -63,6 +65,11 @@ class ScenePoseConfig:
     segments: BuiltinPoseConfig = field(default_factory=lambda: SEGMENT_POSE)
     ppf: PpfConfig = PPF_CONFIG  # the PPF model (built at onboarding) and voting
     ppf_hypotheses: int = 24  # PPF pose clusters verified per object
+    # ... from each segment's own clustering, up to this many from each, every segment's best first
+    # (None: one clustering of all): a small object's segment is no longer out-voted by large ones
+    # (hard sets, with other_segments_per_object=1: AR 0.597 -> 0.609 lmo-like, 0.247 -> 0.273 tless-like
+    # against 2 per segment taken round-robin; see README "Hard synthetic sets")
+    ppf_per_segment: int | None = 4
     keep_per_object: int = 8  # distinct hypotheses per object refined after the first check
     distinct_deg: float = 15.0  # ... that differ by this rotation ...
     distinct_trans: float = 0.1  # ... or this translation
@@ -226,7 +233,9 @@ class ScenePoseEstimator(PoseEstimator):
                 if wide
                 else segs
             )
-            R, t = ppf_pose_hypotheses(obs, tpl, scene_cache, cfg.ppf_hypotheses, det.select(ppf_segs), cfg.ppf)
+            R, t = ppf_pose_hypotheses(
+                obs, tpl, scene_cache, cfg.ppf_hypotheses, det.select(ppf_segs), cfg.ppf, cfg.ppf_per_segment
+            )
             Rs.append(R)
             ts.append(t)
             src += ["ppf"] * len(R)

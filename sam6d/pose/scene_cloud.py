@@ -61,15 +61,23 @@ def scene_cloud(
     mask: np.ndarray | None = None,
     split_deg: float = 30.0,
     max_depth: float | None = None,
-    crease_deg: float = 20.0,
+    crease_deg: float | None = None,
+    jump_margin_px: int = 1,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Organised depth (H, W) m -> voxel-subsampled camera points (N, 3) m and unit normals (N, 3).
 
     The depth is first subsampled to about two pixels per voxel at the median depth (nearest
-    pixel), smoothed over valid pixels (3 x 3) and differentiated for normals; pixels within two
-    (subsampled) pixels of a depth jump get no normal and are dropped. ``mask`` (H, W) bool keeps
-    only those pixels. Normals point towards the camera. Returns empty (0, 3) arrays when nothing
-    is valid.
+    pixel), smoothed over valid pixels (3 x 3) and differentiated for normals; pixels within
+    ``jump_margin_px`` (subsampled) pixels of a depth jump get no normal and are dropped, and so,
+    when ``crease_deg`` is given, are pixels where the normal turns by more than that. ``mask``
+    (H, W) bool keeps only those pixels. Normals point towards the camera. Returns empty (0, 3)
+    arrays when nothing is valid.
+
+    Keeping the crease pixels and a 1-pixel jump margin (instead of 20 deg and 2 pixels) doubles
+    the points on small objects; with PPF voting inside the true masks of the hard synthetic sets
+    the best-voted pose was correct for 0.56 / 0.31 / 0.50 of the instances (lmo- / ycbv- /
+    tless-like, 6 images each) instead of 0.36 / 0.14 / 0.41: the blended normals at a crease
+    cost less than the missing points.
     """
     empty = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
     ok = valid_depth(depth, max_depth)
@@ -87,10 +95,11 @@ def scene_cloud(
     normals, n_ok = estimate_normals(ds, Ks, 1)
     # no normal near a depth jump: there the smoothed depth departs from the raw one
     jump = (np.abs(ds - d) > np.float32(0.3 * voxel + 0.002)) & ok_s
-    near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    side = 2 * jump_margin_px + 1
+    near_jump = cv2.dilate(jump.astype(np.uint8), np.ones((side, side), np.uint8)) > 0
     keep = n_ok & ok_s & ~near_jump
-    # nor near a crease, where the window blends two faces' normals
-    keep &= ~normal_edges(normals, n_ok, crease_deg, 1)
+    if crease_deg is not None:  # optionally not near a crease, where the window blends two faces' normals
+        keep &= ~normal_edges(normals, n_ok, crease_deg, 1)
     keep[:2] = keep[-2:] = False  # the smoothing reflects at the border: biased slopes
     keep[:, :2] = keep[:, -2:] = False
     vs, us = np.nonzero(keep)
