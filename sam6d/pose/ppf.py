@@ -417,13 +417,17 @@ def ppf_hypotheses(
     if ref_groups is None:
         return _cluster(R, t, votes, config, model.diameter)
     quota = replace(config, max_hypotheses=per_group or config.max_hypotheses)
-    parts = []
+    clusters = []
     for member in np.asarray(ref_groups, bool)[:, ref_i]:
         if member.any():
-            parts.append(_cluster(R[member], t[member], votes[member], quota, model.diameter))
-    if not parts:
+            clusters.append(_cluster(R[member], t[member], votes[member], quota, model.diameter))
+    if not clusters:
         return empty
-    rank = np.concatenate([np.arange(len(p[2])) for p in parts])
-    score = np.concatenate([p[2] for p in parts])
+    rank = np.concatenate([np.arange(len(p[2])) for p in clusters])
+    score = np.concatenate([p[2] for p in clusters])
     order = np.lexsort((-score, rank > 0))  # every region's best first, then the rest by votes
-    return np.concatenate([p[0] for p in parts])[order], np.concatenate([p[1] for p in parts])[order], score[order]
+    return (
+        np.concatenate([p[0] for p in clusters])[order],
+        np.concatenate([p[1] for p in clusters])[order],
+        score[order],
+    )

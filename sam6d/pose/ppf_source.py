@@ -79,7 +79,7 @@ def ppf_pose_hypotheses(
     u = np.clip(np.rint(pts[:, 0] / pts[:, 2] * K[0, 0] + K[0, 2]).astype(np.int64), 0, regions.shape[2] - 1)
     v = np.clip(np.rint(pts[:, 1] / pts[:, 2] * K[1, 1] + K[1, 2]).astype(np.int64), 0, regions.shape[1] - 1)
     member = regions[:, v, u]  # (S, N): scene point in segment
-    inside = member.any(0)
+    inside = np.logical_or.reduce(member, axis=0)
     if inside.sum() < 10:
         return np.zeros((0, 3, 3)), np.zeros((0, 3))
     groups = member if per_segment is not None else None
