@@ -18,6 +18,11 @@ def stage_options(s) -> None:
             metavar="NAME",
             help=f"override the preset's {reg.kind}: {reg.describe()}" + ("; none" if stage == "refiner" else ""),
         )
+    settings_options(s)
+
+
+def settings_options(s) -> None:
+    """--set, --config and --plugin: pipeline settings and the modules that register backends."""
     s.add_argument(
         "--set",
         action="append",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from .common import _load_objects, _settings, check_device
+from .common import _load_objects, _settings, check_device, settings_options
 
 
 def _add_synth_parser(sub) -> None:
@@ -81,6 +81,18 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def _scoring_options(s) -> None:
+    """--metrics and --vsd-convention, shared by ``sam6d eval`` and ``sam6d score``."""
+    s.add_argument("--metrics", nargs="+", default=["vsd", "mssd", "mspd"], choices=["vsd", "mssd", "mspd"])
+    s.add_argument(
+        "--vsd-convention",
+        default=None,
+        choices=["bop-toolkit", "opencv"],
+        help="pixel convention of VSD's renders (default bop-toolkit: AR_VSD as the BOP toolkit and "
+        "leaderboard compute it; opencv: pixel centres at integers)",
+    )
+
+
 def _add_eval_parsers(sub) -> None:
     """``sam6d eval`` (run + score a BOP dataset) and ``sam6d score`` (score existing result files)."""
     s = sub.add_parser(
@@ -96,30 +108,9 @@ def _add_eval_parsers(sub) -> None:
     s.add_argument("--scenes", type=int, nargs="+", default=None, help="only these scene ids")
     s.add_argument("--workers", type=int, default=1, help="processes, split over scenes (default 1)")
     s.add_argument("--method", default="sam6d", help="METHOD part of the result file name")
-    s.add_argument("--metrics", nargs="+", default=["vsd", "mssd", "mspd"], choices=["vsd", "mssd", "mspd"])
-    s.add_argument(
-        "--vsd-convention",
-        default=None,
-        choices=["bop-toolkit", "opencv"],
-        help="pixel convention of VSD's renders (default bop-toolkit: AR_VSD as the BOP toolkit and "
-        "leaderboard compute it; opencv: pixel centres at integers)",
-    )
+    _scoring_options(s)
     s.add_argument("--no-score", action="store_true", help="only write the result files")
-    s.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="any pipeline setting, e.g. --set pose.keep_per_object=4 (repeatable)",
-    )
-    s.add_argument("--config", type=Path, default=None, metavar="FILE", help="settings from a JSON or TOML file")
-    s.add_argument(
-        "--plugin",
-        action="append",
-        default=[],
-        metavar="MODULE",
-        help="import MODULE first (it registers more backends)",
-    )
+    settings_options(s)
     s = sub.add_parser("score", help="score a BOP19 results CSV (and COCO detections) against a BOP dataset")
     s.add_argument("--dataset", type=Path, required=True)
     s.add_argument("--split", default="test")
@@ -127,14 +118,7 @@ def _add_eval_parsers(sub) -> None:
     s.add_argument("--results", type=Path, required=True, help="BOP19 CSV (METHOD_DATASET-SPLIT.csv)")
     s.add_argument("--detections", type=Path, default=None, help="BOP22 COCO detections JSON")
     s.add_argument("--out", type=Path, default=None, help="folder for scores.json/report.md (default: CSV's)")
-    s.add_argument("--metrics", nargs="+", default=["vsd", "mssd", "mspd"], choices=["vsd", "mssd", "mspd"])
-    s.add_argument(
-        "--vsd-convention",
-        default=None,
-        choices=["bop-toolkit", "opencv"],
-        help="pixel convention of VSD's renders (default bop-toolkit: AR_VSD as the BOP toolkit and "
-        "leaderboard compute it; opencv: pixel centres at integers)",
-    )
+    _scoring_options(s)
 
 
 def _print_scores(paths: dict) -> None:
