@@ -14,7 +14,7 @@ import urllib.request
 
 import pytest
 
-from sam6d import weights as W
+from sam6d import weights_fetch as F
 from sam6d.errors import InputError
 from sam6d.weights import (
     REGISTRY,
@@ -23,11 +23,11 @@ from sam6d.weights import (
     WeightsFile,
     WeightsMissing,
     WeightsNotDownloadable,
-    download,
     verify,
     weights_dir,
     weights_path,
 )
+from sam6d.weights_fetch import download
 
 PAYLOAD = random.Random(0).randbytes(300_000)
 SHA = hashlib.sha256(PAYLOAD).hexdigest()
@@ -277,7 +277,7 @@ def test_cli_list_download_verify(server, tmp_path, monkeypatch, capsys):
     assert len(err.splitlines()) == 1 and "1joW9IvwsaRJYxoUmGo68dBVg-HcFNyI7" in err
 
     monkeypatch.setitem(REGISTRY, "test", reg(base)["test"])
-    monkeypatch.setattr(W, "_default_opener", opener)
+    monkeypatch.setattr(F, "_default_opener", opener)
     assert main(["weights", "download", "test", "--dir", str(tmp_path)]) == 0
     assert (tmp_path / "ckpt.bin").read_bytes() == PAYLOAD
     assert main(["weights", "verify", "test", "--dir", str(tmp_path)]) == 0

@@ -29,12 +29,13 @@ def cmd_backends(args) -> int:
 def cmd_weights(args) -> int:
     from .. import weights as W
     from ..errors import InputError
+    from ..weights_fetch import download
 
     if args.weights_command == "list":
         print("\n".join(W.describe(args.dir)))
         return 0
     if args.weights_command == "download":
-        for name, path in W.download(args.names, args.dir, progress=not args.no_progress).items():
+        for name, path in download(args.names, args.dir, progress=not args.no_progress).items():
             print(f"{name}: {path}")
         return 0
     statuses = W.verify(args.names or None, args.dir)
