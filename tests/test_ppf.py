@@ -319,3 +319,84 @@ def test_degenerate_inputs_give_empty_arrays(toolbox_case):
     for R, t, v in checks:
         assert R.shape == (0, 3, 3) and t.shape == (0, 3) and v.shape == (0,)
     assert all(len(a) == 0 for a in scene_cloud(np.zeros((H, W), np.float32), K, 0.01))
+
+
+def _brute_force_peaks(model, r_u, key_u, a_u, n_refs, peaks):
+    """Accumulators filled one vote at a time, peaks found with Python loops (the definition)."""
+    M, nA = len(model.points), model.alpha_bins
+    acc = np.zeros((n_refs, M, nA), np.int64)
+    for r, k, a in zip(r_u, key_u, a_u):
+        for e in model.entries[model.start[k] : model.start[k] + model.count[k]]:
+            acc[r, e // nA, (a - e % nA) % nA] += 1
+    m_out, a_out = np.zeros((peaks, n_refs), np.int64), np.zeros((peaks, n_refs), np.int64)
+    v_out = np.zeros((peaks, n_refs, 3), np.int64)
+    for r in range(n_refs):
+        flat = acc[r].reshape(-1).copy()
+        for p in range(peaks):
+            c = int(np.argmax(flat))
+            m, a = divmod(c, nA)
+            m_out[p, r], a_out[p, r] = m, a
+            for j, da in enumerate((-1, 0, 1)):
+                v_out[p, r, j] = max(flat[m * nA + (a + da) % nA], 0)
+            for da in (-1, 0, 1):
+                flat[m * nA + (a + da) % nA] = -1
+    return m_out, a_out, v_out
+
+
+@pytest.mark.parametrize("kernel", ["numpy", "compiled"])
+def test_vote_accumulation_matches_the_definition(toolbox_case, kernel, monkeypatch):
+    from sam6d.pose import ppf_accumulate
+
+    if kernel == "compiled":
+        pytest.importorskip("numba")
+    else:
+        monkeypatch.setenv("SAM6D_PPF_KERNEL", "numpy")
+    ppf_accumulate._kernel.cache_clear()
+    try:
+        assert (ppf_accumulate._kernel() is None) == (kernel == "numpy")
+        _, model, _, _, _, _, _ = toolbox_case
+        rng = np.random.default_rng(3)
+        n_refs, U = 5, 400
+        keys = model.keys[rng.integers(0, len(model.keys), U)].astype(np.int64)
+        r_u = np.sort(rng.integers(0, n_refs - 1, U))  # the last reference gets no votes at all
+        a_u = rng.integers(0, model.alpha_bins, U)
+        got = ppf_accumulate.vote_peaks(model, r_u, keys, a_u, n_refs, 2)
+        want = _brute_force_peaks(model, r_u, keys, a_u, n_refs, 2)
+        for g, w in zip(got, want):
+            assert np.array_equal(g, w)
+        assert want[2][0, :-1, 1].min() >= 2 and want[2][:, -1].max() == 0
+    finally:
+        ppf_accumulate._kernel.cache_clear()
+
+
+def test_pairs_within_a_segment_ignore_the_neighbouring_segment(toolbox_case):
+    obj, model, depth, _, R_gt, t_gt, visible = toolbox_case
+    cfg = PpfConfig(mask_ref_stride=4)
+    pts, nrm = scene_cloud(depth, K, cfg.sampling * model.diameter)
+    on_obj = _masks(pts, cv2.dilate(visible.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0)
+    around = _masks(pts, cv2.dilate(visible.astype(np.uint8), np.ones((61, 61), np.uint8)) > 0) & ~on_obj
+    both = on_obj | around
+    groups = np.stack([on_obj, around])
+
+    def run(within, ref_groups):
+        return ppf_hypotheses(
+            model,
+            pts,
+            nrm,
+            cfg,
+            ref_mask=both,
+            pair_mask=both,
+            generator=np.random.default_rng(1),
+            ref_groups=ref_groups,
+            per_group=3,
+            pairs_within_group=within,
+        )
+
+    within, mixed = run(True, groups), run(False, groups)
+    assert not np.array_equal(within[2], mixed[2])  # the other region's partners no longer vote
+    near = np.linalg.norm(within[1] - t_gt, axis=1) < 0.1 * obj.diameter
+    assert near.any() and rotation_angle_deg(within[0][near], R_gt[None]).min() < 10
+    # one region holding everything: within-region pairs are all pairs
+    one = np.stack([both])
+    for x, y in zip(run(True, one), run(False, one)):
+        assert np.array_equal(x, y)

@@ -271,3 +271,44 @@ def test_rendering_first_then_importing_triton_does_not_crash():
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and "alive" in res.stdout, res.stderr[-2000:]
+
+
+def test_verification_renders_a_clustered_mesh_that_looks_the_same():
+    """An 82k-face sphere drawn by the verification as a vertex-clustered mesh: far fewer faces, the
+    same crop silhouette and depth; small or textured meshes are drawn as they are."""
+    from sam6d.pose.verify import FrameEvidence, render_hypotheses, render_mesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=6, radius=0.05)
+    colors = np.tile(np.array([[200, 40, 40]], np.uint8), (len(sphere.vertices), 1))
+    colors[sphere.vertices[:, 2] > 0] = (40, 40, 200)
+    model = ObjectModel(np.asarray(sphere.vertices), np.asarray(sphere.faces), vertex_colors=colors, n_points=64)
+    light = render_mesh(model)
+    assert len(model.faces) == 81920 and len(light.faces) < 0.8 * len(model.faces)
+    assert render_mesh(quad(0.05)) is not None and len(render_mesh(quad(0.05)).faces) == 2
+    textured = ObjectModel(
+        np.asarray(sphere.vertices),
+        np.asarray(sphere.faces),
+        uv=np.zeros((len(sphere.vertices), 2)),
+        texture=np.full((4, 4, 3), 128, np.uint8),
+        n_points=64,
+    )
+    assert render_mesh(textured) is textured
+
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    frame = FrameEvidence(
+        np.zeros((480, 640), np.float32),
+        np.zeros((480, 640, 3), np.float32),
+        np.zeros((480, 640), bool),
+        np.zeros((480, 640), bool),
+        K,
+    )
+    R = np.eye(3)[None].repeat(2, 0)
+    t = np.array([[0.0, 0.0, 0.5], [0.03, -0.02, 0.9]])
+    ren = make_renderer("auto")
+    full = render_hypotheses(ren, model, R, t, frame)
+    lite = render_hypotheses(ren, model, R, t, frame, render_model=light)
+    np.testing.assert_array_equal(full.origin, lite.origin)  # crops are placed by the model itself
+    assert (full.mask != lite.mask).mean() < 0.003  # a few outline pixels at most
+    both = full.mask & lite.mask
+    assert np.abs(full.depth[both] - lite.depth[both]).max() < 0.002  # m
+    assert np.abs(full.rgb[both] - lite.rgb[both]).mean() < 0.05

@@ -1,4 +1,4 @@
-"""Mesh-level helpers: diameter and seeded surface sampling (numpy, metres)."""
+"""Mesh-level helpers: diameter, seeded surface sampling and vertex clustering (numpy, metres)."""
 
 from __future__ import annotations
 
@@ -81,3 +81,29 @@ def sample_surface_colored(model, n: int, seed: int = 0) -> tuple[np.ndarray, np
     else:
         col = np.full((n, 3), 0.6)
     return pts, normals[fi], col.astype(np.float32)
+
+
+def cluster_vertices(
+    vertices: np.ndarray, faces: np.ndarray, cell: float, colors: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """A lighter mesh by vertex clustering: vertices (V, 3) m that share a ``cell`` (m) grid cell merge
+    into their mean (colours (V, 3) uint8 too); faces (F, 3) that collapse are dropped, duplicates
+    kept once. Returns (vertices (V', 3) float32, faces (F', 3) int64, colours (V', 3) uint8 or None).
+    Meant for renders where one cell is under a pixel: the silhouette and depth do not change."""
+    v = np.asarray(vertices, np.float64)
+    q = np.floor((v - v.min(0)) / cell).astype(np.int64)
+    _, inverse, counts = np.unique(q, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    n = len(counts)
+    out_v = np.stack([np.bincount(inverse, v[:, k], n) for k in range(3)], 1) / counts[:, None]
+    out_c = None
+    if colors is not None:
+        c = np.asarray(colors, np.float64)[:, :3]
+        out_c = np.rint(np.stack([np.bincount(inverse, c[:, k], n) for k in range(3)], 1) / counts[:, None])
+        out_c = out_c.astype(np.uint8)
+    f = inverse[np.asarray(faces, np.int64)]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    if len(f):  # several source faces that became the same triangle: keep the first
+        _, first = np.unique(np.sort(f, 1), axis=0, return_index=True)
+        f = f[np.sort(first)]
+    return out_v.astype(np.float32), f.astype(np.int64), out_c

@@ -19,10 +19,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .ppf_accumulate import vote_peaks
 from .scene_cloud import voxel_downsample
 
 __all__ = ["PpfConfig", "PpfModel", "pair_features", "point_frames", "pair_alpha", "ppf_hypotheses"]
@@ -123,10 +125,18 @@ class PpfModel:
         self.count = np.zeros(n_keys, np.int64)
         self.start[self.keys] = self.offsets[:-1]
         self.count[self.keys] = np.diff(self.offsets)
-        # entry -> accumulator offset on a doubled alpha axis: cell = ref_base + alpha_s + shifted[e]
+        # entry -> model point and alpha bin, for the vote kernel (ppf_accumulate)
+        nA = self.alpha_bins
+        self.entry_point = (self.entries // nA).astype(np.int16 if len(self.points) < 2**15 else np.int32)
+        self.entry_alpha = (self.entries % nA).astype(np.int8 if nA < 2**7 else np.int32)
+
+    @cached_property
+    def shifted(self) -> np.ndarray:
+        """Entry -> accumulator offset on a doubled alpha axis, ``cell = ref_base + alpha_s + shifted[e]``
+        (the numpy voting of ppf_accumulate)."""
         nA = self.alpha_bins
         e = self.entries.astype(np.int64)
-        self.shifted = ((e // nA) * 2 * nA + nA - e % nA).astype(np.int32)
+        return ((e // nA) * 2 * nA + nA - e % nA).astype(np.int32)
 
     @classmethod
     def build(
@@ -272,15 +282,19 @@ def _vote_chunk(
     Gs: np.ndarray,
     config: PpfConfig,
     partners: np.ndarray,
+    group_bits: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Vote for scene references ``refs`` (R,) paired with the scene points ``partners`` (S,);
-    returns per kept peak (scene ref, model ref, alpha rad, votes)."""
-    M, nA = len(model.points), model.alpha_bins
+    with ``group_bits`` (N, W) uint64, only pairs of points that share a region. Returns per kept
+    peak (scene ref, model ref, alpha rad, votes)."""
+    nA = model.alpha_bins
     P, Q = pts[refs], pts[partners]
     d2 = (P * P).sum(1)[:, None] + (Q * Q).sum(1)[None] - 2 * P @ Q.T
     r_loc, j = np.nonzero(d2 <= np.float32(model.diameter**2))
     i, j = refs[r_loc], partners[j]
     other = i != j
+    if group_bits is not None:
+        other &= (group_bits[i] & group_bits[j]).any(1)
     r_loc, i, j = r_loc[other], i[other], j[other]
     key, _ = _quantise(pair_features(pts[i], nrm[i], pts[j], nrm[j]), model)
     hit = np.flatnonzero(model.count[key] > 0)
@@ -291,44 +305,24 @@ def _vote_chunk(
     code = _unique((r_loc * n_keys + key) * nA + a_bin)
     a_u, rest = code % nA, code // nA
     key_u, r_u = rest % n_keys, rest // n_keys
-    cnt = model.count[key_u]
-    total = int(cnt.sum())
-    if total == 0:
-        return (np.zeros(0, np.int64),) * 2 + (np.zeros(0), np.zeros(0))
-    # votes: entry e of key k from scene alpha a goes to cell ref * M * 2nA + a + shifted[e]
-    first = (model.start[key_u] - (np.cumsum(cnt) - cnt)).astype(np.int32)
-    pos = np.repeat(first, cnt)
-    pos += np.arange(total, dtype=np.int32)
-    cell = model.shifted[pos]
-    cell += np.repeat((r_u * (M * 2 * nA) + a_u).astype(np.int32), cnt)
-    acc2 = np.bincount(cell, minlength=len(refs) * M * 2 * nA).reshape(len(refs), M, 2 * nA)
-    return _peaks(np.add(acc2[:, :, :nA], acc2[:, :, nA:]), refs, config)  # (R, M, nA)
+    m_p, a_p, v_p = vote_peaks(model, r_u, key_u, a_u, len(refs), config.peaks_per_ref)
+    return _peaks(refs, m_p, a_p, v_p, config, nA)
 
 
 def _peaks(
-    acc: np.ndarray, refs: np.ndarray, config: PpfConfig
+    refs: np.ndarray, m_p: np.ndarray, a_p: np.ndarray, v_p: np.ndarray, config: PpfConfig, alpha_bins: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Top ``peaks_per_ref`` cells of each reference's accumulator (R, M, nA) with at least
-    ``min_votes``; alpha refined by a parabola through the neighbouring bins. Returns
+    """Accumulator peaks (``vote_peaks``: (P, R) model point and alpha bin, (P, R, 3) votes) with at
+    least ``min_votes``; alpha refined by a parabola through the neighbouring bins. Returns
     (scene ref (K,), model ref (K,), alpha rad (K,), votes (K,))."""
-    R, M, nA = acc.shape
-    flat = acc.reshape(R, M * nA)  # a view of a contiguous accumulator: modified in place
-    rows = np.arange(R)
-    out = []
-    for k in range(config.peaks_per_ref):
-        c = flat.argmax(1)
-        m, a = c // nA, c % nA
-        v = [np.maximum(flat[rows, m * nA + (a + da) % nA], 0).astype(np.float64) for da in (-1, 0, 1)]
-        out.append((rows, m, a, *v))
-        if k + 1 < config.peaks_per_ref:  # suppress the peak and its alpha neighbours
-            for da in (-1, 0, 1):
-                flat[rows, m * nA + (a + da) % nA] = -1
-    rows, m_r, ab, vm, v0, vp = (np.concatenate(x) for x in zip(*out))
+    rows = np.tile(np.arange(len(refs)), m_p.shape[0])
+    m_r, ab = m_p.reshape(-1), a_p.reshape(-1)
+    vm, v0, vp = (v_p[..., j].reshape(-1).astype(np.float64) for j in range(3))
     good = v0 >= config.min_votes
     rows, m_r, ab, vm, v0, vp = rows[good], m_r[good], ab[good], vm[good], v0[good], vp[good]
     curv = vm - 2 * v0 + vp
     shift = np.where(curv < 0, 0.5 * (vm - vp) / np.where(curv < 0, curv, -1), 0.0)
-    alpha = (ab + 0.5 + np.clip(shift, -0.5, 0.5)) * (2 * math.pi / nA)
+    alpha = (ab + 0.5 + np.clip(shift, -0.5, 0.5)) * (2 * math.pi / alpha_bins)
     return refs[rows], m_r, alpha, v0
 
 
@@ -366,6 +360,16 @@ def _cluster(
     return np.stack(out_R)[order], np.stack(out_t)[order], np.asarray(out_s)[order]
 
 
+def _group_bits(groups: np.ndarray) -> np.ndarray:
+    """Region membership (G, N) bool -> (N, ceil(G / 64)) uint64 bit sets."""
+    G, N = groups.shape
+    W = max(1, -(-G // 64))
+    padded = np.zeros((W * 64, N), bool)
+    padded[:G] = groups
+    weights = np.left_shift(np.uint64(1), np.arange(64, dtype=np.uint64))
+    return np.stack([(padded[w * 64 : (w + 1) * 64].T * weights).sum(1, dtype=np.uint64) for w in range(W)], 1)
+
+
 def ppf_hypotheses(
     model: PpfModel,
     scene_pts: np.ndarray,
@@ -376,6 +380,7 @@ def ppf_hypotheses(
     generator: np.random.Generator | None = None,
     ref_groups: np.ndarray | None = None,
     per_group: int | None = None,
+    pairs_within_group: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pose hypotheses of ``model`` in a scene cloud (N, 3) m with unit normals (N, 3).
 
@@ -406,8 +411,10 @@ def ppf_hypotheses(
     Gs = point_frames(nrm)
     chunk = max(1, config.max_cells // (M * 2 * model.alpha_bins))
     partners = np.arange(len(pts)) if pair_mask is None else np.flatnonzero(pair_mask)
+    bits = _group_bits(np.asarray(ref_groups, bool)) if ref_groups is not None and pairs_within_group else None
     parts = [
-        _vote_chunk(model, refs[c : c + chunk], pts, nrm, Gs, config, partners) for c in range(0, len(refs), chunk)
+        _vote_chunk(model, refs[c : c + chunk], pts, nrm, Gs, config, partners, bits)
+        for c in range(0, len(refs), chunk)
     ]
     ref_i, m_r, alpha, votes = (np.concatenate(x) for x in zip(*parts))
     if len(votes) == 0:

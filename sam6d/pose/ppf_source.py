@@ -56,6 +56,7 @@ def ppf_pose_hypotheses(
     det: Detections,
     config: PpfConfig = PPF_CONFIG,
     per_segment: int | None = None,
+    pairs_within_segment: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Up to n PPF pose clusters (R (n,3,3), t (n,3) m) of one object, best voted first.
 
@@ -93,5 +94,6 @@ def ppf_pose_hypotheses(
         generator=rng,
         ref_groups=groups,
         per_group=per_segment,
+        pairs_within_group=pairs_within_segment,
     )
     return R[:n], t[:n]

@@ -20,7 +20,7 @@ import torch
 
 from ..geometry.camera import backproject_pixels
 from ..stages import PoseEstimator, StageContext, register_pose_estimator
-from ..types import Detections, ObjectTemplates, Observation, PoseEstimates
+from ..types import Detections, ObjectModel, ObjectTemplates, Observation, PoseEstimates
 from .builtin import (
     BuiltinPoseConfig,
     BuiltinPoseEstimator,
@@ -33,7 +33,14 @@ from .confidence import DEFAULT_CONFIDENCE, ConfidenceModel
 from .icp import IcpSchedule, icp_point_to_plane
 from .ppf import PpfConfig
 from .ppf_source import PPF_CONFIG
-from .verify import FrameEvidence, HypothesisRenders, VerifyConfig, hypothesis_features, render_hypotheses
+from .verify import (
+    FrameEvidence,
+    HypothesisRenders,
+    VerifyConfig,
+    hypothesis_features,
+    render_hypotheses,
+    render_mesh,
+)
 
 # the template-ICP source only has to land near a pose (the stage refines and verifies it), so a
 # lighter pyramid than the builtin estimator's: 6 in-plane turns, 252 -> 16 -> 4 -> 1 hypotheses
@@ -70,6 +77,9 @@ class ScenePoseConfig:
     # (hard sets, with other_segments_per_object=1: AR 0.597 -> 0.609 lmo-like, 0.247 -> 0.273 tless-like
     # against 2 per segment taken round-robin; see README "Hard synthetic sets")
     ppf_per_segment: int | None = 4
+    # a reference pairs only with points of its own segment(s), not of the touching ones: hard sets AR
+    # 0.609 -> 0.620 lmo-like, 0.273 -> 0.290 tless-like, 0.359 -> 0.400 ycbv-like, and fewer votes to count
+    ppf_pairs_within_segment: bool = True
     keep_per_object: int = 8  # distinct hypotheses per object refined after the first check
     distinct_deg: float = 15.0  # ... that differ by this rotation ...
     distinct_trans: float = 0.1  # ... or this translation
@@ -96,6 +106,27 @@ class Candidates:
     renders: HypothesisRenders
     source: np.ndarray
     detection: np.ndarray
+
+
+RENDER_MESH_KEY = "render_mesh"
+
+
+def prepare_render_mesh(templates: ObjectTemplates, config: VerifyConfig = VerifyConfig()) -> ObjectModel:
+    """The mesh verification draws (``verify.render_mesh``), made once at onboarding and kept in
+    ``templates.extras`` (an empty entry: the object's own mesh)."""
+    obj = templates.object
+    if RENDER_MESH_KEY not in templates.extras:
+        light = render_mesh(obj, config)
+        entry = {} if light is obj else {"vertices": light.vertices, "faces": light.faces}
+        if light is not obj and light.vertex_colors is not None:
+            entry["colors"] = light.vertex_colors
+        templates.extras[RENDER_MESH_KEY] = entry
+    entry = templates.extras[RENDER_MESH_KEY]
+    if "vertices" not in entry:
+        return obj
+    return ObjectModel(
+        entry["vertices"], entry["faces"], obj.object_id, obj.label, vertex_colors=entry.get("colors"), n_points=16
+    )
 
 
 def segment_extents(obs: Observation, det: Detections) -> np.ndarray:
@@ -137,6 +168,7 @@ class ScenePoseEstimator(PoseEstimator):
         self._renderer_provider = renderer_provider
         self.last_candidates: list[Candidates] = []  # of the last call, for calibration and debugging
         self._ppf_models: dict = {}  # object content hash -> PpfModel (lookup tables)
+        self._render_meshes: dict = {}  # object content hash -> the mesh verification draws
 
     @property
     def cache_key(self) -> str:
@@ -159,6 +191,7 @@ class ScenePoseEstimator(PoseEstimator):
     def prepare(self, templates: ObjectTemplates) -> None:
         """Per-object work done once at onboarding (stored in ``templates.extras``, cached)."""
         prepare_pose_grid(templates, self.config.segments)
+        prepare_render_mesh(templates, self.config.verify)
         if "ppf" in self.config.sources:
             from .ppf_source import prepare_ppf
 
@@ -234,7 +267,14 @@ class ScenePoseEstimator(PoseEstimator):
                 else segs
             )
             R, t = ppf_pose_hypotheses(
-                obs, tpl, scene_cache, cfg.ppf_hypotheses, det.select(ppf_segs), cfg.ppf, cfg.ppf_per_segment
+                obs,
+                tpl,
+                scene_cache,
+                cfg.ppf_hypotheses,
+                det.select(ppf_segs),
+                cfg.ppf,
+                cfg.ppf_per_segment,
+                cfg.ppf_pairs_within_segment,
             )
             Rs.append(R)
             ts.append(t)
@@ -256,10 +296,18 @@ class ScenePoseEstimator(PoseEstimator):
         )
 
     # -- verification and refinement -------------------------------------------------------------
+    def _render_mesh(self, tpl: ObjectTemplates) -> ObjectModel:
+        key = tpl.object.content_hash()
+        if key not in self._render_meshes:
+            if len(self._render_meshes) >= 32:
+                self._render_meshes.pop(next(iter(self._render_meshes)))
+            self._render_meshes[key] = prepare_render_mesh(tpl, self.config.verify)
+        return self._render_meshes[key]
+
     def verify(
         self, tpl: ObjectTemplates, R: np.ndarray, t: np.ndarray, frame: FrameEvidence
     ) -> tuple[HypothesisRenders, dict[str, np.ndarray], np.ndarray]:
-        r = render_hypotheses(self.renderer, tpl.object, R, t, frame, self.config.verify)
+        r = render_hypotheses(self.renderer, tpl.object, R, t, frame, self.config.verify, self._render_mesh(tpl))
         f = hypothesis_features(r, tpl.object.diameter, self.config.verify)
         return r, f, self.confidence(f)
 

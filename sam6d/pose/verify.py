@@ -154,8 +154,11 @@ def render_hypotheses(
     t: np.ndarray,
     frame: FrameEvidence,
     config: VerifyConfig = VerifyConfig(),
+    render_model: ObjectModel | None = None,
 ) -> HypothesisRenders:
-    """Render H poses (R (H, 3, 3), t (H, 3) m) of ``model`` in crops and sample the frame there."""
+    """Render H poses (R (H, 3, 3), t (H, 3) m) of ``model`` in crops and sample the frame there.
+    ``render_model``: a lighter mesh of the same object to draw (``render_mesh``); the crops are
+    placed by ``model``."""
     R = np.asarray(R, np.float64).reshape(-1, 3, 3)
     t = np.asarray(t, np.float64).reshape(-1, 3)
     S, n = config.crop_px, len(R)
@@ -163,7 +166,7 @@ def render_hypotheses(
     depth = np.zeros((n, S, S), np.float32)
     rgb = np.zeros((n, S, S, 3), np.float32)
     for h in range(n):
-        out = renderer.render([model], R[h][None, None], t[h][None, None], Kc[h], S, S)
+        out = renderer.render([render_model or model], R[h][None, None], t[h][None, None], Kc[h], S, S)
         depth[h], rgb[h] = out.depth[0], out.rgb[0].astype(np.float32) / 255.0
     j = np.arange(S, dtype=np.float64)
     u = np.rint(origin[:, 0, None] + step[:, None] * j + (step[:, None] - 1) / 2).astype(np.int64)  # (H, S)
@@ -186,6 +189,21 @@ def render_hypotheses(
         np.clip(u, 0, Ww - 1),
         np.clip(v, 0, Hh - 1),
     )
+
+
+def render_mesh(model: ObjectModel, config: VerifyConfig = VerifyConfig(), max_faces: int = 6000) -> ObjectModel:
+    """The mesh the verification draws: ``model`` itself, or, when it has more than ``max_faces``
+    faces and no texture, its vertices clustered on a grid of ``1 / (2 crop_px)`` of the diameter
+    (under half a crop pixel). Rendering is vertex-bound on the CPU (a 39k-face mesh took 21 ms a
+    crop), and a crop never shows more detail than that."""
+    if len(model.faces) <= max_faces or model.texture is not None:
+        return model
+    from ..geometry.mesh_ops import cluster_vertices
+
+    v, f, c = cluster_vertices(model.vertices, model.faces, model.diameter / config.crop_px, model.vertex_colors)
+    if len(f) == 0:
+        return model
+    return ObjectModel(v, f, object_id=model.object_id, label=model.label, vertex_colors=c, n_points=16)
 
 
 def depth_tolerance(z: np.ndarray, diameter: float, config: VerifyConfig) -> np.ndarray:
