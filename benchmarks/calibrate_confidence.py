@@ -6,7 +6,10 @@ For every image it runs the pipeline (default preset ``builtin-scene``), labels 
 hypothesis of the pose stage correct when its MSSD to a ground-truth instance of the same object is
 below 0.1 x the diameter (symmetries from models_info.json), fits the logistic confidence on the
 even scenes of each dataset and prints the reliability table of the *accepted* poses of the odd
-(held-out) scenes, then of all. It also onboards an object that is in none of the scenes (a 50 mm
+(held-out) scenes, then of all. Accepted means returned by the scene interpretation at any
+confidence (the pipeline threshold is lowered for the run): that is the population a threshold is
+then applied to, so ``--platt`` rescales the confidence on it; *shown* poses are those at or above
+the preset's threshold. It also onboards an object that is in none of the scenes (a 50 mm
 cube) and counts the images where it gets a pose above the threshold. ``--write`` stores the fitted
 model in ``sam6d/pose/confidence_default.json`` (the package default).
 """
@@ -46,8 +49,12 @@ def absent_cube(object_id: int = 999):
     )
 
 
-def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent: bool) -> dict:
+def collect(
+    dataset_dir: Path, preset: str, max_images: int | None, with_absent: bool, settings: list[str] | None = None
+) -> dict:
     """Features, labels and acceptance of every verified hypothesis of every target image."""
+    from dataclasses import replace
+
     from sam6d import SAM6D
     from sam6d.eval.pose_errors import SymmetricPoints, mssd_matrix
     from sam6d.eval.symmetry import symmetry_transforms
@@ -55,7 +62,9 @@ def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent:
     from sam6d.pose.confidence import FEATURES
 
     ds = BopDataset(dataset_dir)
-    model = SAM6D.from_preset(preset)
+    model = SAM6D.from_preset(preset, settings=settings)
+    threshold = model.config.pose_threshold
+    model.config = replace(model.config, pose_threshold=0.0)  # every pose the interpretation accepts
     images = ds.target_images()[:max_images]
     obj_ids = sorted({t.obj_id for t in ds.targets()})
     cache = ROOT / "out" / "cache"
@@ -67,7 +76,8 @@ def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent:
         pts = m.vertices[np.random.default_rng(0).choice(len(m.vertices), min(len(m.vertices), 1000), replace=False)]
         sps[o] = SymmetricPoints(pts, symmetry_transforms(ds.models[o]))
     rows: dict[str, list] = {
-        k: [] for k in (*FEATURES, "correct", "accepted", "confidence", "scene", "object", "source", "absent_hit")
+        k: []
+        for k in (*FEATURES, "correct", "accepted", "shown", "confidence", "scene", "object", "source", "absent_hit")
     }
     times = []
     from tqdm import tqdm
@@ -81,9 +91,7 @@ def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent:
         times.append(time.perf_counter() - t0)
         stage = model.pose_estimator
         poses = res.poses
-        rows["absent_hit"].append(
-            bool(np.any((poses.object_ids == 999) & (poses.scores >= model.config.pose_threshold)))
-        )
+        rows["absent_hit"].append(bool(np.any((poses.object_ids == 999) & (poses.scores >= threshold))))
         for c in stage.last_candidates:
             if c.object_id not in sps:
                 continue
@@ -108,12 +116,14 @@ def collect(dataset_dir: Path, preset: str, max_images: int | None, with_absent:
                 rows[k] += list(c.features[k])
             rows["correct"] += list(ok)
             rows["accepted"] += list(acc)
+            rows["shown"] += list(acc & (conf >= threshold))
             rows["confidence"] += list(conf)
             rows["scene"] += [sid] * len(c.R)
             rows["object"] += [c.object_id] * len(c.R)
             rows["source"] += list(c.source)
     out = {k: np.asarray(v) for k, v in rows.items()}
     out["seconds_per_image"] = float(np.mean(times)) if times else 0.0
+    out["threshold"] = threshold
     return out
 
 
@@ -123,6 +133,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--datasets", nargs="+", type=Path, required=True)
     ap.add_argument("--preset", default="builtin-scene")
+    ap.add_argument("--set", action="append", default=None, metavar="KEY=VALUE", help="preset settings")
     ap.add_argument("--max-images", type=int, default=None, help="per dataset")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "calibration")
     ap.add_argument("--write", action="store_true", help="store the fit as the package default")
@@ -139,7 +150,7 @@ def main() -> None:
     data = []
     for d in args.datasets:
         t0 = time.perf_counter()
-        r = collect(d, args.preset, args.max_images, not args.no_absent)
+        r = collect(d, args.preset, args.max_images, not args.no_absent, args.set)
         print(
             f"{d.name}: {len(r['correct'])} hypotheses, {int(r['correct'].sum())} correct, "
             f"{r['seconds_per_image']:.2f} s/image, absent object posed in {int(r['absent_hit'].sum())}"
@@ -148,7 +159,7 @@ def main() -> None:
         data.append(r)
     cat = {
         k: np.concatenate([r[k] for r in data])
-        for k in (*FEATURES, "correct", "accepted", "confidence", "scene", "source")
+        for k in (*FEATURES, "correct", "accepted", "shown", "confidence", "scene", "source")
     }
     for src in np.unique(cat["source"]):
         s = cat["source"] == src
@@ -191,8 +202,10 @@ def main() -> None:
     test = ~train
     for name, sel in (
         ("held-out accepted", test & cat["accepted"]),
+        ("held-out shown (at or above the threshold)", test & cat["accepted"] & (p >= data[0]["threshold"])),
         ("held-out all", test),
         ("all accepted (current default)", cat["accepted"]),
+        ("all shown (current default)", cat["shown"]),
     ):
         conf = p[sel] if "current" not in name else cat["confidence"][sel]
         print(f"\nreliability, {name} ({int(sel.sum())} poses): bin  n  confidence  accuracy  gap")

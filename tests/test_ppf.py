@@ -400,3 +400,49 @@ def test_pairs_within_a_segment_ignore_the_neighbouring_segment(toolbox_case):
     one = np.stack([both])
     for x, y in zip(run(True, one), run(False, one)):
         assert np.array_equal(x, y)
+
+
+def test_max_groups_keeps_the_regions_that_match_the_model_best(toolbox_case):
+    obj, model, depth, _, R_gt, t_gt, visible = toolbox_case
+    cfg = PpfConfig(mask_ref_stride=4)
+    pts, nrm = scene_cloud(depth, K, cfg.sampling * model.diameter)
+    on_obj = _masks(pts, cv2.dilate(visible.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0)
+    around = _masks(pts, cv2.dilate(visible.astype(np.uint8), np.ones((61, 61), np.uint8)) > 0) & ~on_obj
+    both = on_obj | around
+    details: dict = {}
+    # the larger table-and-clutter region first: its size must not win it the place
+    R, t, _ = ppf_hypotheses(
+        model,
+        pts,
+        nrm,
+        cfg,
+        ref_mask=both,
+        pair_mask=both,
+        ref_groups=np.stack([around, on_obj]),
+        per_group=3,
+        pairs_within_group=True,
+        max_groups=1,
+        details=details,
+    )
+    q = details["group_quality"]
+    assert q.shape == (2,) and 0 < q[0] < q[1] <= 1  # a share of the region's pairs
+    assert np.all(details["cluster_group"] == 1) and 1 <= len(R) <= 3
+    near = np.linalg.norm(t - t_gt, axis=1) < 0.1 * obj.diameter
+    assert near[0] and rotation_angle_deg(R[:1], R_gt[None])[0] < 10
+    # the first keep_groups regions stay whatever their quality (an object's own-label segments)
+    kept: dict = {}
+    ppf_hypotheses(
+        model,
+        pts,
+        nrm,
+        cfg,
+        ref_mask=both,
+        pair_mask=both,
+        ref_groups=np.stack([around, on_obj]),
+        per_group=3,
+        pairs_within_group=True,
+        max_groups=0,
+        keep_groups=1,
+        details=kept,
+    )
+    assert np.all(kept["cluster_group"] == 0)

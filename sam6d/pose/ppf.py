@@ -283,10 +283,10 @@ def _vote_chunk(
     config: PpfConfig,
     partners: np.ndarray,
     group_bits: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Vote for scene references ``refs`` (R,) paired with the scene points ``partners`` (S,);
     with ``group_bits`` (N, W) uint64, only pairs of points that share a region. Returns per kept
-    peak (scene ref, model ref, alpha rad, votes)."""
+    peak (scene ref, model ref, alpha rad, votes), and the scene pairs of each reference (R,)."""
     nA = model.alpha_bins
     P, Q = pts[refs], pts[partners]
     d2 = (P * P).sum(1)[:, None] + (Q * Q).sum(1)[None] - 2 * P @ Q.T
@@ -296,6 +296,7 @@ def _vote_chunk(
     if group_bits is not None:
         other &= (group_bits[i] & group_bits[j]).any(1)
     r_loc, i, j = r_loc[other], i[other], j[other]
+    n_pairs = np.bincount(r_loc, minlength=len(refs))
     key, _ = _quantise(pair_features(pts[i], nrm[i], pts[j], nrm[j]), model)
     hit = np.flatnonzero(model.count[key] > 0)
     r_loc, i, j, key = r_loc[hit], i[hit], j[hit], key[hit]
@@ -306,7 +307,7 @@ def _vote_chunk(
     a_u, rest = code % nA, code // nA
     key_u, r_u = rest % n_keys, rest // n_keys
     m_p, a_p, v_p = vote_peaks(model, r_u, key_u, a_u, len(refs), config.peaks_per_ref)
-    return _peaks(refs, m_p, a_p, v_p, config, nA)
+    return (*_peaks(refs, m_p, a_p, v_p, config, nA), n_pairs)
 
 
 def _peaks(
@@ -381,6 +382,9 @@ def ppf_hypotheses(
     ref_groups: np.ndarray | None = None,
     per_group: int | None = None,
     pairs_within_group: bool = False,
+    max_groups: int | None = None,
+    keep_groups: int = 0,
+    details: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pose hypotheses of ``model`` in a scene cloud (N, 3) m with unit normals (N, 3).
 
@@ -394,7 +398,11 @@ def ppf_hypotheses(
     ``ref_groups`` (G, N) bool marks regions of the scene (e.g. segments, which may overlap) whose
     references are clustered apart: each region returns its ``per_group`` best clusters, so one large
     or busy region cannot take every hypothesis. The best cluster of every region comes first (by
-    votes), then all the other clusters by votes.
+    votes), then all the other clusters by votes. ``pairs_within_group``: a reference pairs only
+    with points of a region it is in. ``max_groups``: besides the first ``keep_groups`` regions,
+    only the ``max_groups`` whose best cluster has the largest share of the region's pairs (its
+    *match quality*, scale-free) give clusters; the best clusters come first by quality.
+    ``details``, when given, receives ``group_quality`` (G,) and ``cluster_group`` (H,).
     """
     empty = np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0)
     pts = np.asarray(scene_pts, np.float32)
@@ -416,7 +424,7 @@ def ppf_hypotheses(
         _vote_chunk(model, refs[c : c + chunk], pts, nrm, Gs, config, partners, bits)
         for c in range(0, len(refs), chunk)
     ]
-    ref_i, m_r, alpha, votes = (np.concatenate(x) for x in zip(*parts))
+    ref_i, m_r, alpha, votes, ref_pairs = (np.concatenate(x) for x in zip(*parts))
     if len(votes) == 0:
         return empty
     R = np.transpose(Gs[ref_i], (0, 2, 1)).astype(np.float64) @ _rot_x(alpha) @ model.frames[m_r].astype(np.float64)
@@ -424,15 +432,30 @@ def ppf_hypotheses(
     if ref_groups is None:
         return _cluster(R, t, votes, config, model.diameter)
     quota = replace(config, max_hypotheses=per_group or config.max_hypotheses)
-    clusters = []
-    for member in np.asarray(ref_groups, bool)[:, ref_i]:
+    groups = np.asarray(ref_groups, bool)
+    quality = np.zeros(len(groups))
+    clusters, owner = [], []
+    for g, member in enumerate(groups[:, ref_i]):
         if member.any():
             clusters.append(_cluster(R[member], t[member], votes[member], quota, model.diameter))
+            owner.append(g)
+            quality[g] = clusters[-1][2][0] / max(1, int(ref_pairs[groups[g, refs]].sum()))
+    if max_groups is not None:  # the first keep_groups regions stay, the others compete on quality
+        kept = [k for k, g in enumerate(owner) if g < keep_groups]
+        rest = [k for k, g in enumerate(owner) if g >= keep_groups]
+        rest = [rest[k] for k in np.argsort(-quality[[owner[k] for k in rest]], kind="stable")[:max_groups]]
+        clusters, owner = [clusters[k] for k in kept + rest], [owner[k] for k in kept + rest]
     if not clusters:
         return empty
     rank = np.concatenate([np.arange(len(p[2])) for p in clusters])
     score = np.concatenate([p[2] for p in clusters])
-    order = np.lexsort((-score, rank > 0))  # every region's best first, then the rest by votes
+    group = np.concatenate([np.full(len(p[2]), g) for p, g in zip(clusters, owner)])
+    if max_groups is None:
+        order = np.lexsort((-score, rank > 0))  # every region's best first, then the rest by votes
+    else:  # the best regions' best clusters first, by quality, then the rest by votes
+        order = np.lexsort((-score, np.where(rank > 0, 0.0, -quality[group]), rank > 0))
+    if details is not None:
+        details["group_quality"], details["cluster_group"] = quality, group[order]
     return (
         np.concatenate([p[0] for p in clusters])[order],
         np.concatenate([p[1] for p in clusters])[order],

@@ -57,6 +57,8 @@ def ppf_pose_hypotheses(
     config: PpfConfig = PPF_CONFIG,
     per_segment: int | None = None,
     pairs_within_segment: bool = False,
+    max_segments: int | None = None,
+    keep_segments: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Up to n PPF pose clusters (R (n,3,3), t (n,3) m) of one object, best voted first.
 
@@ -65,7 +67,8 @@ def ppf_pose_hypotheses(
     segments (voting over the whole scene takes seconds per object and lets the table win).
     ``per_segment``: the votes of each segment are clustered apart and each gives up to
     ``per_segment`` clusters; every segment's best comes first, so each gets a say, then the rest by
-    votes. None: one clustering of all.
+    votes. None: one clustering of all. ``max_segments``: besides the first ``keep_segments``, only
+    the segments that match the object best (``ppf_hypotheses``' match quality) give clusters.
     """
     model = _cached_model(tpl, cache, config)
     clouds = cache.setdefault("clouds", SceneClouds(obs.depth, obs.K))
@@ -95,5 +98,7 @@ def ppf_pose_hypotheses(
         ref_groups=groups,
         per_group=per_segment,
         pairs_within_group=pairs_within_segment,
+        max_groups=max_segments,
+        keep_groups=keep_segments,
     )
     return R[:n], t[:n]

@@ -80,6 +80,11 @@ class ScenePoseConfig:
     # a reference pairs only with points of its own segment(s), not of the touching ones: hard sets AR
     # 0.609 -> 0.620 lmo-like, 0.273 -> 0.290 tless-like, 0.359 -> 0.400 ycbv-like, and fewer votes to count
     ppf_pairs_within_segment: bool = True
+    # None: PPF votes in the segments above. A number: in those own-label ones and in every other
+    # segment that fits the object's size, of which only this many best-matching give clusters. For
+    # look-alike objects whose ISM labels are near chance (8: hard sets AR 0.289 -> 0.359 tless-like)
+    # but worse where the labels are informative (0.610 -> 0.573 lmo-like, 0.413 -> 0.334 ycbv-like)
+    ppf_max_segments: int | None = None
     keep_per_object: int = 8  # distinct hypotheses per object refined after the first check
     distinct_deg: float = 15.0  # ... that differ by this rotation ...
     distinct_trans: float = 0.1  # ... or this translation
@@ -259,13 +264,13 @@ class ScenePoseEstimator(PoseEstimator):
             from .ppf_source import ppf_pose_hypotheses
 
             wide = cfg.ppf_segments_per_object is not None or cfg.ppf_other_segments_per_object is not None
+            n_other = cfg.ppf_other_segments_per_object if cfg.ppf_max_segments is None else len(det)
             ppf_segs = (
-                self.segments_for(
-                    obs, det, tpl, scene_cache, cfg.ppf_segments_per_object, cfg.ppf_other_segments_per_object
-                )
-                if wide
-                else segs
+                self.segments_for(obs, det, tpl, scene_cache, cfg.ppf_segments_per_object, n_other) if wide else segs
             )
+            own = (det.object_ids[ppf_segs] == tpl.object_id) & (det.scores[ppf_segs] >= cfg.min_segment_score)
+            cap = cfg.segments_per_object if cfg.ppf_segments_per_object is None else cfg.ppf_segments_per_object
+            n_own = min(int(np.argmin(np.append(own, False))), cap)  # segments_for puts them first
             R, t = ppf_pose_hypotheses(
                 obs,
                 tpl,
@@ -275,6 +280,8 @@ class ScenePoseEstimator(PoseEstimator):
                 cfg.ppf,
                 cfg.ppf_per_segment,
                 cfg.ppf_pairs_within_segment,
+                cfg.ppf_max_segments,
+                n_own,
             )
             Rs.append(R)
             ts.append(t)
