@@ -204,3 +204,21 @@ def test_scored_run_writes_scores_report_plots(first_run, two_scenes, tmp_path):
     )
     assert "| **all** |" in (out / "report.md").read_text()
     assert sorted(x.name for x in p["plots"]) == ["recall_mspd.png", "recall_mssd.png"]
+
+
+def test_results_hold_every_returned_pose_unless_a_threshold_is_asked_for(first_run, two_scenes, tmp_path):
+    _, paths = first_run  # default min_score=0: every pose the pipeline returns
+    every = read_bop_results_csv(paths["csv"])
+    assert len(every) > 0
+
+    def run(name, **kw):
+        p = run_dataset(
+            two_scenes, tmp_path / name, objects=[2], progress=False, score=False, overrides=FAST, preset=PRESET, **kw
+        )
+        return read_bop_results_csv(p["csv"])
+
+    cut = min(float(r["score"]) for r in every) + 1e-6  # drops the lowest-scored pose
+    kept = run("min", min_score=cut)
+    assert 0 < len(kept) < len(every) and all(float(r["score"]) >= cut for r in kept)
+    # a pose_threshold in the settings is honoured as it is: scores never reach 1.5
+    assert run("thr", settings=["pose_threshold=1.5"]) == []

@@ -108,6 +108,13 @@ def _add_eval_parsers(sub) -> None:
     s.add_argument("--scenes", type=int, nargs="+", default=None, help="only these scene ids")
     s.add_argument("--workers", type=int, default=1, help="processes, split over scenes (default 1)")
     s.add_argument("--method", default="sam6d", help="METHOD part of the result file name")
+    s.add_argument(
+        "--min-score",
+        type=float,
+        default=0.0,
+        help="write every pose with at least this score (default 0: all the pipeline returns; BOP ranks them "
+        "by score); --set pose_threshold=X applies the display threshold X instead",
+    )
     _scoring_options(s)
     s.add_argument("--no-score", action="store_true", help="only write the result files")
     settings_options(s)
@@ -155,6 +162,7 @@ def cmd_eval(args) -> int:
         overrides={"device": check_device(args.device)} if args.device else None,
         vsd_convention=args.vsd_convention,
         settings=_settings(args) or None,
+        min_score=args.min_score,
     )
     print(
         f"{paths['n_images']} images ({paths['n_run']} run now, {paths['seconds']:.1f}s) -> {paths['csv']}, "

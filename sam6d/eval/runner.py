@@ -228,11 +228,17 @@ def run_dataset(
     overrides: dict | None = None,
     vsd_convention: str | None = None,
     settings: list[str] | None = None,
+    min_score: float | None = 0.0,
 ) -> dict:
     """Onboard the target objects once (cache OUT/cache), run every unfinished target image, merge the
     journals into the BOP19 CSV and COCO JSON, then score them. ``overrides`` are PipelineConfig
     fields (e.g. ``{"device": "cuda"}``), ``settings`` dotted settings (``["pose.keep_per_object=4"]``,
     see ``sam6d.config.apply_settings``); a rerun in the same ``out_dir`` must use the same ones.
+
+    ``min_score``: the results hold every pose the pipeline returns with at least this score (the
+    BOP protocol ranks all estimates by score and counts the top ones per object, so a pose under
+    the display threshold can still be right); None keeps the preset's ``pose_threshold``, and so
+    does a ``pose_threshold=`` in ``settings``.
 
     Returns {"csv", "detections", "scores", "report", "plots", "n_images", "n_run", "seconds"}.
     """
@@ -255,6 +261,8 @@ def run_dataset(
             raise InputError(
                 f"objects {missing} are not in {ds.root}/models/models_info.json (objects: {sorted(ds.models)})"
             )
+    if min_score is not None and not any(x.split("=")[0].strip() == "pose_threshold" for x in settings or []):
+        overrides = {"pose_threshold": float(min_score), **(overrides or {})}
     view = ds.restrict(objects, scenes)
     work = _work(view)
     if not work:

@@ -118,11 +118,11 @@ RENDER_MESH_KEY = "render_mesh"
 
 def prepare_render_mesh(templates: ObjectTemplates, config: VerifyConfig = VerifyConfig()) -> ObjectModel:
     """The mesh verification draws (``verify.render_mesh``), made once at onboarding and kept in
-    ``templates.extras`` (an empty entry: the object's own mesh)."""
+    ``templates.extras`` (``own_mesh``: the object's own mesh is light enough)."""
     obj = templates.object
     if RENDER_MESH_KEY not in templates.extras:
         light = render_mesh(obj, config)
-        entry = {} if light is obj else {"vertices": light.vertices, "faces": light.faces}
+        entry = {"own_mesh": np.bool_(True)} if light is obj else {"vertices": light.vertices, "faces": light.faces}
         if light is not obj and light.vertex_colors is not None:
             entry["colors"] = light.vertex_colors
         templates.extras[RENDER_MESH_KEY] = entry
