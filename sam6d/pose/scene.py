@@ -122,7 +122,9 @@ def prepare_render_mesh(templates: ObjectTemplates, config: VerifyConfig = Verif
     obj = templates.object
     if RENDER_MESH_KEY not in templates.extras:
         light = render_mesh(obj, config)
-        entry = {"own_mesh": np.bool_(True)} if light is obj else {"vertices": light.vertices, "faces": light.faces}
+        entry: dict[str, np.ndarray] = (
+            {"own_mesh": np.ones(1, bool)} if light is obj else {"vertices": light.vertices, "faces": light.faces}
+        )
         if light is not obj and light.vertex_colors is not None:
             entry["colors"] = light.vertex_colors
         templates.extras[RENDER_MESH_KEY] = entry
