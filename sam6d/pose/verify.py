@@ -193,9 +193,9 @@ def render_hypotheses(
 
 def render_mesh(model: ObjectModel, config: VerifyConfig = VerifyConfig(), max_faces: int = 6000) -> ObjectModel:
     """The mesh the verification draws: ``model`` itself, or, when it has more than ``max_faces``
-    faces and no texture, its vertices clustered on a grid of ``1 / (2 crop_px)`` of the diameter
-    (under half a crop pixel). Rendering is vertex-bound on the CPU (a 39k-face mesh took 21 ms a
-    crop), and a crop never shows more detail than that."""
+    faces and no texture, its vertices clustered on a grid of ``1 / crop_px`` of the diameter (about
+    one crop pixel: a crop spans 2.2 bounding radii). Rendering is vertex-bound on the CPU (16 crops
+    of a 57k-face mesh: 199 ms, clustered to 28k faces: 115 ms); features moved by at most 0.05."""
     if len(model.faces) <= max_faces or model.texture is not None:
         return model
     from ..geometry.mesh_ops import cluster_vertices
