@@ -24,7 +24,7 @@ from functools import cached_property
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .ppf_accumulate import vote_peaks
+from .ppf_accumulate import group_bits, peak_poses, vote_peaks
 from .scene_cloud import voxel_downsample
 
 __all__ = ["PpfConfig", "PpfModel", "pair_features", "point_frames", "pair_alpha", "ppf_hypotheses"]
@@ -307,24 +307,7 @@ def _vote_chunk(
     a_u, rest = code % nA, code // nA
     key_u, r_u = rest % n_keys, rest // n_keys
     m_p, a_p, v_p = vote_peaks(model, r_u, key_u, a_u, len(refs), config.peaks_per_ref)
-    return (*_peaks(refs, m_p, a_p, v_p, config, nA), n_pairs)
-
-
-def _peaks(
-    refs: np.ndarray, m_p: np.ndarray, a_p: np.ndarray, v_p: np.ndarray, config: PpfConfig, alpha_bins: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Accumulator peaks (``vote_peaks``: (P, R) model point and alpha bin, (P, R, 3) votes) with at
-    least ``min_votes``; alpha refined by a parabola through the neighbouring bins. Returns
-    (scene ref (K,), model ref (K,), alpha rad (K,), votes (K,))."""
-    rows = np.tile(np.arange(len(refs)), m_p.shape[0])
-    m_r, ab = m_p.reshape(-1), a_p.reshape(-1)
-    vm, v0, vp = (v_p[..., j].reshape(-1).astype(np.float64) for j in range(3))
-    good = v0 >= config.min_votes
-    rows, m_r, ab, vm, v0, vp = rows[good], m_r[good], ab[good], vm[good], v0[good], vp[good]
-    curv = vm - 2 * v0 + vp
-    shift = np.where(curv < 0, 0.5 * (vm - vp) / np.where(curv < 0, curv, -1), 0.0)
-    alpha = (ab + 0.5 + np.clip(shift, -0.5, 0.5)) * (2 * math.pi / alpha_bins)
-    return refs[rows], m_r, alpha, v0
+    return (*peak_poses(refs, m_p, a_p, v_p, config.min_votes, nA), n_pairs)
 
 
 def _cluster(
@@ -359,16 +342,6 @@ def _cluster(
         out_s.append(w.sum())
     order = np.argsort(-np.asarray(out_s), kind="stable")[: config.max_hypotheses]
     return np.stack(out_R)[order], np.stack(out_t)[order], np.asarray(out_s)[order]
-
-
-def _group_bits(groups: np.ndarray) -> np.ndarray:
-    """Region membership (G, N) bool -> (N, ceil(G / 64)) uint64 bit sets."""
-    G, N = groups.shape
-    W = max(1, -(-G // 64))
-    padded = np.zeros((W * 64, N), bool)
-    padded[:G] = groups
-    weights = np.left_shift(np.uint64(1), np.arange(64, dtype=np.uint64))
-    return np.stack([(padded[w * 64 : (w + 1) * 64].T * weights).sum(1, dtype=np.uint64) for w in range(W)], 1)
 
 
 def ppf_hypotheses(
@@ -419,7 +392,7 @@ def ppf_hypotheses(
     Gs = point_frames(nrm)
     chunk = max(1, config.max_cells // (M * 2 * model.alpha_bins))
     partners = np.arange(len(pts)) if pair_mask is None else np.flatnonzero(pair_mask)
-    bits = _group_bits(np.asarray(ref_groups, bool)) if ref_groups is not None and pairs_within_group else None
+    bits = group_bits(np.asarray(ref_groups, bool)) if ref_groups is not None and pairs_within_group else None
     parts = [
         _vote_chunk(model, refs[c : c + chunk], pts, nrm, Gs, config, partners, bits)
         for c in range(0, len(refs), chunk)

@@ -1,4 +1,5 @@
-"""The inner loop of PPF voting: accumulate the votes of scene references and find their peaks.
+"""The inner loop of PPF voting: accumulate the votes of scene references, find their peaks and
+turn them into alpha angles; region bit sets for the within-region pairing.
 
 Two implementations that give identical results: a compiled kernel (numba, parallel over the
 references, one small accumulator per reference, no temporaries) and the numpy reference (one
@@ -8,6 +9,7 @@ imports; ``SAM6D_PPF_KERNEL=numpy`` forces the numpy one.
 
 from __future__ import annotations
 
+import math
 import os
 from functools import lru_cache
 
@@ -34,6 +36,33 @@ def vote_peaks(
             ref_start, key_u, a_u, model.start, model.count, model.entry_point, model.entry_alpha, M, nA, peaks
         )
     return _numpy_vote_peaks(r_u, key_u, a_u, n_refs, model.start, model.count, model.shifted, M, nA, peaks)
+
+
+def peak_poses(
+    refs: np.ndarray, m_p: np.ndarray, a_p: np.ndarray, v_p: np.ndarray, min_votes: int, alpha_bins: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Accumulator peaks (``vote_peaks``: (P, R) model point and alpha bin, (P, R, 3) votes) with at
+    least ``min_votes``; alpha refined by a parabola through the neighbouring bins. Returns
+    (scene ref (K,), model ref (K,), alpha rad (K,), votes (K,))."""
+    rows = np.tile(np.arange(len(refs)), m_p.shape[0])
+    m_r, ab = m_p.reshape(-1), a_p.reshape(-1)
+    vm, v0, vp = (v_p[..., j].reshape(-1).astype(np.float64) for j in range(3))
+    good = v0 >= min_votes
+    rows, m_r, ab, vm, v0, vp = rows[good], m_r[good], ab[good], vm[good], v0[good], vp[good]
+    curv = vm - 2 * v0 + vp
+    shift = np.where(curv < 0, 0.5 * (vm - vp) / np.where(curv < 0, curv, -1), 0.0)
+    alpha = (ab + 0.5 + np.clip(shift, -0.5, 0.5)) * (2 * math.pi / alpha_bins)
+    return refs[rows], m_r, alpha, v0
+
+
+def group_bits(groups: np.ndarray) -> np.ndarray:
+    """Region membership (G, N) bool -> (N, ceil(G / 64)) uint64 bit sets."""
+    G, N = groups.shape
+    W = max(1, -(-G // 64))
+    padded = np.zeros((W * 64, N), bool)
+    padded[:G] = groups
+    weights = np.left_shift(np.uint64(1), np.arange(64, dtype=np.uint64))
+    return np.stack([(padded[w * 64 : (w + 1) * 64].T * weights).sum(1, dtype=np.uint64) for w in range(W)], 1)
 
 
 def _numpy_vote_peaks(r_u, key_u, a_u, n_refs, start, count, shifted, n_model, alpha_bins, peaks):
