@@ -369,30 +369,34 @@ def test_vote_accumulation_matches_the_definition(toolbox_case, kernel, monkeypa
         ppf_accumulate._kernel.cache_clear()
 
 
-def test_pairs_within_a_segment_ignore_the_neighbouring_segment(toolbox_case):
-    obj, model, depth, _, R_gt, t_gt, visible = toolbox_case
+def _object_and_surroundings(toolbox_case):
+    """The toolbox case's scene cloud with two regions: the object (its dilated mask) and the table and
+    clutter around it; returns (model, pts, nrm, config, on_obj, around)."""
+    obj, model, depth, _, _, _, visible = toolbox_case
     cfg = PpfConfig(mask_ref_stride=4)
     pts, nrm = scene_cloud(depth, K, cfg.sampling * model.diameter)
     on_obj = _masks(pts, cv2.dilate(visible.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0)
     around = _masks(pts, cv2.dilate(visible.astype(np.uint8), np.ones((61, 61), np.uint8)) > 0) & ~on_obj
+    return model, pts, nrm, cfg, on_obj, around
+
+
+def _grouped(case, groups, **kw):
+    """PPF over both regions of ``_object_and_surroundings``, references grouped as ``groups``."""
+    model, pts, nrm, cfg, on_obj, around = case
     both = on_obj | around
-    groups = np.stack([on_obj, around])
+    return ppf_hypotheses(model, pts, nrm, cfg, ref_mask=both, pair_mask=both, ref_groups=groups, per_group=3, **kw)
+
+
+def test_pairs_within_a_segment_ignore_the_neighbouring_segment(toolbox_case):
+    obj, _, _, _, R_gt, t_gt, _ = toolbox_case
+    case = _object_and_surroundings(toolbox_case)
+    _, _, _, _, on_obj, around = case
+    both = on_obj | around
 
     def run(within, ref_groups):
-        return ppf_hypotheses(
-            model,
-            pts,
-            nrm,
-            cfg,
-            ref_mask=both,
-            pair_mask=both,
-            generator=np.random.default_rng(1),
-            ref_groups=ref_groups,
-            per_group=3,
-            pairs_within_group=within,
-        )
+        return _grouped(case, ref_groups, generator=np.random.default_rng(1), pairs_within_group=within)
 
-    within, mixed = run(True, groups), run(False, groups)
+    within, mixed = run(True, np.stack([on_obj, around])), run(False, np.stack([on_obj, around]))
     assert not np.array_equal(within[2], mixed[2])  # the other region's partners no longer vote
     near = np.linalg.norm(within[1] - t_gt, axis=1) < 0.1 * obj.diameter
     assert near.any() and rotation_angle_deg(within[0][near], R_gt[None]).min() < 10
@@ -403,27 +407,16 @@ def test_pairs_within_a_segment_ignore_the_neighbouring_segment(toolbox_case):
 
 
 def test_max_groups_keeps_the_regions_that_match_the_model_best(toolbox_case):
-    obj, model, depth, _, R_gt, t_gt, visible = toolbox_case
-    cfg = PpfConfig(mask_ref_stride=4)
-    pts, nrm = scene_cloud(depth, K, cfg.sampling * model.diameter)
-    on_obj = _masks(pts, cv2.dilate(visible.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0)
-    around = _masks(pts, cv2.dilate(visible.astype(np.uint8), np.ones((61, 61), np.uint8)) > 0) & ~on_obj
-    both = on_obj | around
+    obj, _, _, _, R_gt, t_gt, _ = toolbox_case
+    case = _object_and_surroundings(toolbox_case)
+    _, _, _, _, on_obj, around = case
+
+    def run(details, **choice):
+        # the larger table-and-clutter region first: its size must not win it the place
+        return _grouped(case, np.stack([around, on_obj]), pairs_within_group=True, details=details, **choice)
+
     details: dict = {}
-    # the larger table-and-clutter region first: its size must not win it the place
-    R, t, _ = ppf_hypotheses(
-        model,
-        pts,
-        nrm,
-        cfg,
-        ref_mask=both,
-        pair_mask=both,
-        ref_groups=np.stack([around, on_obj]),
-        per_group=3,
-        pairs_within_group=True,
-        max_groups=1,
-        details=details,
-    )
+    R, t, _ = run(details, max_groups=1)
     q = details["group_quality"]
     assert q.shape == (2,) and 0 < q[0] < q[1] <= 1  # a share of the region's pairs
     assert np.all(details["cluster_group"] == 1) and 1 <= len(R) <= 3
@@ -431,18 +424,5 @@ def test_max_groups_keeps_the_regions_that_match_the_model_best(toolbox_case):
     assert near[0] and rotation_angle_deg(R[:1], R_gt[None])[0] < 10
     # the first keep_groups regions stay whatever their quality (an object's own-label segments)
     kept: dict = {}
-    ppf_hypotheses(
-        model,
-        pts,
-        nrm,
-        cfg,
-        ref_mask=both,
-        pair_mask=both,
-        ref_groups=np.stack([around, on_obj]),
-        per_group=3,
-        pairs_within_group=True,
-        max_groups=0,
-        keep_groups=1,
-        details=kept,
-    )
+    run(kept, max_groups=0, keep_groups=1)
     assert np.all(kept["cluster_group"] == 0)
