@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from sam6d.errors import InputError
-from sam6d.eval.runner import _plot_curve, _report_md, read_journal, run_dataset
+from sam6d.eval.report import _plot_curve, _report_md
+from sam6d.eval.runner import read_journal, run_dataset
 from sam6d.io.bop import read_bop_results_csv, read_coco_detections
 from sam6d.io.bop_dataset import BopDataset
 from sam6d.onboarding.templates import OnboardingConfig

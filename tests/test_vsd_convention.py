@@ -37,7 +37,7 @@ def test_toolkit_convention_moves_the_silhouette_half_a_pixel_up_left(renderer):
 
 def test_score_records_the_convention_default_toolkit_for_bop_datasets(tmp_path):
     from sam6d.data.demo_scene import DemoSceneConfig, make_demo_images, write_bop_scene
-    from sam6d.eval.runner import score_and_report
+    from sam6d.eval.report import score_and_report
     from sam6d.io.bop import write_bop_results_csv
     from sam6d.io.bop_dataset import BopDataset
 

@@ -174,7 +174,7 @@ def cmd_eval(args) -> int:
 
 
 def cmd_score(args) -> int:
-    from ..eval.runner import score_and_report
+    from ..eval.report import score_and_report
     from ..io.bop import check_result_filename
     from ..io.bop_dataset import BopDataset
 

@@ -270,9 +270,11 @@ class ScenePoseEstimator(PoseEstimator):
             ppf_segs = (
                 self.segments_for(obs, det, tpl, scene_cache, cfg.ppf_segments_per_object, n_other) if wide else segs
             )
-            own = (det.object_ids[ppf_segs] == tpl.object_id) & (det.scores[ppf_segs] >= cfg.min_segment_score)
-            cap = cfg.segments_per_object if cfg.ppf_segments_per_object is None else cfg.ppf_segments_per_object
-            n_own = min(int(np.argmin(np.append(own, False))), cap)  # segments_for puts them first
+            n_own = 0  # the own-label segments that ppf_max_segments always keeps (segments_for puts them first)
+            if cfg.ppf_max_segments is not None:
+                own = (det.object_ids[ppf_segs] == tpl.object_id) & (det.scores[ppf_segs] >= cfg.min_segment_score)
+                cap = cfg.segments_per_object if cfg.ppf_segments_per_object is None else cfg.ppf_segments_per_object
+                n_own = min(int(np.argmin(np.append(own, False))), cap)
             R, t = ppf_pose_hypotheses(
                 obs,
                 tpl,
