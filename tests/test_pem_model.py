@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from sam6d.errors import InputError
-from sam6d.pose.pem.model import PemConfig, PositionalEncoding, build_pem
+from sam6d.pose.pem.matching import PositionalEncoding
+from sam6d.pose.pem.model import PemConfig, build_pem
 
 KEYS_TSV = Path(__file__).resolve().parent / "data" / "keys" / "pem_state_dict.tsv"
 
