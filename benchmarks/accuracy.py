@@ -76,9 +76,11 @@ def _make_scenes(preset: str, root: str, scene_ids: list[int], n_scenes: int, im
     return len(scene_ids)
 
 
-def ensure_dataset(preset: str, root: Path, n_scenes: int, images: int, workers: int) -> tuple[Path, bool]:
+def ensure_dataset(
+    preset: str, root: Path, n_scenes: int, images: int, workers: int, seed: int | None = None
+) -> tuple[Path, bool]:
     """The preset's dataset under ``root`` (made unless a complete one of the same size/seed is there);
-    returns (root, made_now)."""
+    ``seed`` defaults to the preset's benchmark seed (``SEED``); returns (root, made_now)."""
     import hashlib
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
@@ -86,12 +88,13 @@ def ensure_dataset(preset: str, root: Path, n_scenes: int, images: int, workers:
     from sam6d.data.bop_writer import write_targets
     from sam6d.data.synth_presets import synth_preset
 
-    cfg = repr(synth_preset(preset, n_scenes=n_scenes, images_per_scene=images, seed=SEED.get(preset, 0)))
+    seed = SEED.get(preset, 0) if seed is None else seed
+    cfg = repr(synth_preset(preset, n_scenes=n_scenes, images_per_scene=images, seed=seed))
     stamp = {
         "preset": preset,
         "scenes": n_scenes,
         "images": images,
-        "seed": SEED.get(preset, 0),
+        "seed": seed,
         "version": 1,
         "config_sha1": hashlib.sha1(cfg.encode()).hexdigest(),
     }

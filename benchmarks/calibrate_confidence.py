@@ -9,8 +9,9 @@ even scenes of each dataset and prints the reliability table of the *accepted* p
 (held-out) scenes, then of all. Accepted means returned by the scene interpretation at any
 confidence (the pipeline threshold is lowered for the run): that is the population a threshold is
 then applied to, so ``--platt`` rescales the confidence on it; *shown* poses are those at or above
-the preset's threshold. It also onboards an object that is in none of the scenes (a 50 mm
-cube) and counts the images where it gets a pose above the threshold. ``--write`` stores the fitted
+the preset's threshold. It also onboards an object that is in none of the scenes (a 64 mm
+torus), fits its hypotheses as wrong ones, and counts the images where it gets a pose above the
+threshold. ``--write`` stores the fitted
 model in ``sam6d/pose/confidence_default.json`` (the package default).
 """
 
@@ -34,18 +35,24 @@ def cpu_line() -> str:
     return f"{info['model']} ({' '.join(info['simd_flags'])}), {info['cpu_count']} cores"
 
 
-def absent_cube(object_id: int = 999):
+ABSENT_ID = 999  # the absent object: every hypothesis of it is wrong, and is fitted as such
+
+
+def absent_object(shape: str = "torus", object_id: int = ABSENT_ID):
+    """An object for the "not found" check: a 64 mm torus (tube 16 mm), a shape in none of the
+    synthetic scenes, or the 50 mm cube of issue 11. Cubes of 4-15 cm are among the scenes'
+    distractors, so a cube "hit" may sit on a real cube; the torus is the honest absent object."""
     import trimesh
 
     from sam6d.types import ObjectModel
 
-    box = trimesh.creation.box((0.05, 0.05, 0.05))
+    mesh = trimesh.creation.torus(0.024, 0.008) if shape == "torus" else trimesh.creation.box((0.05, 0.05, 0.05))
     return ObjectModel(
-        np.asarray(box.vertices, np.float32),
-        np.asarray(box.faces),
+        np.asarray(mesh.vertices, np.float32),
+        np.asarray(mesh.faces),
         object_id=object_id,
-        label="absent-cube",
-        vertex_colors=np.full((len(box.vertices), 3), 160, np.uint8),
+        label=f"absent-{shape}",
+        vertex_colors=np.full((len(mesh.vertices), 3), 160, np.uint8),
     )
 
 
@@ -69,7 +76,7 @@ def collect(
     obj_ids = sorted({t.obj_id for t in ds.targets()})
     cache = ROOT / "out" / "cache"
     tpls = {o: model.onboard(ds.object_model(o), cache_dir=cache) for o in obj_ids}
-    absent = model.onboard(absent_cube(), cache_dir=cache) if with_absent else None
+    absent = model.onboard(absent_object(), cache_dir=cache) if with_absent else None
     sps = {}
     for o in obj_ids:
         m = ds.object_model(o)
@@ -77,7 +84,9 @@ def collect(
         sps[o] = SymmetricPoints(pts, symmetry_transforms(ds.models[o]))
     rows: dict[str, list] = {
         k: []
-        for k in (*FEATURES, "correct", "accepted", "shown", "confidence", "scene", "object", "source", "absent_hit")
+        for k in (
+            *FEATURES, "correct", "accepted", "shown", "confidence", "scene", "object", "source", "image", "absent_hit"
+        )
     }
     times = []
     from tqdm import tqdm
@@ -91,9 +100,9 @@ def collect(
         times.append(time.perf_counter() - t0)
         stage = model.pose_estimator
         poses = res.poses
-        rows["absent_hit"].append(bool(np.any((poses.object_ids == 999) & (poses.scores >= threshold))))
+        rows["absent_hit"].append(bool(np.any((poses.object_ids == ABSENT_ID) & (poses.scores >= threshold))))
         for c in stage.last_candidates:
-            if c.object_id not in sps:
+            if c.object_id not in sps and c.object_id != ABSENT_ID:
                 continue
             gts = [g for g in img.gt if g.obj_id == c.object_id]
             if gts:
@@ -121,6 +130,7 @@ def collect(
             rows["scene"] += [sid] * len(c.R)
             rows["object"] += [c.object_id] * len(c.R)
             rows["source"] += list(c.source)
+            rows["image"] += [len(times) - 1] * len(c.R)
     out = {k: np.asarray(v) for k, v in rows.items()}
     out["seconds_per_image"] = float(np.mean(times)) if times else 0.0
     out["threshold"] = threshold
@@ -144,23 +154,38 @@ def main() -> None:
         help="keep the current default's ranking and only rescale its logit (a, b) on the accepted "
         "poses: run this after a first fit, so the accepted poses are the ones it selects",
     )
+    ap.add_argument(
+        "--fit-on",
+        choices=("even", "all"),
+        default="even",
+        help="scenes the fit sees: even (the odd ones are held out) or all (check it on other sets, "
+        "e.g. with benchmarks/absent_object.py)",
+    )
+    ap.add_argument(
+        "--hypotheses", type=Path, default=None, help="refit from a hypotheses.npz this script saved (no run)"
+    )
     args = ap.parse_args()
     print(f"cpu: {cpu_line()}")
     args.out.mkdir(parents=True, exist_ok=True)
-    data = []
-    for d in args.datasets:
-        t0 = time.perf_counter()
-        r = collect(d, args.preset, args.max_images, not args.no_absent, args.set)
-        print(
-            f"{d.name}: {len(r['correct'])} hypotheses, {int(r['correct'].sum())} correct, "
-            f"{r['seconds_per_image']:.2f} s/image, absent object posed in {int(r['absent_hit'].sum())}"
-            f"/{len(r['absent_hit'])} images ({time.perf_counter() - t0:.0f} s)"
-        )
-        data.append(r)
-    cat = {
-        k: np.concatenate([r[k] for r in data])
-        for k in (*FEATURES, "correct", "accepted", "shown", "confidence", "scene", "source")
-    }
+    if args.hypotheses is not None:
+        saved = np.load(args.hypotheses)
+        cat = {k: saved[k] for k in saved.files if k != "threshold"}
+        threshold = float(saved["threshold"]) if "threshold" in saved.files else 0.5
+    else:
+        data = []
+        for d in args.datasets:
+            t0 = time.perf_counter()
+            r = collect(d, args.preset, args.max_images, not args.no_absent, args.set)
+            print(
+                f"{d.name}: {len(r['correct'])} hypotheses, {int(r['correct'].sum())} correct, "
+                f"{r['seconds_per_image']:.2f} s/image, absent object posed in {int(r['absent_hit'].sum())}"
+                f"/{len(r['absent_hit'])} images ({time.perf_counter() - t0:.0f} s)"
+            )
+            data.append(r)
+        keys = (*FEATURES, "correct", "accepted", "shown", "confidence", "scene", "source", "object", "image")
+        cat = {k: np.concatenate([r[k] for r in data]) for k in keys}
+        cat["image"] = cat["image"] + np.concatenate([np.full(len(r["image"]), 10_000 * i) for i, r in enumerate(data)])
+        threshold = data[0]["threshold"]
     for src in np.unique(cat["source"]):
         s = cat["source"] == src
         print(
@@ -170,7 +195,8 @@ def main() -> None:
         )
     X = feature_matrix(cat, FEATURES)
     y = cat["correct"].astype(float)
-    train = cat["scene"] % 2 == 0
+    train = (cat["scene"] % 2 == 0) | (args.fit_on == "all")
+    fit_scenes = "even scenes" if args.fit_on == "even" else "all scenes"
     if args.platt:
         from sam6d.pose.confidence import DEFAULT_CONFIDENCE, ConfidenceModel
 
@@ -188,7 +214,7 @@ def main() -> None:
             d.scale,
             d.features,
             d.source + f"; logit rescaled x{a:.3f} {b:+.3f} on {int(sel.sum())} accepted poses "
-            f"of {', '.join(x.name for x in args.datasets)} (even scenes)",
+            f"of {', '.join(x.name for x in args.datasets)} ({fit_scenes})",
         )
         p = 1 / (1 + np.exp(-(a * logit[:, 0] + b)))
     else:
@@ -196,13 +222,13 @@ def main() -> None:
             X[train],
             y[train],
             FEATURES,
-            source=f"fit on {int(train.sum())} hypotheses of {', '.join(d.name for d in args.datasets)} (even scenes)",
+            source=f"fit on {int(train.sum())} hypotheses of {', '.join(d.name for d in args.datasets)} ({fit_scenes})",
         )
         p = model(cat)
-    test = ~train
+    test = ~train if args.fit_on == "even" else np.ones(len(y), bool)  # "held-out" = all when fit on all
     for name, sel in (
         ("held-out accepted", test & cat["accepted"]),
-        ("held-out shown (at or above the threshold)", test & cat["accepted"] & (p >= data[0]["threshold"])),
+        ("held-out shown (at or above the threshold)", test & cat["accepted"] & (p >= threshold)),
         ("held-out all", test),
         ("all accepted (current default)", cat["accepted"]),
         ("all shown (current default)", cat["shown"]),
@@ -214,7 +240,16 @@ def main() -> None:
             print(
                 f"  {row['bin']}  {row['n']:5d}  {row['confidence']:.3f}  {row['accuracy']:.3f}  {row['gap']:.3f}{flag}"
             )
-    np.savez(args.out / "hypotheses.npz", **cat)
+    absent = cat["object"] == ABSENT_ID
+    if absent.any():
+        thr = threshold
+        held = np.unique(cat["image"][test])
+        hit = np.unique(cat["image"][test & absent & (p >= thr)])
+        print(
+            f"\nabsent object, held-out images with a verified hypothesis at or above {thr} "
+            f"(before the interpretation, so at most what is shown): {len(hit)}/{len(held)}"
+        )
+    np.savez(args.out / "hypotheses.npz", **cat, threshold=threshold)
     (args.out / "confidence.json").write_text(json.dumps(model.to_dict(), indent=1))
     print("\nfitted:", json.dumps(model.to_dict()))
     if args.write:

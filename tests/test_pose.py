@@ -1,6 +1,7 @@
 """Built-in pose stage: ICP convergence, nearest-point grid, hypothesis NMS, estimator on rendered depth."""
 
 import numpy as np
+import pytest
 import torch
 
 from sam6d.geometry.transforms import rotation_about_axis, rotation_angle_deg
@@ -42,7 +43,81 @@ def test_grid_lookup_is_nearest_for_points_near_the_surface(tiny_scene):
     assert float((d_approx - d_exact).max()) < 0.003
 
 
-def test_icp_converges_from_a_perturbed_pose(renderer, tiny_scene):
+@pytest.fixture(params=["compiled", "torch"])
+def icp_path(request, monkeypatch):
+    """Run a test with the compiled ICP kernel and with the torch code."""
+    from sam6d.pose import icp_kernel
+
+    if request.param == "compiled":
+        pytest.importorskip("numba")
+    else:
+        monkeypatch.setenv("SAM6D_ICP_KERNEL", "torch")
+    icp_kernel._kernel.cache_clear()
+    assert icp_kernel.kernel_available() == (request.param == "compiled")
+    yield request.param
+    icp_kernel._kernel.cache_clear()
+
+
+@pytest.mark.parametrize("candidates", [1, 6])
+def test_icp_kernel_sums_match_the_torch_code(candidates):
+    pytest.importorskip("numba")
+    from sam6d.pose.icp import _normal_equations_torch
+    from sam6d.pose.icp_kernel import _kernel, normal_equations
+
+    _kernel.cache_clear()
+    rng = np.random.default_rng(1)
+    pts = rng.normal(0, 0.03, (500, 3)).astype(np.float32)
+    nrm = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    grid = ModelPointGrid.build(pts, nrm, np.abs(nrm), 0.15, resolution=16, candidates=6)
+    G, H, N = 2, 6, 90
+    obs = torch.from_numpy(pts[rng.integers(0, 500, (G, N))] * 0.9 + [0.0, 0.0, 0.5]).float()
+    R = skew_exp(torch.from_numpy(rng.normal(0, 0.2, (H, 3))).float())
+    t = torch.tensor([0.0, 0.0, 0.5]) + torch.from_numpy(rng.normal(0, 0.01, (H, 3))).float()
+    sets = torch.tensor([0, 1, 0, 1, 1, 0])
+    centre = obs.mean(1)
+    thr, hub = 0.02, 0.002
+    A, b, w = normal_equations(R.numpy(), t.numpy(), obs.numpy(), sets.numpy(), centre.numpy(), grid, candidates, thr, hub)
+    lookup = grid.lookup
+    grid.lookup = lambda q, candidates=None, _c=candidates: lookup(q, _c)  # same candidates as the kernel
+    table = torch.cat([grid.points, grid.normals], 1)
+    A_t, b_t, w_t = _normal_equations_torch(R, t, obs[sets], centre[sets], table, grid, thr, hub)
+    assert w.min() > 1  # points matched: the sums are not trivially zero
+    np.testing.assert_allclose(w, w_t.numpy(), rtol=1e-4)
+    np.testing.assert_allclose(A, A_t.numpy(), rtol=1e-3, atol=1e-6 * np.abs(A).max())
+    np.testing.assert_allclose(b, b_t.numpy(), rtol=1e-3, atol=1e-6 * np.abs(b).max())
+
+
+def test_fitness_kernel_matches_the_torch_code(renderer, tiny_scene):
+    pytest.importorskip("numba")
+    from sam6d.pose.icp import _fitness_terms_torch
+    from sam6d.pose.icp_kernel import _kernel, fitness_terms
+
+    _kernel.cache_clear()
+    objects, img = tiny_scene
+    obj, g = objects[1], img.gt[1]
+    obs = Observation(img.rgb, img.depth, img.K)
+    mask = _gt_mask(renderer, obj, g, img.K, 320, 240) & (obs.depth > 0)
+    from sam6d.pose.builtin import BuiltinPoseConfig
+
+    pts, rgb = observed_points(obs, mask, obj.diameter, BuiltinPoseConfig())
+    grid = prepare_pose_grid(type("T", (), {"extras": {}, "object": obj})())
+    rng = np.random.default_rng(0)
+    H = 8
+    R = torch.from_numpy(np.stack([rotation_about_axis(rng.normal(size=3), a) @ g.R for a in np.linspace(0, 0.6, H)]))
+    t = torch.from_numpy(g.t + rng.normal(0, 0.004, (H, 3)) * (np.arange(H) > 0)[:, None])
+    R, t = R.float(), t.float()
+    o, c = torch.from_numpy(pts)[None], torch.from_numpy(rgb)[None]
+    sets = torch.zeros(H, dtype=torch.long)
+    depth, K = torch.from_numpy(obs.depth), torch.from_numpy(obs.K.astype(np.float32))
+    inlier_m, margin = 0.02 * obj.diameter, 0.01
+    got = fitness_terms(R.numpy(), t.numpy(), o.numpy(), c.numpy(), sets.numpy(), grid, 6, inlier_m, 6, obs.depth, obs.K, margin)
+    want = _fitness_terms_torch(R, t, o[sets], c[sets], grid, inlier_m, 6, depth, K, margin)
+    assert got[0][0] > 0.8 and got[0][-1] < got[0][0]  # the true pose fits, the turned ones less
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a, b.numpy(), atol=2e-3)
+
+
+def test_icp_converges_from_a_perturbed_pose(renderer, tiny_scene, icp_path):
     objects, img = tiny_scene
     obj, g = objects[1], img.gt[1]
     obs = Observation(img.rgb, img.depth, img.K)

@@ -58,6 +58,38 @@ def test_occluders_are_not_evidence(renderer, tiny_scene, frame):
     assert excused["occluded"][0] == 0.0 and excused["visible"][0] < 0.1
 
 
+def test_occlusion_by_the_surface_the_model_is_buried_in_is_smooth():
+    from sam6d.pose.verify import smooth_occlusion
+
+    S = 40
+    zr = np.full((2, S, S), 1.0, np.float32)  # the model's surface, 1 m away, all over the crop
+    zo = np.full((2, S, S), 1.0, np.float32)
+    # buried: the observed wall rises smoothly in front of the right half of the model
+    zo[0] = 1.0 - np.clip(np.arange(S) - 20, 0, None)[None, :] * 0.004
+    zo[1, :, 20:] = 0.85  # occluded: something 15 cm in front of the right half
+    zo[1, 5:9, 5:9] = 0.0  # holes are not compared
+    tol = 0.01
+    inl = np.abs(zr - zo) <= tol
+    front = (zo > 0) & (zo < zr - tol)
+    got = smooth_occlusion(inl, front, zo, VerifyConfig())
+    assert front[0].sum() > 300 and front[1].sum() > 300
+    assert got[0] == 1.0 and got[1] == 0.0
+
+
+def test_sensor_speckle_is_no_depth_edge_but_a_hole_is(tiny_scene):
+    _, image = tiny_scene
+    depth = np.full(image.depth.shape, 1.0, np.float32)
+    rng = np.random.default_rng(0)
+    speckle = rng.random(depth.shape) < 0.15
+    speckle[:, : depth.shape[1] // 2] = False
+    depth[speckle] = 0.0  # dropout of single pixels on the right half
+    depth[40:80, 40:80] = 0.0  # a dark object: one big hole on the left
+    f = FrameEvidence.from_observation(Observation(image.rgb, depth, image.K))
+    right = f.depth_edges[:, depth.shape[1] // 2 + 5 :]
+    assert right.mean() < 0.01  # speckle is not an edge
+    assert f.depth_edges[38:42, 50:70].all() and not f.depth_edges[60, 20]  # the hole's border is
+
+
 def test_fit_confidence_recovers_a_logistic_law():
     rng = np.random.default_rng(0)
     X = rng.normal(size=(4000, 3))

@@ -194,12 +194,11 @@ class BuiltinPoseEstimator(PoseEstimator):
             o_parts, c_parts = zip(*(_subset(*samples[k], stage.points) for k in live))
             o, c = torch.stack(o_parts), torch.stack(c_parts)  # (A, n, 3)
             A, Hs = R.shape[:2]
-            o_h = o[:, None].expand(A, Hs, -1, 3).reshape(A * Hs, -1, 3)
-            c_h = c[:, None].expand(A, Hs, -1, 3).reshape(A * Hs, -1, 3)
-            Rf, tf = icp_point_to_plane(R.reshape(-1, 3, 3), t.reshape(-1, 3), o_h, grid, diameter, stage.icp)
+            sets = torch.arange(A, device=o.device).repeat_interleave(Hs)  # the point set of each hypothesis
+            Rf, tf = icp_point_to_plane(R.reshape(-1, 3, 3), t.reshape(-1, 3), o, grid, diameter, stage.icp, sets)
             # an unconverged level is judged with an inlier distance no tighter than its trimming
             weights = replace(cfg.fitness, inlier_distance=max(cfg.fitness.inlier_distance, stage.icp.end))
-            fit = pose_fitness(Rf, tf, o_h, c_h, grid, diameter, depth, K, weights)
+            fit = pose_fitness(Rf, tf, o, c, grid, diameter, depth, K, weights, sets)
             Rf, tf = Rf.reshape(A, Hs, 3, 3), tf.reshape(A, Hs, 3)
             fit = {k: v.reshape(A, Hs) for k, v in fit.items()}
             keep_rows, new_R, new_t = [], [], []

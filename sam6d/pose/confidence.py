@@ -28,6 +28,7 @@ FEATURES = (
     "colour",
     "residual",
     "log_inlier_px",
+    "occlusion_smooth",
 )
 
 

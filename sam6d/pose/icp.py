@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .icp_kernel import fitness_terms, kernel_available, normal_equations
 from .nn_grid import ModelPointGrid
 
 
@@ -56,49 +57,82 @@ def icp_point_to_plane(
     grid: ModelPointGrid,
     diameter: float,
     schedule: IcpSchedule = IcpSchedule(),
+    obs_index: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Refine poses R (H, 3, 3), t (H, 3) so the model fits observed camera points obs (N, 3) (or
-    (H, N, 3): one point set per hypothesis, e.g. several detections batched together).
+    """Refine poses R (H, 3, 3), t (H, 3) so the model fits observed camera points obs (N, 3), or
+    (H, N, 3) one point set per hypothesis, or (G, N, 3) with ``obs_index`` (H,) naming the set of
+    each hypothesis (several detections batched together without copying their points H times).
 
     Correspondences: observed point -> nearest model point; residual along the model normal;
     back-facing model points and points beyond the trimming distance get weight 0; Huber weights.
     The trimming distance shrinks with the schedule but adapts to each hypothesis' median match.
+    On the CPU the correspondences and sums run in a compiled kernel (``icp_kernel``) when numba
+    is there; the torch code below is the same computation for every device.
     """
     H = R.shape[0]
-    table = torch.cat([grid.points, grid.normals], 1).to(obs)  # (P, 6): one gather per iteration
-    o = _per_hypothesis(obs, H)
-    centre = o.mean(1)  # rotate about the observed centroid: decouples rotation and translation
+    if obs.dim() == 2:
+        obs, obs_index = obs[None], torch.zeros(H, dtype=torch.long, device=obs.device)
+    elif obs_index is None:
+        obs_index = torch.arange(H, device=obs.device)
+    centre_g = obs.mean(1)  # rotate about the observed centroid: decouples rotation and translation
+    centre = centre_g[obs_index]
+    use_kernel = obs.device.type == "cpu" and kernel_available()
+    if not use_kernel:
+        table = torch.cat([grid.points, grid.normals], 1).to(obs)  # (P, 6): one gather per iteration
+        o = obs[obs_index]
     n_iter = max(schedule.iterations, 1)
+    eye = torch.eye(6, dtype=obs.dtype, device=obs.device)
+    hub = diameter * schedule.huber
     for k in range(n_iter):
         frac = k / max(n_iter - 1, 1)
         thr = diameter * schedule.start * (schedule.end / schedule.start) ** frac
-        q = (o - t[:, None]) @ R  # R^T (o - t), model frame
-        mn = table[nearest_model_points(q, grid)]  # (H, N, 6)
-        m = mn[..., :3]
-        pn = (mn.reshape(H, -1, 3) @ R.transpose(1, 2)).reshape(mn.shape)
-        p, nc = pn[..., :3] + t[:, None], pn[..., 3:]  # model point, normal: camera frame
-        r = ((p - o) * nc).sum(-1)
-        dist = (q - m).norm(dim=-1)
-        facing = (nc * o).sum(-1) < 0
-        # the trimming distance never drops below 1.5 x the median match distance, so a
-        # hypothesis that starts centimetres off keeps enough matches to move
-        thr_h = torch.clamp(1.5 * dist.median(dim=-1).values, min=thr)
-        w = ((dist < thr_h[:, None]) & facing).to(obs.dtype)
-        hub = diameter * schedule.huber
-        w = w * torch.where(r.abs() <= hub, torch.ones_like(r), hub / r.abs().clamp_min(1e-12))
-        J = torch.cat([torch.cross(p - centre[:, None], nc, dim=-1), nc], -1)  # (H, N, 6)
-        Jw = (J * w[..., None]).transpose(1, 2)  # (H, 6, N)
-        A = Jw @ J
-        eye = torch.eye(6, dtype=obs.dtype, device=obs.device)
+        if use_kernel:
+            cand = 1 if H * obs.shape[1] > 20_000 else grid.index.shape[-1]  # as nearest_model_points
+            A_np, b_np, w_np = normal_equations(
+                R.numpy(), t.numpy(), obs.numpy(), obs_index.numpy(), centre_g.numpy(), grid, cand, thr, hub
+            )
+            A, b, wsum = (torch.from_numpy(x).to(obs.dtype) for x in (A_np, b_np, w_np))
+        else:
+            A, b, wsum = _normal_equations_torch(R, t, o, centre, table, grid, thr, hub)
         A = A + (schedule.damping * A.diagonal(dim1=1, dim2=2).mean(-1) + 1e-12)[:, None, None] * eye
-        b = -(Jw @ r[..., None])[..., 0]
         sol, info = torch.linalg.solve_ex(A, b[..., None])
-        ok = (w.sum(-1) >= 6) & (info == 0) & torch.isfinite(sol[..., 0]).all(-1)
+        ok = (wsum >= 6) & (info == 0) & torch.isfinite(sol[..., 0]).all(-1)
         delta = torch.where(ok[:, None], sol[..., 0], torch.zeros_like(b))
         dR = skew_exp(delta[:, :3])
         R = dR @ R
         t = ((t - centre)[:, None] @ dR.transpose(1, 2))[:, 0] + centre + delta[:, 3:]
     return R, t
+
+
+def _normal_equations_torch(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    o: torch.Tensor,
+    centre: torch.Tensor,
+    table: torch.Tensor,
+    grid: ModelPointGrid,
+    thr: float,
+    hub: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One iteration's normal matrix A (H, 6, 6), right-hand side b (H, 6) and weight sums (H,)
+    for camera points o (H, N, 3); ``table`` (P, 6) the model points and normals."""
+    H = R.shape[0]
+    q = (o - t[:, None]) @ R  # R^T (o - t), model frame
+    mn = table[nearest_model_points(q, grid)]  # (H, N, 6)
+    m = mn[..., :3]
+    pn = (mn.reshape(H, -1, 3) @ R.transpose(1, 2)).reshape(mn.shape)
+    p, nc = pn[..., :3] + t[:, None], pn[..., 3:]  # model point, normal: camera frame
+    r = ((p - o) * nc).sum(-1)
+    dist = (q - m).norm(dim=-1)
+    facing = (nc * o).sum(-1) < 0
+    # the trimming distance never drops below 1.5 x the median match distance, so a
+    # hypothesis that starts centimetres off keeps enough matches to move
+    thr_h = torch.clamp(1.5 * dist.median(dim=-1).values, min=thr)
+    w = ((dist < thr_h[:, None]) & facing).to(o.dtype)
+    w = w * torch.where(r.abs() <= hub, torch.ones_like(r), hub / r.abs().clamp_min(1e-12))
+    J = torch.cat([torch.cross(p - centre[:, None], nc, dim=-1), nc], -1)  # (H, N, 6)
+    Jw = (J * w[..., None]).transpose(1, 2)  # (H, 6, N)
+    return Jw @ J, -(Jw @ r[..., None])[..., 0], w.sum(-1)
 
 
 @dataclass(frozen=True)
@@ -122,27 +156,63 @@ def pose_fitness(
     depth: torch.Tensor,
     K: torch.Tensor,
     weights: FitnessWeights = FitnessWeights(),
+    obs_index: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Score poses (H,) by agreement with the observation; higher is better.
 
+    obs / obs_rgb: (N, 3), (H, N, 3), or (G, N, 3) with ``obs_index`` (H,), as in
+    :func:`icp_point_to_plane`.
     inlier: fraction of observed points within the inlier distance of the posed model;
     violation: fraction of camera-facing model points lying clearly in front of the observed depth
     (free-space violation); color: lighting-robust colour agreement on inliers in [0, 1].
     ``fitness = inlier - violation_w * violation + color_w * color * inlier``.
     """
     H = R.shape[0]
-    o = _per_hypothesis(obs, H)
+    if obs.dim() == 2:
+        obs, obs_rgb, obs_index = obs[None], obs_rgb[None], torch.zeros(H, dtype=torch.long, device=obs.device)
+    elif obs_index is None:
+        obs_index = torch.arange(H, device=obs.device)
+    inlier_m = max(weights.inlier_distance * diameter, weights.min_inlier_m)
+    margin = max(weights.free_space_margin * diameter, weights.min_margin_m)
+    step = max(1, grid.points.shape[0] // weights.free_space_points)
+    if obs.device.type == "cpu" and kernel_available():
+        cand = 1 if H * obs.shape[1] > 20_000 else grid.index.shape[-1]  # as nearest_model_points
+        terms = fitness_terms(
+            R.numpy(), t.numpy(), obs.numpy(), obs_rgb.numpy(), obs_index.numpy(), grid, cand, inlier_m, step,
+            depth.numpy(), K.numpy(), margin,
+        )  # fmt: skip
+        inlier, viol, color = (torch.from_numpy(x).to(obs.dtype) for x in terms)
+    else:
+        inlier, viol, color = _fitness_terms_torch(
+            R, t, obs[obs_index], obs_rgb[obs_index], grid, inlier_m, step, depth, K, margin
+        )
+    fitness = inlier - weights.violation * viol + weights.color * color * inlier
+    return {"fitness": fitness, "inlier": inlier, "violation": viol, "color": color}
+
+
+def _fitness_terms_torch(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    o: torch.Tensor,
+    o_rgb: torch.Tensor,
+    grid: ModelPointGrid,
+    inlier_m: float,
+    step: int,
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    margin: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`pose_fitness`'s inlier, violation and colour terms (H,) for points o (H, N, 3)."""
     q = (o - t[:, None]) @ R
     idx = nearest_model_points(q, grid)
-    dist = (q - grid.points.to(obs)[idx]).norm(dim=-1)
-    inl = dist < max(weights.inlier_distance * diameter, weights.min_inlier_m)
+    dist = (q - grid.points.to(o)[idx]).norm(dim=-1)
+    inl = dist < inlier_m
     inlier = inl.float().mean(-1)
 
     # free-space violation of the camera-facing model surface (a fixed subset of model points)
-    step = max(1, grid.points.shape[0] // weights.free_space_points)
     RT = R.transpose(1, 2)
-    pm = grid.points[::step].to(obs) @ RT + t[:, None]
-    nc = grid.normals[::step].to(obs) @ RT
+    pm = grid.points[::step].to(o) @ RT + t[:, None]
+    nc = grid.normals[::step].to(o) @ RT
     facing = (nc * pm).sum(-1) < 0
     z = pm[..., 2].clamp_min(1e-6)
     u = (K[0, 0] * pm[..., 0] / z + K[0, 2]).round().long()
@@ -151,12 +221,8 @@ def pose_fitness(
     inside = (u >= 0) & (u < Ww) & (v >= 0) & (v < Hh) & facing
     d_obs = depth[v.clamp(0, Hh - 1), u.clamp(0, Ww - 1)]
     valid = inside & (d_obs > 0)
-    margin = max(weights.free_space_margin * diameter, weights.min_margin_m)
     viol = (valid & (pm[..., 2] < d_obs - margin)).float().sum(-1) / valid.float().sum(-1).clamp_min(1.0)
-
-    color = color_agreement(_per_hypothesis(obs_rgb, H), grid.colors.to(obs)[idx], inl)
-    fitness = inlier - weights.violation * viol + weights.color * color * inlier
-    return {"fitness": fitness, "inlier": inlier, "violation": viol, "color": color}
+    return inlier, viol, color_agreement(o_rgb, grid.colors.to(o)[idx], inl)
 
 
 def fitness_to_score(fit: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -8,6 +8,9 @@ with the observation sampled at the same pixels:
   *occluded* (something observed in front of it: allowed, not evidence), or a *free-space
   violation* (the observed surface is behind the model: the model floats where there is nothing);
 * silhouette: the fraction of the rendered outline that lies on an observed depth or colour edge;
+* occlusion: an occluded pixel next to an inlier whose observed depth continues smoothly from that
+  inlier is not hidden behind something else: the model sits *inside* the observed surface (an
+  absent object fitted into a wall or a larger object);
 * colour: lighting-robust chromaticity and intensity agreement on the inliers.
 
 :func:`hypothesis_features` returns these as a dict of (H,) arrays; ``sam6d.pose.confidence``
@@ -42,6 +45,7 @@ class VerifyConfig:
     canny_low: float = 30.0  # observed colour edges (Canny on the blurred RGB)
     canny_high: float = 90.0
     canny_blur_px: int = 5
+    hole_min_px: int = 12  # depth holes of at least this many pixels have edges (not sensor speckle)
 
 
 @dataclass
@@ -59,8 +63,11 @@ class FrameEvidence:
     def from_observation(cls, obs: Observation, config: VerifyConfig = VerifyConfig()) -> FrameEvidence:
         valid = obs.depth > 0
         de = depth_jump_edges(obs.depth, valid, config.depth_jump_m, config.depth_jump_rel)
-        # the border of a hole in the depth is an edge too (dark objects, shadows)
-        de |= valid & (cv2.dilate((~valid).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
+        # the border of a hole in the depth is an edge too (dark objects, shadows), but not the
+        # speckle dropout of far or grazing surfaces, which would put edges everywhere there
+        n, labels, stats, _ = cv2.connectedComponentsWithStats((~valid).astype(np.uint8), connectivity=4)
+        holes = (stats[:, cv2.CC_STAT_AREA] >= config.hole_min_px)[labels] & ~valid
+        de |= valid & (cv2.dilate(holes.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
         ce = colour_edges(obs.rgb, config.canny_low, config.canny_high, config.canny_blur_px)
         k = np.ones((2 * config.edge_px + 1,) * 2, np.uint8)
         return cls(
@@ -260,6 +267,7 @@ def hypothesis_features(
     else:
         colour = np.zeros(0)
     n_behind = behind.sum((1, 2)).astype(np.float64)
+    smooth = smooth_occlusion(inl, front, zo, config)
     return {
         "agree": n_inl / np.maximum(n_inl + n_behind, 1),  # of the model pixels not hidden by something
         "inlier": n_inl / np.maximum(n_valid, 1),  # of the judged pixels with depth
@@ -273,7 +281,34 @@ def hypothesis_features(
         "colour": colour,
         "residual": res,
         "log_inlier_px": np.log1p(n_inl * step2),  # full-image inlier pixels
+        "occlusion_smooth": smooth,
     }
+
+
+def smooth_occlusion(inl: np.ndarray, front: np.ndarray, zo: np.ndarray, config: VerifyConfig) -> np.ndarray:
+    """(H,) fraction of the occluded crop pixels bordering an inlier (8-neighbours) whose observed
+    depth continues from one of those inliers without a jump (``depth_jump_m`` / ``_rel``).
+
+    A real occluder is a depth jump away from the visible part; an observed surface that runs on
+    smoothly from the inliers into the "occluded" pixels is the surface the model is buried in.
+    Holes do not matter: only pixels with depth are compared.
+    """
+    H, S = inl.shape[0], inl.shape[-1]
+    pad = lambda a, v: np.pad(a, ((0, 0), (1, 1), (1, 1)), constant_values=v)  # noqa: E731
+    inl_p, zo_p = pad(inl, False), pad(zo, 0.0)
+    thr = np.maximum(config.depth_jump_m, config.depth_jump_rel * zo)
+    border = np.zeros_like(front)
+    smooth = np.zeros_like(front)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy == dx == 0:
+                continue
+            win = np.s_[:, 1 + dy : 1 + dy + S, 1 + dx : 1 + dx + S]
+            nb = front & inl_p[win]
+            border |= nb
+            smooth |= nb & (np.abs(zo_p[win] - zo) <= thr)
+    n_border = border.sum((1, 2)).astype(np.float64)
+    return smooth.sum((1, 2)) / np.maximum(n_border, 1) if H else np.zeros(0)
 
 
 def inlier_masks(r: HypothesisRenders, diameter: float, config: VerifyConfig = VerifyConfig()) -> np.ndarray:
