@@ -107,7 +107,10 @@ def main() -> None:
     for p in args.presets:
         root, _ = ensure_dataset(p, args.out / "data" / p, args.scenes, 1, args.workers, seed=SEEDS.get(p, 300))
         rows[p] = check_set(root, args.preset, args.set)
-    total = {k: sum(r[k] for r in rows.values()) for k in ("images", "absent", "cube", "visible", "found", "shown", "shown_correct")}
+    total = {
+        k: sum(r[k] for r in rows.values())
+        for k in ("images", "absent", "cube", "visible", "found", "shown", "shown_correct")
+    }
     pct = lambda a, b: f"{100 * a / max(b, 1):.0f} %"  # noqa: E731
     lines = [
         "| set | scenes | absent torus shown [<= 5 %] | 50 mm cube shown | found, visib >= 0.5 [>= 90 %] "

@@ -102,8 +102,8 @@ def collect(
         poses = res.poses
         rows["absent_hit"].append(bool(np.any((poses.object_ids == ABSENT_ID) & (poses.scores >= threshold))))
         for c in stage.last_candidates:
-            if c.object_id not in sps and c.object_id != ABSENT_ID:
-                continue
+            if (c.object_id not in sps and c.object_id != ABSENT_ID) or c.claims is not None:
+                continue  # RGB-only poses (claims) have a capped confidence of their own
             gts = [g for g in img.gt if g.obj_id == c.object_id]
             if gts:
                 err = mssd_matrix(

@@ -76,7 +76,9 @@ def test_icp_kernel_sums_match_the_torch_code(candidates):
     sets = torch.tensor([0, 1, 0, 1, 1, 0])
     centre = obs.mean(1)
     thr, hub = 0.02, 0.002
-    A, b, w = normal_equations(R.numpy(), t.numpy(), obs.numpy(), sets.numpy(), centre.numpy(), grid, candidates, thr, hub)
+    A, b, w = normal_equations(
+        R.numpy(), t.numpy(), obs.numpy(), sets.numpy(), centre.numpy(), grid, candidates, thr, hub
+    )
     lookup = grid.lookup
     grid.lookup = lambda q, candidates=None, _c=candidates: lookup(q, _c)  # same candidates as the kernel
     table = torch.cat([grid.points, grid.normals], 1)
@@ -110,7 +112,9 @@ def test_fitness_kernel_matches_the_torch_code(renderer, tiny_scene):
     sets = torch.zeros(H, dtype=torch.long)
     depth, K = torch.from_numpy(obs.depth), torch.from_numpy(obs.K.astype(np.float32))
     inlier_m, margin = 0.02 * obj.diameter, 0.01
-    got = fitness_terms(R.numpy(), t.numpy(), o.numpy(), c.numpy(), sets.numpy(), grid, 6, inlier_m, 6, obs.depth, obs.K, margin)
+    got = fitness_terms(
+        R.numpy(), t.numpy(), o.numpy(), c.numpy(), sets.numpy(), grid, 6, inlier_m, 6, obs.depth, obs.K, margin
+    )
     want = _fitness_terms_torch(R, t, o[sets], c[sets], grid, inlier_m, 6, depth, K, margin)
     assert got[0][0] > 0.8 and got[0][-1] < got[0][0]  # the true pose fits, the turned ones less
     for a, b in zip(got, want):

@@ -73,7 +73,11 @@ def test_occlusion_by_the_surface_the_model_is_buried_in_is_smooth():
     front = (zo > 0) & (zo < zr - tol)
     got = smooth_occlusion(inl, front, zo, VerifyConfig())
     assert front[0].sum() > 300 and front[1].sum() > 300
-    assert got[0] == 1.0 and got[1] == 0.0
+    assert got[0] > 0.8 and got[1] == 0.0
+    # one occluded pixel at the border is no evidence either way
+    one = np.zeros_like(front)
+    one[0, 20, 20] = True
+    assert smooth_occlusion(inl & ~one, one, zr, VerifyConfig())[0] < 0.15
 
 
 def test_sensor_speckle_is_no_depth_edge_but_a_hole_is(tiny_scene):
@@ -139,9 +143,13 @@ def test_scene_preset_finds_present_objects_and_not_an_absent_one(tiny_scene, ti
     assert all(m.sum() > 50 for m in res.poses.masks)
 
 
-def test_object_without_depth_is_not_posed_and_the_others_still_are(tiny_scene, tiny_templates):
-    """A black or shiny object returns no depth: nothing may be posed from nothing, nothing may crash."""
+def test_object_without_depth_is_posed_from_its_silhouette_under_the_threshold(tiny_scene, tiny_templates):
+    """A black or shiny object returns no depth: its pose comes from RGB alone, with a confidence
+    that keeps it from being shown as found; the objects with depth are still found; no crash."""
+    from dataclasses import replace
+
     from sam6d import SAM6D
+    from sam6d.geometry.transforms import rotation_angle_deg
     from sam6d.testing import mssd_reference as mssd
 
     objects, image = tiny_scene
@@ -150,11 +158,19 @@ def test_object_without_depth_is_not_posed_and_the_others_still_are(tiny_scene, 
     depth[toolbox.mask_visib] = 0.0  # the toolbox's visible pixels lose their depth
     model = SAM6D.from_preset("builtin-scene")
     templates = [model.onboard(o) for o in objects]
+    threshold = model.config.pose_threshold
     res = model.run(Observation(image.rgb, depth, image.K), templates)
-    assert 1 not in set(res.poses.object_ids.tolist())
+    assert 1 not in set(res.poses.object_ids.tolist())  # not shown: its distance is a guess
     bracket = next(o for o in objects if o.object_id == 3)
     for g in (g for g in image.gt if g.obj_id == 3):
         cand = np.nonzero(res.poses.object_ids == 3)[0]
         assert len(cand), "the bracket, which has depth, is still found"
         err = min(mssd(res.poses.R[j], res.poses.t[j], g.R, g.t, bracket.points) for j in cand)
         assert err < 0.1 * bracket.diameter
+    model.config = replace(model.config, pose_threshold=0.0)  # what `sam6d eval` writes
+    every = model.run(Observation(image.rgb, depth, image.K), templates).poses
+    mine = np.nonzero(every.object_ids == 1)[0]
+    assert len(mine) >= 1 and every.scores[mine].max() < threshold
+    best = mine[np.argmax(every.scores[mine])]
+    assert float(rotation_angle_deg(every.R[best], toolbox.R)) < 20
+    assert np.linalg.norm(every.t[best] - toolbox.t) < 0.03  # m

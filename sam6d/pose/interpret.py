@@ -1,10 +1,11 @@
 """Scene interpretation: hypotheses of all objects compete for the same pixels.
 
 Greedily by confidence, a hypothesis is accepted unless more than ``max_overlap`` of the pixels
-it explains (its depth inliers) are explained by an instance accepted before it. Occlusion
-between accepted instances is reasoned about: pixels of a candidate where the observed surface is
-in front of it *and* belongs to an accepted instance are hidden, not evidence against it, so the
-candidate is re-scored without them before the decision.
+it explains (its depth inliers; for an RGB-only pose, its silhouette within its segment) are
+explained by an instance accepted before it. Occlusion between accepted instances is reasoned
+about: pixels of a candidate where the observed surface is in front of it *and* belongs to an
+accepted instance are hidden, not evidence against it, so the candidate is re-scored without them
+before the decision.
 """
 
 from __future__ import annotations
@@ -36,11 +37,12 @@ def interpret_scene(
         zo, zr, m = r.obs_depth[0], r.depth[0], r.mask[0]
         in_front = m & (zo > 0) & (zo < zr - depth_tolerance(zr, d, config.verify))
         hidden = in_front & r.sample(0, claimed)
-        if hidden.any():  # parts behind accepted instances are neither for nor against it
+        if hidden.any() and c.claims is None:  # parts behind accepted instances are neither for nor against it
             conf = float(model(hypothesis_features(r, d, config.verify, occluders=hidden[None]))[0])
             if conf < config.keep_threshold:
                 continue
-        inl = r.full_image_pixels(0, inlier_masks(r, d, config.verify)[0] & ~hidden, (H, W))
+        explains = inlier_masks(r, d, config.verify)[0] if c.claims is None else c.claims[h]
+        inl = r.full_image_pixels(0, explains & ~hidden, (H, W))
         n = int(inl.sum())
         if n == 0 or (inl & claimed).sum() > config.max_overlap * n:
             continue

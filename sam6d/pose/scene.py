@@ -33,6 +33,7 @@ from .confidence import DEFAULT_CONFIDENCE, ConfidenceModel
 from .icp import IcpSchedule, icp_point_to_plane
 from .ppf import PpfConfig
 from .ppf_source import PPF_CONFIG
+from .silhouette import SilhouetteBank, SilhouetteConfig, segment_depth_fraction, silhouette_poses, verify_silhouettes
 from .verify import (
     FrameEvidence,
     HypothesisRenders,
@@ -58,7 +59,10 @@ SEGMENT_POSE = BuiltinPoseConfig(
 class ScenePoseConfig:
     """Settings of the scene-level pose stage (fractions of the object diameter unless stated)."""
 
-    sources: tuple[str, ...] = ("ppf", "segments")  # hypothesis sources, see ScenePoseEstimator
+    # hypothesis sources, see ScenePoseEstimator; "silhouette": RGB-only poses of own-label segments
+    # without depth (silhouette.py), returned under the display threshold
+    sources: tuple[str, ...] = ("ppf", "segments", "silhouette")
+    silhouette: SilhouetteConfig = SilhouetteConfig()
     segments_per_object: int = 3  # best ISM detections of each object posed by template ICP
     min_segment_score: float = 0.3  # ... that reach this ISM score
     # ... plus the best detections of other labels that fit its size (1, not 3: PPF covers the others;
@@ -85,6 +89,9 @@ class ScenePoseConfig:
     # look-alike objects whose ISM labels are near chance (8: hard sets AR 0.289 -> 0.359 tless-like)
     # but worse where the labels are informative (0.610 -> 0.573 lmo-like, 0.413 -> 0.334 ycbv-like)
     ppf_max_segments: int | None = None
+    # with ppf_max_segments: this many of the best ISM-scored other-label segments are kept too, before
+    # the best-matching ones are added (a hedge between ISM labels and match quality)
+    ppf_keep_other_segments: int = 0
     keep_per_object: int = 8  # distinct hypotheses per object refined after the first check
     distinct_deg: float = 15.0  # ... that differ by this rotation ...
     distinct_trans: float = 0.1  # ... or this translation
@@ -101,7 +108,8 @@ class ScenePoseConfig:
 @dataclass
 class Candidates:
     """Verified hypotheses of one object: R (H,3,3), t (H,3), features (dict of (H,)), confidence
-    (H,), renders (the crops they were judged on), source (H,) str, detection (H,) int (-1: none)."""
+    (H,), renders (the crops they were judged on), source (H,) str, detection (H,) int (-1: none),
+    and for poses without depth evidence the crop pixels they explain."""
 
     object_id: int
     R: np.ndarray
@@ -111,6 +119,7 @@ class Candidates:
     renders: HypothesisRenders
     source: np.ndarray
     detection: np.ndarray
+    claims: np.ndarray | None = None  # (H, S, S) crop pixels each pose explains (None: its depth inliers)
 
 
 RENDER_MESH_KEY = "render_mesh"
@@ -176,6 +185,7 @@ class ScenePoseEstimator(PoseEstimator):
         self.last_candidates: list[Candidates] = []  # of the last call, for calibration and debugging
         self._ppf_models: dict = {}  # object content hash -> PpfModel (lookup tables)
         self._render_meshes: dict = {}  # object content hash -> the mesh verification draws
+        self._silhouette_banks: dict = {}  # object content hash -> its SilhouetteBank
 
     @property
     def cache_key(self) -> str:
@@ -270,11 +280,12 @@ class ScenePoseEstimator(PoseEstimator):
             ppf_segs = (
                 self.segments_for(obs, det, tpl, scene_cache, cfg.ppf_segments_per_object, n_other) if wide else segs
             )
-            n_own = 0  # the own-label segments that ppf_max_segments always keeps (segments_for puts them first)
+            n_keep = 0  # the segments that ppf_max_segments always keeps: own-label ones (first), ISM-best others
             if cfg.ppf_max_segments is not None:
                 own = (det.object_ids[ppf_segs] == tpl.object_id) & (det.scores[ppf_segs] >= cfg.min_segment_score)
                 cap = cfg.segments_per_object if cfg.ppf_segments_per_object is None else cfg.ppf_segments_per_object
-                n_own = min(int(np.argmin(np.append(own, False))), cap)
+                n_keep = min(int(np.argmin(np.append(own, False))), cap)
+                n_keep = min(n_keep + cfg.ppf_keep_other_segments, len(ppf_segs))
             R, t = ppf_pose_hypotheses(
                 obs,
                 tpl,
@@ -285,7 +296,7 @@ class ScenePoseEstimator(PoseEstimator):
                 cfg.ppf_per_segment,
                 cfg.ppf_pairs_within_segment,
                 cfg.ppf_max_segments,
-                n_own,
+                n_keep,
             )
             Rs.append(R)
             ts.append(t)
@@ -388,6 +399,32 @@ class ScenePoseEstimator(PoseEstimator):
         r1, f1, conf1 = self.verify(tpl, R1, t1, frame)
         return Candidates(tpl.object_id, R1, t1, f1, conf1, r1, src, dets)
 
+    def silhouette_candidates(
+        self, obs: Observation, det: Detections, tpl: ObjectTemplates, frame: FrameEvidence
+    ) -> Candidates | None:
+        """RGB-only poses of the object's own best segments that have almost no depth."""
+        cfg = self.config
+        own = self.segments_for(obs, det, tpl, {"extent": np.zeros(len(det))}, n_other=0)
+        dark = [i for i in own if segment_depth_fraction(obs.depth, det.masks[i]) < cfg.silhouette.max_depth_fraction]
+        if not dark:
+            return None
+        key = tpl.object.content_hash()
+        if key not in self._silhouette_banks:
+            if len(self._silhouette_banks) >= 32:
+                self._silhouette_banks.pop(next(iter(self._silhouette_banks)))
+            self._silhouette_banks[key] = SilhouetteBank.build(tpl, cfg.silhouette)
+        poses = [
+            (i, silhouette_poses(det.masks[i], self._silhouette_banks[key], tpl, obs.K, cfg.silhouette)) for i in dark
+        ]
+        dets = np.concatenate([np.full(len(p[0]), i) for i, p in poses]).astype(np.int64)
+        if not len(dets):
+            return None
+        R, t = np.concatenate([p[0] for _, p in poses]), np.concatenate([p[1] for _, p in poses])
+        r = render_hypotheses(self.renderer, tpl.object, R, t, frame, cfg.verify, self._render_mesh(tpl))
+        conf, claims = verify_silhouettes(r, det.masks[dets], cfg.silhouette)
+        f = hypothesis_features(r, tpl.object.diameter, cfg.verify)
+        return Candidates(tpl.object_id, R, t, f, conf, r, np.full(len(R), "silhouette"), dets, claims)
+
     # -- the stage -------------------------------------------------------------------------------
     def __call__(
         self, obs: Observation, detections: Detections, templates: dict[int, ObjectTemplates]
@@ -400,6 +437,10 @@ class ScenePoseEstimator(PoseEstimator):
             c = self.object_candidates(obs, detections, templates[oid], frame, scene_cache, depth, K)
             if c is not None:
                 cands.append(c)
+            if "silhouette" in self.config.sources:
+                c = self.silhouette_candidates(obs, detections, templates[oid], frame)
+                if c is not None:
+                    cands.append(c)
         self.last_candidates = cands
         from .interpret import interpret_scene
 

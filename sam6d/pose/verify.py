@@ -46,6 +46,7 @@ class VerifyConfig:
     canny_high: float = 90.0
     canny_blur_px: int = 5
     hole_min_px: int = 12  # depth holes of at least this many pixels have edges (not sensor speckle)
+    border_prior_px: float = 8.0  # smooth occlusion: pseudo-count of crop pixels (see smooth_occlusion)
 
 
 @dataclass
@@ -287,7 +288,8 @@ def hypothesis_features(
 
 def smooth_occlusion(inl: np.ndarray, front: np.ndarray, zo: np.ndarray, config: VerifyConfig) -> np.ndarray:
     """(H,) fraction of the occluded crop pixels bordering an inlier (8-neighbours) whose observed
-    depth continues from one of those inliers without a jump (``depth_jump_m`` / ``_rel``).
+    depth continues from one of those inliers without a jump (``depth_jump_m`` / ``_rel``), with
+    ``border_prior_px`` added to the count of bordering pixels (a 1-pixel border is no evidence).
 
     A real occluder is a depth jump away from the visible part; an observed surface that runs on
     smoothly from the inliers into the "occluded" pixels is the surface the model is buried in.
@@ -307,8 +309,9 @@ def smooth_occlusion(inl: np.ndarray, front: np.ndarray, zo: np.ndarray, config:
             nb = front & inl_p[win]
             border |= nb
             smooth |= nb & (np.abs(zo_p[win] - zo) <= thr)
+    # a few bordering pixels say little: the ratio is shrunk towards 0 by a prior of border_prior_px
     n_border = border.sum((1, 2)).astype(np.float64)
-    return smooth.sum((1, 2)) / np.maximum(n_border, 1) if H else np.zeros(0)
+    return smooth.sum((1, 2)) / (n_border + config.border_prior_px) if H else np.zeros(0)
 
 
 def inlier_masks(r: HypothesisRenders, diameter: float, config: VerifyConfig = VerifyConfig()) -> np.ndarray:
