@@ -82,12 +82,8 @@ def collect(
         m = ds.object_model(o)
         pts = m.vertices[np.random.default_rng(0).choice(len(m.vertices), min(len(m.vertices), 1000), replace=False)]
         sps[o] = SymmetricPoints(pts, symmetry_transforms(ds.models[o]))
-    rows: dict[str, list] = {
-        k: []
-        for k in (
-            *FEATURES, "correct", "accepted", "shown", "confidence", "scene", "object", "source", "image", "absent_hit"
-        )
-    }
+    labels = ("correct", "accepted", "shown", "confidence", "scene", "object", "source", "image", "absent_hit")
+    rows: dict[str, list] = {k: [] for k in (*FEATURES, *labels)}
     times = []
     from tqdm import tqdm
 

@@ -88,10 +88,14 @@ def test_sensor_speckle_is_no_depth_edge_but_a_hole_is(tiny_scene):
     speckle[:, : depth.shape[1] // 2] = False
     depth[speckle] = 0.0  # dropout of single pixels on the right half
     depth[40:80, 40:80] = 0.0  # a dark object: one big hole on the left
+    depth[120:, :60] = 0.8  # a box in front, bottom left ...
+    depth[120:, 60:62] = 0.0  # ... with a 2-pixel dropout strip along its edge, cut in short pieces
+    depth[120::4, 60:62] = 1.0
     f = FrameEvidence.from_observation(Observation(image.rgb, depth, image.K))
     right = f.depth_edges[:, depth.shape[1] // 2 + 5 :]
     assert right.mean() < 0.01  # speckle is not an edge
     assert f.depth_edges[38:42, 50:70].all() and not f.depth_edges[60, 20]  # the hole's border is
+    assert f.depth_edges[130:230, 57:66].any(1).all()  # and so is the dropout along the occluding edge
 
 
 def test_fit_confidence_recovers_a_logistic_law():

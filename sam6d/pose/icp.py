@@ -23,11 +23,6 @@ def nearest_model_points(q: torch.Tensor, grid: ModelPointGrid) -> torch.Tensor:
     return grid.lookup(q, candidates=1 if q.shape[0] * q.shape[1] > 20_000 else None)
 
 
-def _per_hypothesis(x: torch.Tensor, H: int) -> torch.Tensor:
-    """(N, 3) shared by all hypotheses, or (H, N, 3) one set each -> (H, N, 3)."""
-    return x[None].expand(H, -1, -1) if x.dim() == 2 else x
-
-
 def skew_exp(w: torch.Tensor) -> torch.Tensor:
     """Rotation vectors (H, 3) -> rotations (H, 3, 3) (Rodrigues)."""
     theta = w.norm(dim=-1, keepdim=True).clamp_min(1e-12)

@@ -89,9 +89,6 @@ class ScenePoseConfig:
     # look-alike objects whose ISM labels are near chance (8: hard sets AR 0.289 -> 0.359 tless-like)
     # but worse where the labels are informative (0.610 -> 0.573 lmo-like, 0.413 -> 0.334 ycbv-like)
     ppf_max_segments: int | None = None
-    # with ppf_max_segments: this many of the best ISM-scored other-label segments are kept too, before
-    # the best-matching ones are added (a hedge between ISM labels and match quality)
-    ppf_keep_other_segments: int = 0
     keep_per_object: int = 8  # distinct hypotheses per object refined after the first check
     distinct_deg: float = 15.0  # ... that differ by this rotation ...
     distinct_trans: float = 0.1  # ... or this translation
@@ -280,12 +277,11 @@ class ScenePoseEstimator(PoseEstimator):
             ppf_segs = (
                 self.segments_for(obs, det, tpl, scene_cache, cfg.ppf_segments_per_object, n_other) if wide else segs
             )
-            n_keep = 0  # the segments that ppf_max_segments always keeps: own-label ones (first), ISM-best others
+            n_own = 0  # the own-label segments that ppf_max_segments always keeps (segments_for puts them first)
             if cfg.ppf_max_segments is not None:
                 own = (det.object_ids[ppf_segs] == tpl.object_id) & (det.scores[ppf_segs] >= cfg.min_segment_score)
                 cap = cfg.segments_per_object if cfg.ppf_segments_per_object is None else cfg.ppf_segments_per_object
-                n_keep = min(int(np.argmin(np.append(own, False))), cap)
-                n_keep = min(n_keep + cfg.ppf_keep_other_segments, len(ppf_segs))
+                n_own = min(int(np.argmin(np.append(own, False))), cap)
             R, t = ppf_pose_hypotheses(
                 obs,
                 tpl,
@@ -296,7 +292,7 @@ class ScenePoseEstimator(PoseEstimator):
                 cfg.ppf_per_segment,
                 cfg.ppf_pairs_within_segment,
                 cfg.ppf_max_segments,
-                n_keep,
+                n_own,
             )
             Rs.append(R)
             ts.append(t)

@@ -64,10 +64,18 @@ class FrameEvidence:
     def from_observation(cls, obs: Observation, config: VerifyConfig = VerifyConfig()) -> FrameEvidence:
         valid = obs.depth > 0
         de = depth_jump_edges(obs.depth, valid, config.depth_jump_m, config.depth_jump_rel)
-        # the border of a hole in the depth is an edge too (dark objects, shadows), but not the
-        # speckle dropout of far or grazing surfaces, which would put edges everywhere there
+        # the border of a hole in the depth is an edge too (dark objects, shadows, the dropout along
+        # occluding edges), but not the speckle dropout inside far or grazing surfaces, which would
+        # put edges everywhere there: a hole counts when it is large or lies across a depth jump
         n, labels, stats, _ = cv2.connectedComponentsWithStats((~valid).astype(np.uint8), connectivity=4)
         holes = (stats[:, cv2.CC_STAT_AREA] >= config.hole_min_px)[labels] & ~valid
+        win = np.ones((5, 5), np.uint8)
+        z = obs.depth.astype(np.float32)
+        z_hi = cv2.dilate(np.where(valid, z, 0.0).astype(np.float32), win)
+        z_lo = cv2.erode(np.where(valid, z, np.float32(1e6)).astype(np.float32), win)
+        jump = np.maximum(config.depth_jump_m, config.depth_jump_rel * z_lo)
+        across = (z_hi > 0) & (z_lo < 1e5) & (z_hi - z_lo > jump)
+        holes |= ~valid & across
         de |= valid & (cv2.dilate(holes.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
         ce = colour_edges(obs.rgb, config.canny_low, config.canny_high, config.canny_blur_px)
         k = np.ones((2 * config.edge_px + 1,) * 2, np.uint8)
