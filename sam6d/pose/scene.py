@@ -39,8 +39,8 @@ from .verify import (
     HypothesisRenders,
     VerifyConfig,
     hypothesis_features,
+    prepare_render_mesh,
     render_hypotheses,
-    render_mesh,
 )
 
 # the template-ICP source only has to land near a pose (the stage refines and verifies it), so a
@@ -119,27 +119,14 @@ class Candidates:
     claims: np.ndarray | None = None  # (H, S, S) crop pixels each pose explains (None: its depth inliers)
 
 
-RENDER_MESH_KEY = "render_mesh"
-
-
-def prepare_render_mesh(templates: ObjectTemplates, config: VerifyConfig = VerifyConfig()) -> ObjectModel:
-    """The mesh verification draws (``verify.render_mesh``), made once at onboarding and kept in
-    ``templates.extras`` (``own_mesh``: the object's own mesh is light enough)."""
-    obj = templates.object
-    if RENDER_MESH_KEY not in templates.extras:
-        light = render_mesh(obj, config)
-        entry: dict[str, np.ndarray] = (
-            {"own_mesh": np.ones(1, bool)} if light is obj else {"vertices": light.vertices, "faces": light.faces}
-        )
-        if light is not obj and light.vertex_colors is not None:
-            entry["colors"] = light.vertex_colors
-        templates.extras[RENDER_MESH_KEY] = entry
-    entry = templates.extras[RENDER_MESH_KEY]
-    if "vertices" not in entry:
-        return obj
-    return ObjectModel(
-        entry["vertices"], entry["faces"], obj.object_id, obj.label, vertex_colors=entry.get("colors"), n_points=16
-    )
+def _cached(cache: dict, tpl: ObjectTemplates, build, limit: int = 32):
+    """``cache``'s entry for the object of ``tpl`` (by mesh content), built once; the oldest goes at ``limit``."""
+    key = tpl.object.content_hash()
+    if key not in cache:
+        if len(cache) >= limit:
+            cache.pop(next(iter(cache)))
+        cache[key] = build()
+    return cache[key]
 
 
 def segment_extents(obs: Observation, det: Detections) -> np.ndarray:
@@ -315,12 +302,7 @@ class ScenePoseEstimator(PoseEstimator):
 
     # -- verification and refinement -------------------------------------------------------------
     def _render_mesh(self, tpl: ObjectTemplates) -> ObjectModel:
-        key = tpl.object.content_hash()
-        if key not in self._render_meshes:
-            if len(self._render_meshes) >= 32:
-                self._render_meshes.pop(next(iter(self._render_meshes)))
-            self._render_meshes[key] = prepare_render_mesh(tpl, self.config.verify)
-        return self._render_meshes[key]
+        return _cached(self._render_meshes, tpl, lambda: prepare_render_mesh(tpl, self.config.verify))
 
     def verify(
         self, tpl: ObjectTemplates, R: np.ndarray, t: np.ndarray, frame: FrameEvidence
@@ -404,14 +386,8 @@ class ScenePoseEstimator(PoseEstimator):
         dark = [i for i in own if segment_depth_fraction(obs.depth, det.masks[i]) < cfg.silhouette.max_depth_fraction]
         if not dark:
             return None
-        key = tpl.object.content_hash()
-        if key not in self._silhouette_banks:
-            if len(self._silhouette_banks) >= 32:
-                self._silhouette_banks.pop(next(iter(self._silhouette_banks)))
-            self._silhouette_banks[key] = SilhouetteBank.build(tpl, cfg.silhouette)
-        poses = [
-            (i, silhouette_poses(det.masks[i], self._silhouette_banks[key], tpl, obs.K, cfg.silhouette)) for i in dark
-        ]
+        bank = _cached(self._silhouette_banks, tpl, lambda: SilhouetteBank.build(tpl, cfg.silhouette))
+        poses = [(i, silhouette_poses(det.masks[i], bank, tpl, obs.K, cfg.silhouette)) for i in dark]
         dets = np.concatenate([np.full(len(p[0]), i) for i, p in poses]).astype(np.int64)
         if not len(dets):
             return None

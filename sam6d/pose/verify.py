@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from ..segmentation.depth_ops import colour_edges, depth_jump_edges
-from ..types import ObjectModel, Observation
+from ..types import ObjectModel, ObjectTemplates, Observation
 from .icp import color_agreement
 
 
@@ -45,7 +45,7 @@ class VerifyConfig:
     canny_low: float = 30.0  # observed colour edges (Canny on the blurred RGB)
     canny_high: float = 90.0
     canny_blur_px: int = 5
-    hole_min_px: int = 12  # depth holes of at least this many pixels have edges (not sensor speckle)
+    hole_min_px: int = 12  # holes this large, or lying across a depth jump, have edges (speckle has none)
     border_prior_px: float = 8.0  # smooth occlusion: pseudo-count of crop pixels (see smooth_occlusion)
 
 
@@ -220,6 +220,29 @@ def render_mesh(model: ObjectModel, config: VerifyConfig = VerifyConfig(), max_f
     if len(f) == 0:
         return model
     return ObjectModel(v, f, object_id=model.object_id, label=model.label, vertex_colors=c, n_points=16)
+
+
+RENDER_MESH_KEY = "render_mesh"
+
+
+def prepare_render_mesh(templates: ObjectTemplates, config: VerifyConfig = VerifyConfig()) -> ObjectModel:
+    """The mesh verification draws (``verify.render_mesh``), made once at onboarding and kept in
+    ``templates.extras`` (``own_mesh``: the object's own mesh is light enough)."""
+    obj = templates.object
+    if RENDER_MESH_KEY not in templates.extras:
+        light = render_mesh(obj, config)
+        entry: dict[str, np.ndarray] = (
+            {"own_mesh": np.ones(1, bool)} if light is obj else {"vertices": light.vertices, "faces": light.faces}
+        )
+        if light is not obj and light.vertex_colors is not None:
+            entry["colors"] = light.vertex_colors
+        templates.extras[RENDER_MESH_KEY] = entry
+    entry = templates.extras[RENDER_MESH_KEY]
+    if "vertices" not in entry:
+        return obj
+    return ObjectModel(
+        entry["vertices"], entry["faces"], obj.object_id, obj.label, vertex_colors=entry.get("colors"), n_points=16
+    )
 
 
 def depth_tolerance(z: np.ndarray, diameter: float, config: VerifyConfig) -> np.ndarray:
