@@ -26,7 +26,7 @@ class SilhouetteConfig:
     max_depth_fraction: float = 0.3  # segments with less valid depth than this get RGB-only poses
     in_plane_steps: int = 16  # in-plane turns of each template mask
     side_px: int = 40  # masks are compared at this size, normalised by their bounding box
-    hypotheses: int = 4  # best distinct matches per segment
+    hypotheses: int = 4  # best matches (view and turn) per segment
     confidence: float = 0.4  # confidence = this x silhouette IoU of the render
 
 
@@ -116,12 +116,9 @@ def silhouette_poses(
     iou = inter / np.maximum(union, 1)
     K = np.asarray(K, np.float64)
     f = 0.5 * (K[0, 0] + K[1, 1])
-    Rs, ts, scores, used = [], [], [], set()
-    for m in np.argsort(-iou, kind="stable"):
-        key = (int(bank.view[m]), round(float(bank.turn[m]), 3))
-        if key in used:
-            continue
-        used.add(key)
+    Rs, ts = [], []
+    best = np.argsort(-iou, kind="stable")[: config.hypotheses]
+    for m in best:
         scale = side / bank.side[m]  # observed px per template px
         z = bank.depth[m] * (f / bank.focal) / scale
         u, v = box_centre + bank.offset[m] * scale
@@ -131,10 +128,7 @@ def silhouette_poses(
         R = _ray_alignment(c_cam) @ Rz @ bank.rotation[m]
         Rs.append(R)
         ts.append(c_cam - R @ tpl.object.center)
-        scores.append(float(iou[m]))
-        if len(Rs) == config.hypotheses:
-            break
-    return np.stack(Rs), np.stack(ts), np.asarray(scores)
+    return np.stack(Rs), np.stack(ts), iou[best].astype(np.float64)
 
 
 def _ray_alignment(p: np.ndarray) -> np.ndarray:
