@@ -52,12 +52,7 @@ def normal_equations(
         f64(obs),
         np.ascontiguousarray(obs_index, np.int64),
         f64(centre),
-        f64(grid.points.numpy()),
-        f64(grid.normals.numpy()),
-        np.ascontiguousarray(grid.index.numpy()),
-        f64(grid.origin.numpy()),
-        float(grid.cell),
-        int(min(candidates, grid.index.shape[-1])),
+        *_grid_arrays(grid, candidates, with_colors=False),
         float(trim),
         float(huber),
     )
@@ -91,18 +86,28 @@ def fitness_terms(
         f64(obs),
         f64(obs_rgb),
         np.ascontiguousarray(obs_index, np.int64),
-        f64(grid.points.numpy()),
-        f64(grid.normals.numpy()),
-        f64(grid.colors.numpy()),
-        np.ascontiguousarray(grid.index.numpy()),
-        f64(grid.origin.numpy()),
-        float(grid.cell),
-        int(min(candidates, grid.index.shape[-1])),
+        *_grid_arrays(grid, candidates, with_colors=True),
         float(inlier_m),
         int(surface_step),
         np.ascontiguousarray(depth, np.float32),
         f64(K),
         float(margin_m),
+    )
+
+
+def _grid_arrays(grid, candidates: int, with_colors: bool) -> tuple:
+    """A ``ModelPointGrid`` as the kernels take it: points, normals, (colours,) float64, the cell
+    index, origin, cell size, and the number of each cell's candidates to try."""
+    f64 = lambda a: np.ascontiguousarray(a.numpy(), np.float64)  # noqa: E731
+    colours = (f64(grid.colors),) if with_colors else ()
+    return (
+        f64(grid.points),
+        f64(grid.normals),
+        *colours,
+        np.ascontiguousarray(grid.index.numpy()),
+        f64(grid.origin),
+        float(grid.cell),
+        int(min(candidates, grid.index.shape[-1])),
     )
 
 

@@ -214,13 +214,15 @@ class ScenePoseEstimator(PoseEstimator):
         cfg = self.config
         n_own = cfg.segments_per_object if n_own is None else n_own
         n_other = cfg.other_segments_per_object if n_other is None else n_other
+        order = np.argsort(-det.scores, kind="stable")
+        own = [i for i in order if det.object_ids[i] == tpl.object_id and det.scores[i] >= cfg.min_segment_score]
+        own = own[:n_own]
+        if n_other <= 0:
+            return np.array(own, np.int64)
         if "extent" not in cache:
             cache["extent"] = segment_extents(obs, det)
         ext = cache["extent"]
         d = tpl.object.diameter
-        order = np.argsort(-det.scores, kind="stable")
-        own = [i for i in order if det.object_ids[i] == tpl.object_id and det.scores[i] >= cfg.min_segment_score]
-        own = own[:n_own]
         fits = [i for i in order if i not in own and 0.2 * d <= ext[i] <= 1.15 * d]
         return np.array(own + fits[:n_other], np.int64)
 
@@ -382,7 +384,7 @@ class ScenePoseEstimator(PoseEstimator):
     ) -> Candidates | None:
         """RGB-only poses of the object's own best segments that have almost no depth."""
         cfg = self.config
-        own = self.segments_for(obs, det, tpl, {"extent": np.zeros(len(det))}, n_other=0)
+        own = self.segments_for(obs, det, tpl, {}, n_other=0)
         dark = [i for i in own if segment_depth_fraction(obs.depth, det.masks[i]) < cfg.silhouette.max_depth_fraction]
         if not dark:
             return None
