@@ -248,3 +248,37 @@ def test_template_descriptors_move_to_the_query_device_once(g):
     moved = _object_tensors([tmpl], meta)[0]
     assert moved.global_.is_meta and moved.patches.is_meta and moved.patch_valid.is_meta
     assert tmpl.descriptors is moved and _object_tensors([tmpl], meta)[0] is moved  # kept for later frames
+
+
+def _described(object_id: int, glob: torch.Tensor) -> ObjectTemplates:
+    V = glob.shape[0]
+    obj = ObjectModel(np.eye(4)[:, :3] * 0.05, np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]), object_id=object_id)
+    z = np.zeros((V, 4, 4), np.float32)
+    return ObjectTemplates(
+        obj,
+        np.repeat(np.eye(3, dtype=np.float32)[None], V, 0),
+        np.zeros((V, 3), np.float32),
+        np.eye(3),
+        z[..., None].repeat(3, -1).astype(np.uint8),
+        z > 0,
+        z[..., None].repeat(3, -1),
+        z,
+        np.zeros((V, 4), np.float32),
+        descriptors=Descriptors(glob, torch.zeros(V, 4, 2), torch.zeros(V, 4, dtype=torch.bool)),
+    )
+
+
+def test_label_margins_tell_look_alikes_from_distinct_objects():
+    from sam6d.matching.ism import label_margins
+
+    a = torch.linspace(0, 1.5, 12)
+    circle = torch.stack([torch.cos(a), torch.sin(a), torch.zeros(12), torch.zeros(12)], 1)  # views 0.136 rad apart
+    twin = torch.stack([torch.cos(a + 0.02), torch.sin(a + 0.02), torch.zeros(12), torch.zeros(12)], 1)
+    other = circle[:, [2, 3, 0, 1]]  # orthogonal to both: cosine 0
+    m = label_margins([_described(1, circle), _described(2, twin), _described(3, other)])
+    # a twin view is nearer than an object's own other views: margin <= 0 for both look-alikes
+    assert m[1] < 0.0 and m[2] < 0.0
+    # the distinct object: its own top-5 mean (neighbours at 1-3 steps) minus 0
+    own = torch.topk(other @ other.T - 2 * torch.eye(12), 5, 1).values.mean(1).mean()
+    assert m[3] == pytest.approx(float(own), abs=1e-5) and m[3] > 0.9
+    assert label_margins([_described(1, circle)]) == {1: float("inf")}

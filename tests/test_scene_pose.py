@@ -178,3 +178,45 @@ def test_object_without_depth_is_posed_from_its_silhouette_under_the_threshold(t
     best = mine[np.argmax(every.scores[mine])]
     assert float(rotation_angle_deg(every.R[best], toolbox.R)) < 20
     assert np.linalg.norm(every.t[best] - toolbox.t) < 0.03  # m
+
+
+def test_look_alike_objects_have_ppf_vote_in_more_segments(tiny_scene, tiny_templates, monkeypatch):
+    """An object whose ISM label is near chance (label margin under ``lookalike_margin``) has PPF
+    vote in more other-label segments and verify more clusters; a distinct one does not."""
+    from dataclasses import replace
+
+    import sam6d.pose.ppf_source as ppf_source
+    from sam6d import SAM6D
+    from sam6d.pose.builtin import frame_tensors
+
+    objects, image = tiny_scene
+    model = SAM6D.from_preset("builtin-scene")
+    templates = [model.onboard(o) for o in objects]
+    obs = Observation(image.rgb, image.depth, image.K)
+    det = model.run(obs, templates).detections
+    est = model.pose_estimator
+    est.config = replace(
+        est.config,
+        sources=("ppf",),
+        ppf_other_segments_per_object=0,
+        ppf_hypotheses=3,
+        lookalike_ppf_other_segments=5,
+        lookalike_ppf_hypotheses=7,
+    )
+    calls = []
+
+    def record(obs, tpl, cache, n, segments, *args):
+        calls.append((n, len(segments)))
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+
+    monkeypatch.setattr(ppf_source, "ppf_pose_hypotheses", record)
+    depth, K = frame_tensors(obs, est.device)
+    tpl = templates[0]
+    for margin in (1.0, 0.0):
+        est.hypotheses(obs, det, tpl, {"label_margins": {tpl.object_id: margin}}, depth, K)
+    n_own = est.config.ppf_segments_per_object
+    narrow, wide = (len(est.segments_for(obs, det, tpl, {}, n_own, k)) for k in (0, 5))
+    assert wide > narrow  # the tiny scene has other segments that fit the object
+    assert calls == [(3, narrow), (7, wide)]
+    # the real margins of the tiny scene's distinct objects leave them out of it
+    assert min(est.label_margins({t.object_id: t for t in templates}).values()) > est.config.lookalike_margin

@@ -34,6 +34,7 @@ __all__ = [
     "final_scores",
     "nms_per_object",
     "score_proposals",
+    "label_margins",
 ]
 
 
@@ -369,3 +370,27 @@ def score_proposals(
         best_template=best[keep].cpu().numpy().astype(np.int64),
         proposal_index=pidx.astype(np.int64),
     )
+
+
+def label_margins(templates: list[ObjectTemplates], top_k: int = 5) -> dict[int, float]:
+    """How well the semantic score tells each object from the others: object id -> the smallest,
+    over the other objects B, of the mean over the object's template views of (its top-k cosine to
+    its own other views - its top-k cosine to B's views). Near 0: the ISM label of a proposal of
+    this object is close to chance among its look-alikes (T-LESS parts with the hand-crafted
+    descriptor: 0.000-0.011; LM-O / YCB-V objects: 0.09-0.44). inf for a lone object or without
+    descriptors."""
+    glob = {
+        t.object_id: F.normalize(t.descriptors.global_.float(), dim=-1)
+        for t in templates
+        if t.descriptors is not None and len(t.descriptors) > top_k
+    }
+    out = {t.object_id: float("inf") for t in templates}
+    for a, ga in glob.items():
+        own = ga @ ga.T
+        own.fill_diagonal_(-1.0)  # a view is not its own neighbour
+        self_score = aggregate_top_k(own, top_k)
+        for b, gb in glob.items():
+            if b != a and gb.shape[1:] == ga.shape[1:]:
+                cross = aggregate_top_k(ga @ gb.to(ga.device).T, top_k)
+                out[a] = min(out[a], float((self_score - cross).mean()))
+    return out

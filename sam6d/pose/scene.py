@@ -89,6 +89,13 @@ class ScenePoseConfig:
     # look-alike objects whose ISM labels are near chance (8: hard sets AR 0.289 -> 0.359 tless-like)
     # but worse where the labels are informative (0.610 -> 0.573 lmo-like, 0.413 -> 0.334 ycbv-like)
     ppf_max_segments: int | None = None
+    # an object whose ISM label is near chance among look-alikes (matching.ism.label_margins under
+    # lookalike_margin: T-LESS-like parts with the hand-crafted descriptor, 0.004-0.014, while LM-O /
+    # YCB-V-like objects are 0.09+) has PPF vote in this many other-label segments and verifies this
+    # many clusters instead (tless-like AR 0.387 -> 0.484; lmo / ycbv-like objects are not affected)
+    lookalike_margin: float = 0.05
+    lookalike_ppf_other_segments: int = 24
+    lookalike_ppf_hypotheses: int = 40
     keep_per_object: int = 8  # distinct hypotheses per object refined after the first check
     distinct_deg: float = 15.0  # ... that differ by this rotation ...
     distinct_trans: float = 0.1  # ... or this translation
@@ -170,6 +177,7 @@ class ScenePoseEstimator(PoseEstimator):
         self._ppf_models: dict = {}  # object content hash -> PpfModel (lookup tables)
         self._render_meshes: dict = {}  # object content hash -> the mesh verification draws
         self._silhouette_banks: dict = {}  # object content hash -> its SilhouetteBank
+        self._label_margins: dict = {}  # the objects' (id, hash, descriptor) -> their label margins
 
     @property
     def cache_key(self) -> str:
@@ -261,8 +269,11 @@ class ScenePoseEstimator(PoseEstimator):
         if "ppf" in cfg.sources:
             from .ppf_source import ppf_pose_hypotheses
 
-            wide = cfg.ppf_segments_per_object is not None or cfg.ppf_other_segments_per_object is not None
-            n_other = cfg.ppf_other_segments_per_object if cfg.ppf_max_segments is None else len(det)
+            lookalike = scene_cache.get("label_margins", {}).get(tpl.object_id, np.inf) < cfg.lookalike_margin
+            n_other = cfg.lookalike_ppf_other_segments if lookalike else cfg.ppf_other_segments_per_object
+            n_hypotheses = cfg.lookalike_ppf_hypotheses if lookalike else cfg.ppf_hypotheses
+            wide = cfg.ppf_segments_per_object is not None or n_other is not None
+            n_other = n_other if cfg.ppf_max_segments is None else len(det)
             ppf_segs = (
                 self.segments_for(obs, det, tpl, scene_cache, cfg.ppf_segments_per_object, n_other) if wide else segs
             )
@@ -275,7 +286,7 @@ class ScenePoseEstimator(PoseEstimator):
                 obs,
                 tpl,
                 scene_cache,
-                cfg.ppf_hypotheses,
+                n_hypotheses,
                 det.select(ppf_segs),
                 cfg.ppf,
                 cfg.ppf_per_segment,
@@ -399,13 +410,24 @@ class ScenePoseEstimator(PoseEstimator):
         f = hypothesis_features(r, tpl.object.diameter, cfg.verify)
         return Candidates(tpl.object_id, R, t, f, conf, r, np.full(len(R), "silhouette"), dets, claims)
 
+    def label_margins(self, templates: dict[int, ObjectTemplates]) -> dict[int, float]:
+        """matching.ism.label_margins of this set of objects (computed once per set)."""
+        from ..matching.ism import label_margins
+
+        key = tuple(sorted((oid, t.object.content_hash(), t.descriptor_name) for oid, t in templates.items()))
+        if key not in self._label_margins:
+            if len(self._label_margins) >= 8:
+                self._label_margins.pop(next(iter(self._label_margins)))
+            self._label_margins[key] = label_margins([templates[o] for o in sorted(templates)])
+        return self._label_margins[key]
+
     # -- the stage -------------------------------------------------------------------------------
     def __call__(
         self, obs: Observation, detections: Detections, templates: dict[int, ObjectTemplates]
     ) -> PoseEstimates:
         frame = FrameEvidence.from_observation(obs, self.config.verify)
         depth, K = frame_tensors(obs, self.device)
-        scene_cache: dict = {"ppf_models": self._ppf_models}
+        scene_cache: dict = {"ppf_models": self._ppf_models, "label_margins": self.label_margins(templates)}
         cands = []
         for oid in sorted(templates):
             c = self.object_candidates(obs, detections, templates[oid], frame, scene_cache, depth, K)
