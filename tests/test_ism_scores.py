@@ -252,7 +252,8 @@ def test_template_descriptors_move_to_the_query_device_once(g):
 
 def _described(object_id: int, glob: torch.Tensor) -> ObjectTemplates:
     V = glob.shape[0]
-    obj = ObjectModel(np.eye(4)[:, :3] * 0.05, np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]), object_id=object_id)
+    faces = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+    obj = ObjectModel(np.eye(4)[:, :3] * 0.05, faces, object_id=object_id)
     z = np.zeros((V, 4, 4), np.float32)
     return ObjectTemplates(
         obj,
