@@ -103,8 +103,12 @@ def _object(points: np.ndarray, object_id: int) -> ObjectModel:
 
 
 def _templates(g, obj: ObjectModel, glob, patches, valid) -> ObjectTemplates:
+    return _described_views(obj, g["template_poses"][:, :3, :3].numpy()[: glob.shape[0]], glob, patches, valid)
+
+
+def _described_views(obj: ObjectModel, R, glob, patches, valid) -> ObjectTemplates:
+    """Templates of ``obj`` with rotations R (V, 3, 3) and the given descriptors, empty images."""
     V = glob.shape[0]
-    R = g["template_poses"][:, :3, :3].numpy()[:V]
     z = np.zeros((V, 4, 4), np.float32)
     return ObjectTemplates(
         obj,
@@ -254,19 +258,8 @@ def _described(object_id: int, glob: torch.Tensor) -> ObjectTemplates:
     V = glob.shape[0]
     faces = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
     obj = ObjectModel(np.eye(4)[:, :3] * 0.05, faces, object_id=object_id)
-    z = np.zeros((V, 4, 4), np.float32)
-    return ObjectTemplates(
-        obj,
-        np.repeat(np.eye(3, dtype=np.float32)[None], V, 0),
-        np.zeros((V, 3), np.float32),
-        np.eye(3),
-        z[..., None].repeat(3, -1).astype(np.uint8),
-        z > 0,
-        z[..., None].repeat(3, -1),
-        z,
-        np.zeros((V, 4), np.float32),
-        descriptors=Descriptors(glob, torch.zeros(V, 4, 2), torch.zeros(V, 4, dtype=torch.bool)),
-    )
+    R = np.repeat(np.eye(3, dtype=np.float32)[None], V, 0)
+    return _described_views(obj, R, glob, torch.zeros(V, 4, 2), torch.zeros(V, 4, dtype=torch.bool))
 
 
 def test_label_margins_tell_look_alikes_from_distinct_objects():
