@@ -376,8 +376,8 @@ def label_margins(templates: list[ObjectTemplates], top_k: int = 5) -> dict[int,
     """How well the semantic score tells each object from the others: object id -> the smallest,
     over the other objects B, of the mean over the object's template views of (its top-k cosine to
     its own other views - its top-k cosine to B's views). Near 0: the ISM label of a proposal of
-    this object is close to chance among its look-alikes (T-LESS parts with the hand-crafted
-    descriptor: 0.000-0.011; LM-O / YCB-V objects: 0.09-0.44). inf for a lone object or without
+    this object is close to chance among its look-alikes (T-LESS-like parts with the hand-crafted
+    descriptor: 0.004-0.014; LM-O / YCB-V-like objects: 0.087-0.445). inf for a lone object or without
     descriptors."""
     glob = {
         t.object_id: F.normalize(t.descriptors.global_.float(), dim=-1)

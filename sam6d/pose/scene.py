@@ -92,7 +92,7 @@ class ScenePoseConfig:
     # an object whose ISM label is near chance among look-alikes (matching.ism.label_margins under
     # lookalike_margin: T-LESS-like parts with the hand-crafted descriptor, 0.004-0.014, while LM-O /
     # YCB-V-like objects are 0.09+) has PPF vote in this many other-label segments and verifies this
-    # many clusters instead (tless-like AR 0.387 -> 0.484; lmo / ycbv-like objects are not affected)
+    # many clusters instead (tless-like AR 0.387 -> 0.483; lmo / ycbv-like objects are not affected)
     lookalike_margin: float = 0.05
     lookalike_ppf_other_segments: int = 24
     lookalike_ppf_hypotheses: int = 40
