@@ -19,6 +19,7 @@ import torch
 from ..geometry.camera import backproject_pixels
 from ..stages import PoseEstimator, StageContext, register_pose_estimator
 from ..types import Detections, ObjectModel, ObjectTemplates, Observation, PoseEstimates
+from .axis_sweep import prepare_axis, sweep_angles, turned_poses
 from .builtin import BuiltinPoseEstimator, diverse_top, frame_tensors, prepare_pose_grid
 from .confidence import DEFAULT_CONFIDENCE, ConfidenceModel
 from .icp import icp_point_to_plane
@@ -108,6 +109,8 @@ class ScenePoseEstimator(PoseEstimator):
         """Per-object work done once at onboarding (stored in ``templates.extras``, cached)."""
         prepare_pose_grid(templates, self.config.segments)
         prepare_render_mesh(templates, self.config.verify)
+        if self.config.axis_sweep is not None:
+            prepare_axis(templates)
         if "ppf" in self.config.sources:
             from .ppf_source import prepare_ppf
 
@@ -297,6 +300,23 @@ class ScenePoseEstimator(PoseEstimator):
         r1, f1, conf1 = self.verify(tpl, R1, t1, frame)
         return Candidates(tpl.object_id, R1, t1, f1, conf1, r1, src, dets)
 
+    def turned_candidates(self, tpl: ObjectTemplates, best: Candidates, frame: FrameEvidence) -> Candidates | None:
+        """The object's best poses turned about its near-symmetry axis (axis_sweep.py), the best
+        turns of each refined and checked again; None for an object without one."""
+        sc = self.config.axis_sweep
+        angles = sweep_angles(prepare_axis(tpl), sc)
+        if not len(angles) or not len(best.R):
+            return None
+        bases = np.argsort(-best.confidence, kind="stable")[: sc.bases]
+        R, t = turned_poses(best.R[bases], best.t[bases], prepare_axis(tpl), angles)
+        r, _, conf = self.verify(tpl, R, t, frame)
+        n = len(angles)
+        pick = np.concatenate([b * n + np.argsort(-conf[b * n : (b + 1) * n], kind="stable")[: sc.keep] for b in range(len(bases))])
+        R1, t1 = self.refine(tpl, R[pick], t[pick], r.select(pick), frame)
+        r1, f1, conf1 = self.verify(tpl, R1, t1, frame)
+        dets = best.detection[bases][pick // n]
+        return Candidates(tpl.object_id, R1, t1, f1, conf1, r1, np.full(len(R1), "turn"), dets)
+
     def silhouette_candidates(
         self, obs: Observation, det: Detections, tpl: ObjectTemplates, frame: FrameEvidence
     ) -> Candidates | None:
@@ -340,6 +360,10 @@ class ScenePoseEstimator(PoseEstimator):
             c = self.object_candidates(obs, detections, templates[oid], frame, scene_cache, depth, K)
             if c is not None:
                 cands.append(c)
+                if self.config.axis_sweep is not None:
+                    turned = self.turned_candidates(templates[oid], c, frame)
+                    if turned is not None:
+                        cands.append(turned)
             if "silhouette" in self.config.sources:
                 c = self.silhouette_candidates(obs, detections, templates[oid], frame)
                 if c is not None:

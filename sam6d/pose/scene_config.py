@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .axis_sweep import AxisSweepConfig
 from .builtin import BuiltinPoseConfig, PyramidStage
 from .icp import IcpSchedule
 from .ppf import PpfConfig
@@ -67,6 +68,9 @@ class ScenePoseConfig:
     lookalike_margin: float = 0.05
     lookalike_ppf_other_segments: int = 24
     lookalike_ppf_hypotheses: int = 40
+    # the best poses of an object with a near-symmetry axis (a mug's body) turned about it and verified
+    # again (None: off), see axis_sweep.py
+    axis_sweep: AxisSweepConfig | None = AxisSweepConfig()
     keep_per_object: int = 8  # distinct hypotheses per object refined after the first check
     distinct_deg: float = 15.0  # ... that differ by this rotation ...
     distinct_trans: float = 0.1  # ... or this translation

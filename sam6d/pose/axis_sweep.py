@@ -1,0 +1,78 @@
+"""Turns of a pose about the object's near-symmetry axis, as more hypotheses for verification.
+
+A mug seen with its handle half hidden fits the depth almost as well turned 20-40 deg about its
+body axis, and ICP does not turn it back: the body gives no torque about the axis. So the best
+poses of such an object are turned about that axis in steps and verified again. An object with a
+discrete near-symmetry (a box that is almost the same flipped 180 deg about one axis) gets only
+those turns. The axis is fitted once at onboarding (``geometry.revolution``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry.revolution import RevolutionAxis, fit_revolution_axis
+from ..types import ObjectTemplates
+
+AXIS_KEY = "revolution_axis"
+
+
+@dataclass(frozen=True)
+class AxisSweepConfig:
+    """Which objects are swept and how (invariance: the fraction of the surface a turn keeps)."""
+
+    full_turn_min: float = 0.65  # every measured turn keeps this much: a body of revolution, swept all round
+    full_turn_max: float = 0.97  # ... but not this much everywhere: fully symmetric, turning is pointless
+    step_deg: float = 20.0  # the all-round sweep's step
+    discrete_min: float = 0.7  # otherwise a single turn that keeps this much is tried (and its inverse)
+    bases: int = 2  # the best distinct poses of the object that are turned
+    keep: int = 2  # the best turned poses of each base that are refined and kept
+
+
+def prepare_axis(templates: ObjectTemplates) -> RevolutionAxis:
+    """The object's near-symmetry axis, fitted once and stored in ``templates.extras``."""
+    if AXIS_KEY in templates.extras:
+        e = templates.extras[AXIS_KEY]
+        return RevolutionAxis(
+            np.asarray(e["point"], np.float64),
+            np.asarray(e["direction"], np.float64),
+            tuple(float(a) for a in np.asarray(e["angles_deg"])),
+            np.asarray(e["invariance"], np.float64),
+        )
+    obj = templates.object
+    axis = fit_revolution_axis(obj.vertices, obj.faces, obj.diameter)
+    templates.extras[AXIS_KEY] = {
+        "point": axis.point,
+        "direction": axis.direction,
+        "angles_deg": np.asarray(axis.angles_deg),
+        "invariance": axis.invariance,
+    }
+    return axis
+
+
+def sweep_angles(axis: RevolutionAxis, config: AxisSweepConfig = AxisSweepConfig()) -> np.ndarray:
+    """(A,) turns (rad) worth trying for this object, none when it has no near-symmetry."""
+    inv = axis.invariance
+    if inv.min() >= config.full_turn_max:
+        return np.zeros(0)
+    if inv.min() >= config.full_turn_min:
+        deg = np.arange(config.step_deg, 360.0 - 1e-6, config.step_deg)
+        return np.radians(deg)
+    deg = [a for a, v in zip(axis.angles_deg, inv) if v >= config.discrete_min]
+    deg = sorted({a for a in deg} | {360.0 - a for a in deg if a < 180.0})
+    return np.radians(np.asarray(deg, np.float64))
+
+
+def turned_poses(
+    R: np.ndarray, t: np.ndarray, axis: RevolutionAxis, angles: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every pose (R (B,3,3), t (B,3) m, model -> camera) turned by every angle about the object's
+    axis: (B*A, 3, 3), (B*A, 3), base-major."""
+    turns = [axis.turn(a) for a in angles]
+    Rt = np.stack([q for q, _ in turns])  # (A, 3, 3)
+    tt = np.stack([s for _, s in turns])  # (A, 3)
+    R_out = np.einsum("bij,ajk->baik", R, Rt).reshape(-1, 3, 3)
+    t_out = (np.einsum("bij,aj->bai", R, tt) + t[:, None, :]).reshape(-1, 3)
+    return R_out, t_out
