@@ -54,7 +54,7 @@ def fit_revolution_axis(
     vertices: np.ndarray,
     faces: np.ndarray,
     diameter: float,
-    samples: int = 4000,
+    samples: int = 2000,
     keep: float = 0.7,
     iterations: int = 6,
     tolerance: float = 0.02,
@@ -65,7 +65,7 @@ def fit_revolution_axis(
 
     Fits the axis on the ``keep`` fraction of surface samples that agree with it best (refitted
     ``iterations`` times), then measures ``invariance``: the fraction of samples within
-    ``tolerance`` x diameter of the surface after each turn. A plane or a sphere has no single
+    ``tolerance`` x diameter of the surface after each turn (point to plane). A plane or a sphere has no single
     axis; the fit then returns one of many, and the invariance says how much it means."""
     from scipy.optimize import minimize
     from scipy.spatial import cKDTree
@@ -79,7 +79,11 @@ def fit_revolution_axis(
         w = (res <= np.quantile(res, keep)).astype(np.float64)
     a = a / np.linalg.norm(a)
     c = np.cross(a, m)  # the axis point nearest the centroid (m = c x a, c . a = 0), unit scale
-    tree = cKDTree(p)
+    # the turned samples are compared with a denser sampling of the surface, point to plane, so the
+    # measure does not depend on how far apart the samples are
+    ref, ref_n = sample_surface(vertices, faces, 4 * samples, seed=seed + 1)
+    ref = (ref - centre) / diameter
+    tree = cKDTree(ref)
     tol = tolerance
     e1 = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
     e1 /= np.linalg.norm(e1)
@@ -93,7 +97,10 @@ def fit_revolution_axis(
         out = []
         for ang in angles:
             R = rotation_about_axis(direction, np.radians(ang))
-            dist = tree.query((p - point) @ R.T + point)[0]
+            moved = (p - point) @ R.T + point
+            gap, j = tree.query(moved)
+            off = np.abs(np.einsum("ij,ij->i", moved - ref[j], ref_n[j]))
+            dist = np.where(gap <= 3 * tol, off, np.inf)
             out.append(np.exp(-((dist / tol) ** 2)).mean() if soft else (dist <= tol).mean())
         return np.array(out)
 

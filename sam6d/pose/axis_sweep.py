@@ -23,12 +23,20 @@ AXIS_KEY = "revolution_axis"
 class AxisSweepConfig:
     """Which objects are swept and how (invariance: the fraction of the surface a turn keeps)."""
 
-    full_turn_min: float = 0.65  # every measured turn keeps this much: a body of revolution, swept all round
-    full_turn_max: float = 0.97  # ... but not this much everywhere: fully symmetric, turning is pointless
+    # every measured turn keeps this much: a body of revolution, swept all round (mugs 0.88-0.94, a
+    # cylinder part with a flange 0.91; other objects of the hard sets keep at most 0.72 after 30 deg)
+    full_turn_min: float = 0.8
     step_deg: float = 20.0  # the all-round sweep's step
-    discrete_min: float = 0.7  # otherwise a single turn that keeps this much is tried (and its inverse)
-    bases: int = 2  # the best distinct poses of the object that are turned
+    near_turn_min: float = 0.8  # otherwise each turn that keeps this much is tried (and its inverse) ...
+    exact_turn: float = 0.99  # ... unless it keeps this much: a true symmetry, the same pose either way
+    bases: int = 3  # the best distinct poses of the object that are turned
     keep: int = 2  # the best turned poses of each base that are refined and kept
+    fine_deg: float = 7.0  # ... each after trying it this much either side
+    # turns of one pose are ranked by this verification feature ("": by confidence). The depth
+    # agreement alone peaks more sharply at the true turn of a mug in view, but ranking by it was
+    # worse on the lmo-like set (AR 0.664 against 0.683)
+    rank_by: str = ""
+    fine_rank_by: str = "agree"  # ... and a turn against its fine turns by this one
 
 
 def prepare_axis(templates: ObjectTemplates) -> RevolutionAxis:
@@ -55,12 +63,12 @@ def prepare_axis(templates: ObjectTemplates) -> RevolutionAxis:
 def sweep_angles(axis: RevolutionAxis, config: AxisSweepConfig = AxisSweepConfig()) -> np.ndarray:
     """(A,) turns (rad) worth trying for this object, none when it has no near-symmetry."""
     inv = axis.invariance
-    if inv.min() >= config.full_turn_max:
+    if inv.min() >= config.exact_turn:
         return np.zeros(0)
     if inv.min() >= config.full_turn_min:
         deg = np.arange(config.step_deg, 360.0 - 1e-6, config.step_deg)
         return np.radians(deg)
-    deg = [a for a, v in zip(axis.angles_deg, inv) if v >= config.discrete_min]
+    deg = [a for a, v in zip(axis.angles_deg, inv) if config.near_turn_min <= v < config.exact_turn]
     deg = sorted({a for a in deg} | {360.0 - a for a in deg if a < 180.0})
     return np.radians(np.asarray(deg, np.float64))
 

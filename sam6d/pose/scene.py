@@ -304,15 +304,31 @@ class ScenePoseEstimator(PoseEstimator):
         """The object's best poses turned about its near-symmetry axis (axis_sweep.py), the best
         turns of each refined and checked again; None for an object without one."""
         sc = self.config.axis_sweep
-        angles = sweep_angles(prepare_axis(tpl), sc)
+        axis = prepare_axis(tpl)
+        angles = sweep_angles(axis, sc)
         if not len(angles) or not len(best.R):
             return None
         bases = np.argsort(-best.confidence, kind="stable")[: sc.bases]
-        R, t = turned_poses(best.R[bases], best.t[bases], prepare_axis(tpl), angles)
-        r, _, conf = self.verify(tpl, R, t, frame)
+        R, t = turned_poses(best.R[bases], best.t[bases], axis, angles)
+        r, f, conf = self.verify(tpl, R, t, frame)
+        rank = f[sc.rank_by] if sc.rank_by else conf
         n = len(angles)
-        pick = np.concatenate([b * n + np.argsort(-conf[b * n : (b + 1) * n], kind="stable")[: sc.keep] for b in range(len(bases))])
-        R1, t1 = self.refine(tpl, R[pick], t[pick], r.select(pick), frame)
+        pick = np.concatenate(
+            [b * n + np.argsort(-rank[b * n : (b + 1) * n], kind="stable")[: sc.keep] for b in range(len(bases))]
+        )
+        # ICP does not turn a body of revolution, so each picked turn is also tried fine_deg either side
+        fine = np.radians([-sc.fine_deg, sc.fine_deg])
+        Rf, tf = zip(*(turned_poses(R[k][None], t[k][None], axis, fine) for k in pick))
+        Rf, tf = np.concatenate(Rf), np.concatenate(tf)
+        rf, ff, conf_f = self.verify(tpl, Rf, tf, frame)
+        R_all, t_all = np.concatenate([R[pick], Rf]), np.concatenate([t[pick], tf])
+        r_all = r.select(pick).concat(rf)
+        fine_rank = f[sc.fine_rank_by][pick] if sc.fine_rank_by else conf[pick]
+        rank_all = np.concatenate([fine_rank, ff[sc.fine_rank_by] if sc.fine_rank_by else conf_f])
+        m = len(pick)
+        choice = np.stack([np.arange(m), m + 2 * np.arange(m), m + 2 * np.arange(m) + 1])  # (3, m)
+        choice = choice[np.argmax(rank_all[choice], axis=0), np.arange(m)]
+        R1, t1 = self.refine(tpl, R_all[choice], t_all[choice], r_all.select(choice), frame)
         r1, f1, conf1 = self.verify(tpl, R1, t1, frame)
         dets = best.detection[bases][pick // n]
         return Candidates(tpl.object_id, R1, t1, f1, conf1, r1, np.full(len(R1), "turn"), dets)

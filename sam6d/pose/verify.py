@@ -124,6 +124,12 @@ class HypothesisRenders:
         idx = np.asarray(idx, dtype=np.int64)
         return HypothesisRenders(*(getattr(self, f)[idx] for f in self.__dataclass_fields__))
 
+    def concat(self, other: HypothesisRenders) -> HypothesisRenders:
+        """These hypotheses followed by ``other``'s (the same crop side)."""
+        return HypothesisRenders(
+            *(np.concatenate([getattr(self, f), getattr(other, f)]) for f in self.__dataclass_fields__)
+        )
+
     def sample(self, h: int, image: np.ndarray) -> np.ndarray:
         """A full-image (H, W) array sampled at the crop pixels of hypothesis h -> (S, S)."""
         return image[self.pixel_v[h][:, None], self.pixel_u[h][None, :]]
