@@ -72,7 +72,9 @@ def test_turned_poses_turn_about_the_axis_in_the_camera(mug_axis):
 def mug_scene(renderer):
     from sam6d.data.demo_scene import DemoSceneConfig, make_demo_images
 
-    cfg = DemoSceneConfig(n_images=1, width=320, height=240, fx=286.2, fy=286.8, instances=(2,), n_distractors=1, seed=4)
+    cfg = DemoSceneConfig(
+        n_images=1, width=320, height=240, fx=286.2, fy=286.8, instances=(2,), n_distractors=1, seed=4
+    )
     objects, images = make_demo_images(cfg, renderer=renderer, objects=[procedural.mug(2)])
     return objects[0], images[0]
 

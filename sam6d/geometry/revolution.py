@@ -64,9 +64,10 @@ def fit_revolution_axis(
     """The axis about which the largest part of the surface is a surface of revolution.
 
     Fits the axis on the ``keep`` fraction of surface samples that agree with it best (refitted
-    ``iterations`` times), then measures ``invariance``: the fraction of samples within
-    ``tolerance`` x diameter of the surface after each turn (point to plane). A plane or a sphere has no single
-    axis; the fit then returns one of many, and the invariance says how much it means."""
+    ``iterations`` times), polishes it on the invariance, then measures ``invariance``: the
+    fraction of samples within ``tolerance`` x diameter of the surface (point to plane) after each
+    turn. A plane or a sphere has no single axis; the fit then returns one of many, and the
+    invariance says how much it means. About 1 s per object on 2 cores (done at onboarding)."""
     from scipy.optimize import minimize
     from scipy.spatial import cKDTree
 
@@ -89,11 +90,11 @@ def fit_revolution_axis(
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(a, e1)
 
-    def axis_of(x):
+    def axis_of(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         d = a + x[2] * e1 + x[3] * e2
         return c + x[0] * e1 + x[1] * e2, d / np.linalg.norm(d)
 
-    def invariance(point, direction, angles, soft):
+    def invariance(point: np.ndarray, direction: np.ndarray, angles, soft: bool) -> np.ndarray:
         out = []
         for ang in angles:
             R = rotation_about_axis(direction, np.radians(ang))

@@ -68,9 +68,9 @@ def sweep_angles(axis: RevolutionAxis, config: AxisSweepConfig = AxisSweepConfig
     if inv.min() >= config.full_turn_min:
         deg = np.arange(config.step_deg, 360.0 - 1e-6, config.step_deg)
         return np.radians(deg)
-    deg = [a for a, v in zip(axis.angles_deg, inv) if config.near_turn_min <= v < config.exact_turn]
-    deg = sorted({a for a in deg} | {360.0 - a for a in deg if a < 180.0})
-    return np.radians(np.asarray(deg, np.float64))
+    near = [a for a, v in zip(axis.angles_deg, inv) if config.near_turn_min <= v < config.exact_turn]
+    turns = sorted(set(near) | {360.0 - a for a in near if a < 180.0})
+    return np.radians(np.asarray(turns, np.float64))
 
 
 def turned_poses(

@@ -304,9 +304,11 @@ class ScenePoseEstimator(PoseEstimator):
         """The object's best poses turned about its near-symmetry axis (axis_sweep.py), the best
         turns of each refined and checked again; None for an object without one."""
         sc = self.config.axis_sweep
+        if sc is None or not len(best.R):
+            return None
         axis = prepare_axis(tpl)
         angles = sweep_angles(axis, sc)
-        if not len(angles) or not len(best.R):
+        if not len(angles):
             return None
         bases = np.argsort(-best.confidence, kind="stable")[: sc.bases]
         R, t = turned_poses(best.R[bases], best.t[bases], axis, angles)
@@ -376,10 +378,9 @@ class ScenePoseEstimator(PoseEstimator):
             c = self.object_candidates(obs, detections, templates[oid], frame, scene_cache, depth, K)
             if c is not None:
                 cands.append(c)
-                if self.config.axis_sweep is not None:
-                    turned = self.turned_candidates(templates[oid], c, frame)
-                    if turned is not None:
-                        cands.append(turned)
+                turned = self.turned_candidates(templates[oid], c, frame)
+                if turned is not None:
+                    cands.append(turned)
             if "silhouette" in self.config.sources:
                 c = self.silhouette_candidates(obs, detections, templates[oid], frame)
                 if c is not None:
