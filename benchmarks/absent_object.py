@@ -55,6 +55,8 @@ def check_set(root: Path, preset: str, settings: list[str] | None) -> dict:
         sym[o] = SymmetricPoints(m.vertices[pick], symmetry_transforms(ds.models[o]))
     n = {"images": 0, "absent": 0, "cube": 0, "visible": 0, "found": 0, "shown": 0, "shown_correct": 0}
     seconds, scores, correct = [], [], []
+    names = {o: ds.object_model(o).label or str(o) for o in obj_ids}
+    by_object = {names[o]: [0, 0] for o in obj_ids}  # label -> [visible, found]
     for sid, iid in tqdm(ds.target_images(), desc=root.name, unit="img"):
         img = ds.image(sid, iid)
         t0 = time.perf_counter()
@@ -84,8 +86,11 @@ def check_set(root: Path, preset: str, settings: list[str] | None) -> dict:
                 if (g.visib_fract or 0.0) >= 0.5:
                     n["visible"] += 1
                     n["found"] += int(ok[:, k].any())
+                    by_object[names[o]][0] += 1
+                    by_object[names[o]][1] += int(ok[:, k].any())
     n["s_per_image"] = float(np.mean(seconds)) if seconds else 0.0
     n["threshold"] = threshold
+    n["found_by_object"] = by_object
     n["scores"], n["correct"] = [float(v) for v in scores], [bool(v) for v in correct]
     return n
 
@@ -127,6 +132,9 @@ def main() -> None:
         )
     table = "\n".join(lines)
     print(f"\nthreshold {next(iter(rows.values()))['threshold']}\n{table}")
+    for name, r in rows.items():
+        found = ", ".join(f"{k} {f}/{v}" for k, (v, f) in r["found_by_object"].items())
+        print(f"found by object, {name}: {found}")
     from sam6d.pose.confidence import reliability_table
 
     conf = np.concatenate([r["scores"] for r in rows.values()])

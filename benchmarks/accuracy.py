@@ -72,7 +72,7 @@ def _make_scenes(preset: str, root: str, scene_ids: list[int], n_scenes: int, im
     from sam6d.data.synth_presets import preset_objects, synth_preset
 
     cfg = synth_preset(preset, n_scenes=n_scenes, images_per_scene=images, seed=seed, scene_ids=tuple(scene_ids))
-    synthesize(preset_objects(preset), root, cfg, progress=False)
+    synthesize(preset_objects(preset), root, cfg, progress=False, targets=False)  # written once all are done
     return len(scene_ids)
 
 

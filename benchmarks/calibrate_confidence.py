@@ -1,6 +1,11 @@
 """Fit and check the scene-level pose confidence on BOP-format synthetic data with ground truth.
 
-    python benchmarks/calibrate_confidence.py --datasets out/accuracy/data/* --write
+    python benchmarks/calibrate_confidence.py --write                 # makes the default sets
+    python benchmarks/calibrate_confidence.py --platt --fit-on all --write  # then rescale on them
+
+The default calibration sets are lmo-like / tless-like / ycbv-like with seeds 100, 101, 102 (4 scenes
+x 3 images each; neither the accuracy benchmark's seeds nor absent_object.py's), made under
+OUT/data/<preset> unless complete there; ``--datasets`` evaluates BOP-format sets of your own.
 
 For every image it runs the pipeline (default preset ``builtin-scene``), labels every verified
 hypothesis of the pose stage correct when its MSSD to a ground-truth instance of the same object is
@@ -35,6 +40,7 @@ def cpu_line() -> str:
     return f"{info['model']} ({' '.join(info['simd_flags'])}), {info['cpu_count']} cores"
 
 
+CAL_SEEDS = {"lmo-like": 100, "tless-like": 101, "ycbv-like": 102}  # the default calibration sets
 ABSENT_ID = 999  # the absent object: every hypothesis of it is wrong, and is fitted as such
 
 
@@ -109,7 +115,7 @@ def collect(
             else:
                 ok = np.zeros(len(c.R), bool)
             acc = np.zeros(len(c.R), bool)
-            conf = c.confidence.copy()
+            conf = stage.confidence.reported(c.confidence, c.source)  # as the interpretation reports them
             for i in range(len(poses)):
                 if poses.object_ids[i] != c.object_id:
                     continue
@@ -137,7 +143,9 @@ def main() -> None:
     from sam6d.pose.confidence import FEATURES, feature_matrix, fit_confidence, reliability_table
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--datasets", nargs="+", type=Path, required=True)
+    ap.add_argument("--datasets", nargs="+", type=Path, default=None, help="BOP sets (default: make CAL_SEEDS)")
+    ap.add_argument("--scenes", type=int, default=4, help="scenes per default set")
+    ap.add_argument("--images", type=int, default=3, help="images per scene of a default set")
     ap.add_argument("--preset", default="builtin-scene")
     ap.add_argument("--set", action="append", default=None, metavar="KEY=VALUE", help="preset settings")
     ap.add_argument("--max-images", type=int, default=None, help="per dataset")
@@ -149,6 +157,12 @@ def main() -> None:
         action="store_true",
         help="keep the current default's ranking and only rescale its logit (a, b) on the accepted "
         "poses: run this after a first fit, so the accepted poses are the ones it selects",
+    )
+    ap.add_argument(
+        "--offset-sources",
+        nargs="*",
+        default=["turn"],
+        help="hypothesis sources that get a logit offset of their own in --platt (at least 20 accepted poses)",
     )
     ap.add_argument(
         "--fit-on",
@@ -163,6 +177,13 @@ def main() -> None:
     args = ap.parse_args()
     print(f"cpu: {cpu_line()}")
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.datasets is None and args.hypotheses is None:
+        from accuracy import ensure_dataset
+
+        args.datasets = [
+            ensure_dataset(p, args.out / "data" / p, args.scenes, args.images, 2, seed=s)[0]
+            for p, s in CAL_SEEDS.items()
+        ]
     if args.hypotheses is not None:
         saved = np.load(args.hypotheses)
         cat = {k: saved[k] for k in saved.files if k != "threshold"}
@@ -193,32 +214,43 @@ def main() -> None:
     y = cat["correct"].astype(float)
     train = (cat["scene"] % 2 == 0) | (args.fit_on == "all")
     fit_scenes = "even scenes" if args.fit_on == "even" else "all scenes"
+    set_names = ", ".join(d.name for d in args.datasets or [])
     if args.platt:
         from sam6d.pose.confidence import DEFAULT_CONFIDENCE, ConfidenceModel
 
         c = np.clip(cat["confidence"].astype(np.float64), 1e-6, 1 - 1e-6)
-        logit = np.log(c / (1 - c))[:, None]
+        logit = np.log(c / (1 - c))  # the current default's, its source offsets included
         sel = train & cat["accepted"]
-        ab = fit_confidence(logit[sel], y[sel], ("logit",), l2=1e-4)
-        a = ab.weights[0] / ab.scale[0]
-        b = ab.bias - a * ab.mean[0]
+        # a common slope and intercept, and a logit offset of each source named in --offset-sources
+        # (the winner's curse of a source that keeps the best of many tries)
+        named = [s for s in args.offset_sources if (sel & (cat["source"] == s)).sum() >= 20]
+        cols = np.stack([logit] + [(cat["source"] == s).astype(np.float64) for s in named], 1)
+        fit = fit_confidence(cols[sel], y[sel], ("logit", *named), l2=1e-4)
+        w = np.asarray(fit.weights) / np.asarray(fit.scale)
+        a, b = float(w[0]), float(fit.bias - w @ np.asarray(fit.mean))
         d = DEFAULT_CONFIDENCE
+        old = dict(d.source_offsets)
+        offsets = {s: a * v for s, v in old.items()}
+        offsets.update({s: a * old.get(s, 0.0) + float(v) for s, v in zip(named, w[1:])})
         model = ConfidenceModel(
             tuple(a * w for w in d.weights),
             a * d.bias + b,
             d.mean,
             d.scale,
             d.features,
-            d.source + f"; logit rescaled x{a:.3f} {b:+.3f} on {int(sel.sum())} accepted poses "
-            f"of {', '.join(x.name for x in args.datasets)} ({fit_scenes})",
+            d.source
+            + f"; logit rescaled x{a:.3f} {b:+.3f}"
+            + "".join(f", {s} {v:+.3f}" for s, v in zip(named, w[1:]))
+            + f" on {int(sel.sum())} accepted poses of {set_names} ({fit_scenes})",
+            tuple(offsets.items()),
         )
-        p = 1 / (1 + np.exp(-(a * logit[:, 0] + b)))
+        p = 1 / (1 + np.exp(-(cols @ w + b)))
     else:
         model = fit_confidence(
             X[train],
             y[train],
             FEATURES,
-            source=f"fit on {int(train.sum())} hypotheses of {', '.join(d.name for d in args.datasets)} ({fit_scenes})",
+            source=f"fit on {int(train.sum())} hypotheses of {set_names} ({fit_scenes})",
         )
         p = model(cat)
     test = ~train if args.fit_on == "even" else np.ones(len(y), bool)  # "held-out" = all when fit on all

@@ -119,6 +119,26 @@ def test_default_confidence_uses_every_feature_and_is_monotone_in_agreement():
     assert np.all(np.diff(DEFAULT_CONFIDENCE(base)) > 0)
 
 
+def test_source_offsets_shift_the_reported_logit_of_their_source_only_and_survive_a_round_trip(tmp_path):
+    import json
+    from dataclasses import replace
+
+    from sam6d.pose.confidence import load_confidence
+
+    model = replace(DEFAULT_CONFIDENCE, source_offsets=(("turn", -2.0),))
+    conf = np.array([0.2, 0.5, 0.9])
+    logit = lambda p: np.log(p / (1 - p))  # noqa: E731
+    shown = model.reported(conf, np.array(["ppf", "turn", "segments"]))
+    np.testing.assert_allclose(logit(shown) - logit(conf), [0.0, -2.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(model.reported(conf, "turn"), 1 / (1 + np.exp(-(logit(conf) - 2.0))))
+    np.testing.assert_allclose(DEFAULT_CONFIDENCE.reported(conf, "nowhere"), conf)  # no offset of its own
+    path = tmp_path / "conf.json"
+    path.write_text(json.dumps(model.to_dict()))
+    again = load_confidence(path)
+    assert again.source_offsets == (("turn", -2.0),) and again.weights == model.weights
+    np.testing.assert_allclose(again.reported(conf, "turn"), model.reported(conf, "turn"))
+
+
 def test_scene_preset_finds_present_objects_and_not_an_absent_one(tiny_scene, tiny_templates):
     import trimesh
 

@@ -367,11 +367,14 @@ def synthesize(
     config: SynthConfig = SynthConfig(),
     renderer=None,
     progress: bool = True,
+    targets: bool = True,
 ) -> Path:
     """Make ``config.n_scenes`` BOP scenes of ``objects`` under ``out_dir``; returns ``out_dir``.
 
     Writes models/ (mm) with models_info.json, <split>/<scene>/ and test_targets_bop19.json (rebuilt
     from all scenes on disk, so runs over disjoint ``scene_ids`` add up to one full dataset).
+    ``targets=False`` leaves the targets out: processes writing disjoint scenes into one folder at
+    once must not read each other's half-written scenes; call ``bop_writer.write_targets`` after.
     """
     from tqdm import tqdm
 
@@ -389,5 +392,6 @@ def synthesize(
         images = render_scene(layout, config, renderer, on_image=lambda: bar.update(1))
         write_scene(out, sid, images, depth_scale=config.depth_scale, split=config.split)
     bar.close()
-    write_targets(out, config.split)
+    if targets:
+        write_targets(out, config.split)
     return out

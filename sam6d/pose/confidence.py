@@ -5,6 +5,12 @@ coefficients below were fitted by ``benchmarks/calibrate_confidence.py`` on the 
 hypotheses of the hard synthetic presets (``sam6d synth --preset ...``; held-out scenes give the
 reliability table printed by that script and by ``benchmarks/accuracy.py``). Refit them whenever
 the verification features or the hypothesis sources change.
+
+A hypothesis source may carry a logit offset of its own (``source_offsets``), applied to the
+confidence a pose is *reported* with, after the scene interpretation chose it by the plain one: a
+source that keeps the best of many tries (the turns about a near-symmetry axis keep 2 of 18 or more
+per pose) scores higher than its share of correct poses (the winner's curse), yet ranking its poses
+lower in the interpretation loses more correct poses than wrong ones (measured, see the README).
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ FEATURES = (
 
 @dataclass(frozen=True)
 class ConfidenceModel:
-    """logit = bias + sum_k weight_k x (feature_k - mean_k) / scale_k."""
+    """logit = bias + sum_k weight_k x (feature_k - mean_k) / scale_k (+ the hypothesis source's offset)."""
 
     weights: tuple[float, ...]
     bias: float
@@ -42,12 +48,25 @@ class ConfidenceModel:
     scale: tuple[float, ...]
     features: tuple[str, ...] = FEATURES
     source: str = "hand-set"
+    source_offsets: tuple[tuple[str, float], ...] = ()  # (hypothesis source, logit offset); others 0
 
     def __call__(self, feats: dict[str, np.ndarray]) -> np.ndarray:
-        """Probabilities (H,) from a dict of (H,) feature arrays."""
+        """Probabilities (H,) from a dict of (H,) feature arrays (no source offset: the ranking)."""
         X = feature_matrix(feats, self.features)
         z = (X - np.asarray(self.mean)) / np.asarray(self.scale)
         return 1.0 / (1.0 + np.exp(-(z @ np.asarray(self.weights) + self.bias)))
+
+    def reported(self, confidence: np.ndarray, sources: np.ndarray | str) -> np.ndarray:
+        """(H,) the confidence poses are reported with: ``confidence`` (H,) from ``__call__`` with the
+        logit offset of each pose's source ((H,) names or one for all) added."""
+        conf = np.asarray(confidence, np.float64)
+        if not self.source_offsets or conf.size == 0:
+            return conf.copy()
+        table = dict(self.source_offsets)
+        names = np.broadcast_to(np.asarray(sources, dtype=str), conf.shape)
+        off = np.array([table.get(str(s), 0.0) for s in names.ravel()], np.float64).reshape(conf.shape)
+        c = np.clip(conf, 1e-12, 1 - 1e-12)
+        return 1.0 / (1.0 + np.exp(-(np.log(c / (1 - c)) + off)))
 
     def to_dict(self) -> dict:
         return {
@@ -57,6 +76,7 @@ class ConfidenceModel:
             "scale": list(self.scale),
             "features": list(self.features),
             "source": self.source,
+            "source_offsets": dict(self.source_offsets),
         }
 
 
@@ -124,6 +144,7 @@ def load_confidence(path: str | Path) -> ConfidenceModel:
         tuple(d["scale"]),
         tuple(d["features"]),
         str(d.get("source", "")),
+        tuple((str(k), float(v)) for k, v in d.get("source_offsets", {}).items()),
     )
 
 

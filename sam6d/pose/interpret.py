@@ -5,7 +5,8 @@ it explains (its depth inliers; for an RGB-only pose, its silhouette within its 
 explained by an instance accepted before it. Occlusion between accepted instances is reasoned
 about: pixels of a candidate where the observed surface is in front of it *and* belongs to an
 accepted instance are hidden, not evidence against it, so the candidate is re-scored without them
-before the decision.
+before the decision. The accepted poses are then reported with the source-calibrated confidence
+(``ConfidenceModel.reported``) and sorted by it.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ def interpret_scene(
         claimed |= inl
         per_object[c.object_id] = per_object.get(c.object_id, 0) + 1
         visible = r.full_image_pixels(0, m & ~in_front, (H, W))
+        conf = float(model.reported(np.array([conf]), c.source[h])[0])
         rows.append((c.object_id, c.R[h], c.t[h], conf, int(c.detection[h]), visible))
     if not rows:
         return PoseEstimates.empty(H, W)
