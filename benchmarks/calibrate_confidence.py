@@ -89,7 +89,7 @@ def collect(
         pts = m.vertices[np.random.default_rng(0).choice(len(m.vertices), min(len(m.vertices), 1000), replace=False)]
         sps[o] = SymmetricPoints(pts, symmetry_transforms(ds.models[o]))
     labels = ("correct", "accepted", "shown", "confidence", "scene", "object", "source", "image", "absent_hit")
-    rows: dict[str, list] = {k: [] for k in (*FEATURES, *labels)}
+    rows: dict[str, list] = {k: [] for k in (*FEATURES, *labels, "turn_margin")}
     times = []
     from tqdm import tqdm
 
@@ -115,7 +115,8 @@ def collect(
             else:
                 ok = np.zeros(len(c.R), bool)
             acc = np.zeros(len(c.R), bool)
-            conf = stage.confidence.reported(c.confidence, c.source)  # as the interpretation reports them
+            margins = c.features.get("turn_margin")
+            conf = stage.confidence.reported(c.confidence, c.source, margins)  # as the interpretation reports them
             for i in range(len(poses)):
                 if poses.object_ids[i] != c.object_id:
                     continue
@@ -125,6 +126,7 @@ def collect(
                     conf[hit[0]] = poses.scores[i]
             for k in FEATURES:
                 rows[k] += list(c.features[k])
+            rows["turn_margin"] += list(c.features.get("turn_margin", np.full(len(c.R), np.nan)))
             rows["correct"] += list(ok)
             rows["accepted"] += list(acc)
             rows["shown"] += list(acc & (conf >= threshold))
@@ -140,7 +142,7 @@ def collect(
 
 
 def main() -> None:
-    from sam6d.pose.confidence import FEATURES, feature_matrix, fit_confidence, reliability_table
+    from sam6d.pose.confidence import FEATURES, MARGIN_CLIP, feature_matrix, fit_confidence, reliability_table
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--datasets", nargs="+", type=Path, default=None, help="BOP sets (default: make CAL_SEEDS)")
@@ -200,6 +202,7 @@ def main() -> None:
             )
             data.append(r)
         keys = (*FEATURES, "correct", "accepted", "shown", "confidence", "scene", "source", "object", "image")
+        keys = (*keys, "turn_margin")  # NaN where the object has no near-symmetry turn
         cat = {k: np.concatenate([r[k] for r in data]) for k in keys}
         cat["image"] = cat["image"] + np.concatenate([np.full(len(r["image"]), 10_000 * i) for i, r in enumerate(data)])
         threshold = data[0]["threshold"]
@@ -218,33 +221,42 @@ def main() -> None:
     if args.platt:
         from sam6d.pose.confidence import DEFAULT_CONFIDENCE, ConfidenceModel
 
+        d = DEFAULT_CONFIDENCE
         c = np.clip(cat["confidence"].astype(np.float64), 1e-6, 1 - 1e-6)
-        logit = np.log(c / (1 - c))  # the current default's, its source offsets included
+        margin = cat["turn_margin"].astype(np.float64) if "turn_margin" in cat else np.full(len(c), np.nan)
+        # the plain (ranking) logit of the current default: the reported one less its report shift
+        logit = np.log(c / (1 - c)) - d.report_shift(cat["source"], margin, len(c))
         sel = train & cat["accepted"]
-        # a common slope and intercept, and a logit offset of each source named in --offset-sources
-        # (the winner's curse of a source that keeps the best of many tries)
+        # a common slope and intercept, a logit offset of each source named in --offset-sources (the
+        # winner's curse of a source that keeps the best of many tries), and the turn-margin terms
         named = [s for s in args.offset_sources if (sel & (cat["source"] == s)).sum() >= 20]
-        cols = np.stack([logit] + [(cat["source"] == s).astype(np.float64) for s in named], 1)
-        fit = fit_confidence(cols[sel], y[sel], ("logit", *named), l2=1e-4)
+        known = ~np.isnan(margin)
+        cols = [logit] + [(cat["source"] == s).astype(np.float64) for s in named]
+        names = ["logit", *named]
+        if (sel & known).sum() >= 20:
+            clipped = np.where(known, np.clip(np.nan_to_num(margin), -MARGIN_CLIP, MARGIN_CLIP), 0.0)
+            cols += [known.astype(np.float64), clipped]
+            names += ["margin_offset", "margin_weight"]
+        X_ab = np.stack(cols, 1)
+        fit = fit_confidence(X_ab[sel], y[sel], tuple(names), l2=1e-4)
         w = np.asarray(fit.weights) / np.asarray(fit.scale)
         a, b = float(w[0]), float(fit.bias - w @ np.asarray(fit.mean))
-        d = DEFAULT_CONFIDENCE
-        old = dict(d.source_offsets)
-        offsets = {s: a * v for s, v in old.items()}
-        offsets.update({s: a * old.get(s, 0.0) + float(v) for s, v in zip(named, w[1:])})
+        terms = dict(zip(names[1:], (float(v) for v in w[1:])))
         model = ConfidenceModel(
-            tuple(a * w for w in d.weights),
+            tuple(a * v for v in d.weights),
             a * d.bias + b,
             d.mean,
             d.scale,
             d.features,
             d.source
-            + f"; logit rescaled x{a:.3f} {b:+.3f}"
-            + "".join(f", {s} {v:+.3f}" for s, v in zip(named, w[1:]))
+            + f"; logit rescaled x{a:.3f} {b:+.3f}, "
+            + ", ".join(f"{k} {v:+.3f}" for k, v in terms.items())
             + f" on {int(sel.sum())} accepted poses of {set_names} ({fit_scenes})",
-            tuple(offsets.items()),
+            tuple((s, terms[s]) for s in named),
+            terms.get("margin_offset", 0.0),
+            terms.get("margin_weight", 0.0),
         )
-        p = 1 / (1 + np.exp(-(cols @ w + b)))
+        p = 1 / (1 + np.exp(-(X_ab @ w + b)))
     else:
         model = fit_confidence(
             X[train],

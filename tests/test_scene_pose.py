@@ -119,7 +119,7 @@ def test_default_confidence_uses_every_feature_and_is_monotone_in_agreement():
     assert np.all(np.diff(DEFAULT_CONFIDENCE(base)) > 0)
 
 
-def test_source_offsets_shift_the_reported_logit_of_their_source_only_and_survive_a_round_trip(tmp_path):
+def test_reported_confidence_adds_source_and_turn_margin_terms_and_survives_a_round_trip(tmp_path):
     import json
     from dataclasses import replace
 
@@ -132,11 +132,17 @@ def test_source_offsets_shift_the_reported_logit_of_their_source_only_and_surviv
     np.testing.assert_allclose(logit(shown) - logit(conf), [0.0, -2.0, 0.0], atol=1e-9)
     np.testing.assert_allclose(model.reported(conf, "turn"), 1 / (1 + np.exp(-(logit(conf) - 2.0))))
     np.testing.assert_allclose(DEFAULT_CONFIDENCE.reported(conf, "nowhere"), conf)  # no offset of its own
+    # a known turn margin adds offset + weight x margin (clipped at 3); NaN: no margin, no term
+    model = replace(model, margin_offset=-0.5, margin_weight=1.5)
+    margins = np.array([1.0, np.nan, 10.0])
+    shift = logit(model.reported(conf, "ppf", margins)) - logit(conf)
+    np.testing.assert_allclose(shift, [-0.5 + 1.5, 0.0, -0.5 + 1.5 * 3.0], atol=1e-9)
     path = tmp_path / "conf.json"
     path.write_text(json.dumps(model.to_dict()))
     again = load_confidence(path)
     assert again.source_offsets == (("turn", -2.0),) and again.weights == model.weights
-    np.testing.assert_allclose(again.reported(conf, "turn"), model.reported(conf, "turn"))
+    assert (again.margin_offset, again.margin_weight) == (-0.5, 1.5)
+    np.testing.assert_allclose(again.reported(conf, "turn", margins), model.reported(conf, "turn", margins))
 
 
 def test_scene_preset_finds_present_objects_and_not_an_absent_one(tiny_scene, tiny_templates):

@@ -37,6 +37,9 @@ class AxisSweepConfig:
     # worse on the lmo-like set (AR 0.664 against 0.683)
     rank_by: str = ""
     fine_rank_by: str = "agree"  # ... and a turn against its fine turns by this one
+    # a pose's turn margin is its confidence logit over the best one of its base turned at least
+    # this far from it (how clearly the turn stands out; about 0 when the handle is hidden)
+    margin_sep_deg: float = 40.0
 
 
 def prepare_axis(templates: ObjectTemplates) -> RevolutionAxis:
@@ -84,3 +87,17 @@ def turned_poses(
     R_out = np.einsum("bij,ajk->baik", R, Rt).reshape(-1, 3, 3)
     t_out = (np.einsum("bij,aj->bai", R, tt) + t[:, None, :]).reshape(-1, 3)
     return R_out, t_out
+
+
+def turn_margins(
+    conf: np.ndarray, angle: np.ndarray, alt_conf: np.ndarray, alt_angles: np.ndarray, sep_deg: float
+) -> np.ndarray:
+    """(P,) logit(conf) minus the best logit of the alternatives at least ``sep_deg`` away.
+
+    conf (P,) confidences of poses at turns ``angle`` (P,) rad of their base; alt_conf (P, A) the
+    confidences of the same base at turns ``alt_angles`` (A,) rad (0: the base itself). +inf when no
+    alternative is that far."""
+    gap = np.abs((angle[:, None] - alt_angles[None, :] + np.pi) % (2 * np.pi) - np.pi)
+    logit = lambda c: np.log(np.clip(c, 1e-6, 1 - 1e-6) / (1 - np.clip(c, 1e-6, 1 - 1e-6)))  # noqa: E731
+    alt = np.where(gap >= np.radians(sep_deg) - 1e-9, logit(alt_conf), -np.inf)
+    return logit(np.asarray(conf, np.float64)) - alt.max(1)

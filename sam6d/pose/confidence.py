@@ -6,11 +6,15 @@ hypotheses of the hard synthetic presets (``sam6d synth --preset ...``; held-out
 reliability table printed by that script and by ``benchmarks/accuracy.py``). Refit them whenever
 the verification features or the hypothesis sources change.
 
-A hypothesis source may carry a logit offset of its own (``source_offsets``), applied to the
-confidence a pose is *reported* with, after the scene interpretation chose it by the plain one: a
-source that keeps the best of many tries (the turns about a near-symmetry axis keep 2 of 18 or more
-per pose) scores higher than its share of correct poses (the winner's curse), yet ranking its poses
-lower in the interpretation loses more correct poses than wrong ones (measured, see the README).
+The confidence a pose is *reported* with (``reported``) adds two terms to that logit, after the
+scene interpretation chose it by the plain one. A hypothesis source may carry an offset of its own
+(``source_offsets``): a source that keeps the best of many tries (the turns about a near-symmetry
+axis keep 2 of 18 or more per pose) scores higher than its share of correct poses (the winner's
+curse). And a pose of an object with a near-symmetry axis whose turn margin is known (how far its
+logit stands above the best of its base turned 40 deg or more away, ``axis_sweep.turn_margins``)
+gets ``margin_offset + margin_weight x margin`` (margin clipped to +-``MARGIN_CLIP``): a mug pose
+whose handle is hidden is no surer than its turns. Ranking by them in the interpretation as well
+lost more correct poses than wrong ones (measured, see the README).
 """
 
 from __future__ import annotations
@@ -38,9 +42,13 @@ FEATURES = (
 )
 
 
+MARGIN_CLIP = 3.0  # turn margins (logit) beyond this say no more
+
+
 @dataclass(frozen=True)
 class ConfidenceModel:
-    """logit = bias + sum_k weight_k x (feature_k - mean_k) / scale_k (+ the hypothesis source's offset)."""
+    """logit = bias + sum_k weight_k x (feature_k - mean_k) / scale_k; ``reported`` adds the source
+    and turn-margin terms."""
 
     weights: tuple[float, ...]
     bias: float
@@ -49,6 +57,8 @@ class ConfidenceModel:
     features: tuple[str, ...] = FEATURES
     source: str = "hand-set"
     source_offsets: tuple[tuple[str, float], ...] = ()  # (hypothesis source, logit offset); others 0
+    margin_offset: float = 0.0  # logit terms of a pose with a known turn margin
+    margin_weight: float = 0.0
 
     def __call__(self, feats: dict[str, np.ndarray]) -> np.ndarray:
         """Probabilities (H,) from a dict of (H,) feature arrays (no source offset: the ranking)."""
@@ -56,17 +66,30 @@ class ConfidenceModel:
         z = (X - np.asarray(self.mean)) / np.asarray(self.scale)
         return 1.0 / (1.0 + np.exp(-(z @ np.asarray(self.weights) + self.bias)))
 
-    def reported(self, confidence: np.ndarray, sources: np.ndarray | str) -> np.ndarray:
-        """(H,) the confidence poses are reported with: ``confidence`` (H,) from ``__call__`` with the
-        logit offset of each pose's source ((H,) names or one for all) added."""
-        conf = np.asarray(confidence, np.float64)
-        if not self.source_offsets or conf.size == 0:
+    def report_shift(self, sources: np.ndarray | str, margins: np.ndarray | None, n: int) -> np.ndarray:
+        """(n,) logit the reported confidence adds: the sources' offsets ((n,) names or one for all)
+        and the turn-margin term where ``margins`` (n,) is not NaN (None: no margins)."""
+        shift = np.zeros(n)
+        if self.source_offsets:
+            table = dict(self.source_offsets)
+            names = np.broadcast_to(np.asarray(sources, dtype=str), (n,))
+            shift += np.array([table.get(str(s), 0.0) for s in names], np.float64)
+        if margins is not None and (self.margin_offset or self.margin_weight):
+            m = np.asarray(margins, np.float64)
+            known = ~np.isnan(m)
+            shift[known] += self.margin_offset + self.margin_weight * np.clip(m[known], -MARGIN_CLIP, MARGIN_CLIP)
+        return shift
+
+    def reported(
+        self, confidence: np.ndarray, sources: np.ndarray | str, margins: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(H,) the confidence poses are reported with: ``confidence`` (H,) from ``__call__`` with
+        ``report_shift`` added to its logit."""
+        conf = np.asarray(confidence, np.float64).ravel()
+        if conf.size == 0:
             return conf.copy()
-        table = dict(self.source_offsets)
-        names = np.broadcast_to(np.asarray(sources, dtype=str), conf.shape)
-        off = np.array([table.get(str(s), 0.0) for s in names.ravel()], np.float64).reshape(conf.shape)
         c = np.clip(conf, 1e-12, 1 - 1e-12)
-        return 1.0 / (1.0 + np.exp(-(np.log(c / (1 - c)) + off)))
+        return 1.0 / (1.0 + np.exp(-(np.log(c / (1 - c)) + self.report_shift(sources, margins, len(conf)))))
 
     def to_dict(self) -> dict:
         return {
@@ -77,6 +100,8 @@ class ConfidenceModel:
             "features": list(self.features),
             "source": self.source,
             "source_offsets": dict(self.source_offsets),
+            "margin_offset": self.margin_offset,
+            "margin_weight": self.margin_weight,
         }
 
 
@@ -145,6 +170,8 @@ def load_confidence(path: str | Path) -> ConfidenceModel:
         tuple(d["features"]),
         str(d.get("source", "")),
         tuple((str(k), float(v)) for k, v in d.get("source_offsets", {}).items()),
+        float(d.get("margin_offset", 0.0)),
+        float(d.get("margin_weight", 0.0)),
     )
 
 

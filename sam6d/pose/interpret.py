@@ -50,7 +50,8 @@ def interpret_scene(
         claimed |= inl
         per_object[c.object_id] = per_object.get(c.object_id, 0) + 1
         visible = r.full_image_pixels(0, m & ~in_front, (H, W))
-        conf = float(model.reported(np.array([conf]), c.source[h])[0])
+        margin = c.features.get("turn_margin")
+        conf = float(model.reported(np.array([conf]), c.source[h], None if margin is None else margin[h : h + 1])[0])
         rows.append((c.object_id, c.R[h], c.t[h], conf, int(c.detection[h]), visible))
     if not rows:
         return PoseEstimates.empty(H, W)

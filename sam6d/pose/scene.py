@@ -19,7 +19,7 @@ import torch
 from ..geometry.camera import backproject_pixels
 from ..stages import PoseEstimator, StageContext, register_pose_estimator
 from ..types import Detections, ObjectModel, ObjectTemplates, Observation, PoseEstimates
-from .axis_sweep import prepare_axis, sweep_angles, turned_poses
+from .axis_sweep import prepare_axis, sweep_angles, turn_margins, turned_poses
 from .builtin import BuiltinPoseEstimator, diverse_top, frame_tensors, prepare_pose_grid
 from .confidence import DEFAULT_CONFIDENCE, ConfidenceModel
 from .icp import icp_point_to_plane
@@ -302,7 +302,9 @@ class ScenePoseEstimator(PoseEstimator):
 
     def turned_candidates(self, tpl: ObjectTemplates, best: Candidates, frame: FrameEvidence) -> Candidates | None:
         """The object's best poses turned about its near-symmetry axis (axis_sweep.py), the best
-        turns of each refined and checked again; None for an object without one."""
+        turns of each refined and checked again; None for an object without one. The turns and the
+        turned bases (in ``best.features``) get a "turn_margin" (axis_sweep.turn_margins), which
+        the reported confidence uses."""
         sc = self.config.axis_sweep
         if sc is None or not len(best.R):
             return None
@@ -332,6 +334,15 @@ class ScenePoseEstimator(PoseEstimator):
         choice = choice[np.argmax(rank_all[choice], axis=0), np.arange(m)]
         R1, t1 = self.refine(tpl, R_all[choice], t_all[choice], r_all.select(choice), frame)
         r1, f1, conf1 = self.verify(tpl, R1, t1, frame)
+        # how clearly each turn (and each base, at turn 0) stands out from its base's other turns
+        alt_angles = np.concatenate([[0.0], angles])
+        alt = np.concatenate([best.confidence[bases][:, None], conf.reshape(len(bases), n)], 1)  # (B, 1 + A)
+        f1["turn_margin"] = turn_margins(conf1, angles[pick % n], alt[pick // n], alt_angles, sc.margin_sep_deg)
+        base_margin = np.full(len(best.R), np.nan)
+        base_margin[bases] = turn_margins(
+            best.confidence[bases], np.zeros(len(bases)), alt, alt_angles, sc.margin_sep_deg
+        )
+        best.features["turn_margin"] = base_margin
         dets = best.detection[bases][pick // n]
         return Candidates(tpl.object_id, R1, t1, f1, conf1, r1, np.full(len(R1), "turn"), dets)
 
