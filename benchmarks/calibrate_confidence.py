@@ -157,8 +157,9 @@ def main() -> None:
     ap.add_argument(
         "--platt",
         action="store_true",
-        help="keep the current default's ranking and only rescale its logit (a, b) on the accepted "
-        "poses: run this after a first fit, so the accepted poses are the ones it selects",
+        help="keep the current default's ranking and fit, on the accepted poses, a rescaling of its logit "
+        "(a, b) and the terms poses are reported with (--offset-sources, the turn margin): run this after "
+        "a first fit, so the accepted poses are the ones it selects",
     )
     ap.add_argument(
         "--offset-sources",
@@ -201,8 +202,19 @@ def main() -> None:
                 f"/{len(r['absent_hit'])} images ({time.perf_counter() - t0:.0f} s)"
             )
             data.append(r)
-        keys = (*FEATURES, "correct", "accepted", "shown", "confidence", "scene", "source", "object", "image")
-        keys = (*keys, "turn_margin")  # NaN where the object has no near-symmetry turn
+        # turn_margin: NaN where the object has no near-symmetry turn
+        keys = (
+            *FEATURES,
+            "correct",
+            "accepted",
+            "shown",
+            "confidence",
+            "scene",
+            "source",
+            "object",
+            "image",
+            "turn_margin",
+        )
         cat = {k: np.concatenate([r[k] for r in data]) for k in keys}
         cat["image"] = cat["image"] + np.concatenate([np.full(len(r["image"]), 10_000 * i) for i, r in enumerate(data)])
         threshold = data[0]["threshold"]
