@@ -64,6 +64,16 @@ def test_split_over_scene_ids_equals_one_run(objects, renderer, tmp_path):
             objects, parts, SynthConfig(**{**cfg.__dict__, "scene_ids": (sid,)}), renderer=renderer, progress=False
         )
     assert _files(parts) == _files(whole)
+    # workers writing disjoint scenes at once leave the targets out, written once after all
+    from sam6d.data.bop_writer import write_targets
+
+    late = tmp_path / "late"
+    for sid in (1, 0):
+        cfg_sid = SynthConfig(**{**cfg.__dict__, "scene_ids": (sid,)})
+        synthesize(objects, late, cfg_sid, renderer=renderer, progress=False, targets=False)
+    assert not (late / "test_targets_bop19.json").exists()
+    write_targets(late)
+    assert _files(late) == _files(whole)
 
 
 def test_single_cube_settles_flat_on_plane():
