@@ -78,7 +78,9 @@ class ScenePoseConfig:
     icp: IcpSchedule = IcpSchedule(iterations=8, start=0.06, end=0.015)
     icp_band: float = 0.15  # observed points within this depth of the render are used
     verify: VerifyConfig = VerifyConfig()
-    keep_threshold: float = 0.05  # poses below this confidence are not returned at all
+    # poses whose plain (ranking) confidence is below this are not returned at all; BOP scoring counts
+    # the low ones too (0.05 -> 0.02: hard sets AR tless-like 0.516 -> 0.522, the others equal; 0.01 the same)
+    keep_threshold: float = 0.02
     max_overlap: float = 0.35  # a pose whose inliers are this much explained already is rejected
     max_instances_per_object: int = 8
     seed: int = 0
