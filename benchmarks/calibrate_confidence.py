@@ -115,7 +115,7 @@ def collect(
             else:
                 ok = np.zeros(len(c.R), bool)
             acc = np.zeros(len(c.R), bool)
-            margins = c.features.get("turn_margin")
+            margins = c.features.get("turn_margin", np.full(len(c.R), np.nan))  # NaN: no near-symmetry turn
             conf = stage.confidence.reported(c.confidence, c.source, margins)  # as the interpretation reports them
             for i in range(len(poses)):
                 if poses.object_ids[i] != c.object_id:
@@ -126,7 +126,7 @@ def collect(
                     conf[hit[0]] = poses.scores[i]
             for k in FEATURES:
                 rows[k] += list(c.features[k])
-            rows["turn_margin"] += list(c.features.get("turn_margin", np.full(len(c.R), np.nan)))
+            rows["turn_margin"] += list(margins)
             rows["correct"] += list(ok)
             rows["accepted"] += list(acc)
             rows["shown"] += list(acc & (conf >= threshold))
@@ -142,7 +142,7 @@ def collect(
 
 
 def main() -> None:
-    from sam6d.pose.confidence import FEATURES, MARGIN_CLIP, feature_matrix, fit_confidence, reliability_table
+    from sam6d.pose.confidence import FEATURES, MARGIN_CLIP, feature_matrix, fit_confidence, logit, reliability_table
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--datasets", nargs="+", type=Path, default=None, help="BOP sets (default: make CAL_SEEDS)")
@@ -234,16 +234,16 @@ def main() -> None:
         from sam6d.pose.confidence import DEFAULT_CONFIDENCE, ConfidenceModel
 
         d = DEFAULT_CONFIDENCE
-        c = np.clip(cat["confidence"].astype(np.float64), 1e-6, 1 - 1e-6)
-        margin = cat["turn_margin"].astype(np.float64) if "turn_margin" in cat else np.full(len(c), np.nan)
+        n_hyp = len(cat["confidence"])
+        margin = cat["turn_margin"].astype(np.float64) if "turn_margin" in cat else np.full(n_hyp, np.nan)
         # the plain (ranking) logit of the current default: the reported one less its report shift
-        logit = np.log(c / (1 - c)) - d.report_shift(cat["source"], margin, len(c))
+        plain = logit(cat["confidence"]) - d.report_shift(cat["source"], margin, n_hyp)
         sel = train & cat["accepted"]
         # a common slope and intercept, a logit offset of each source named in --offset-sources (the
         # winner's curse of a source that keeps the best of many tries), and the turn-margin terms
         named = [s for s in args.offset_sources if (sel & (cat["source"] == s)).sum() >= 20]
         known = ~np.isnan(margin)
-        cols = [logit] + [(cat["source"] == s).astype(np.float64) for s in named]
+        cols = [plain] + [(cat["source"] == s).astype(np.float64) for s in named]
         names = ["logit", *named]
         if (sel & known).sum() >= 20:
             clipped = np.where(known, np.clip(np.nan_to_num(margin), -MARGIN_CLIP, MARGIN_CLIP), 0.0)

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..geometry.revolution import RevolutionAxis, fit_revolution_axis
 from ..types import ObjectTemplates
+from .confidence import logit
 
 AXIS_KEY = "revolution_axis"
 
@@ -98,6 +99,5 @@ def turn_margins(
     confidences of the same base at turns ``alt_angles`` (A,) rad (0: the base itself). +inf when no
     alternative is that far."""
     gap = np.abs((angle[:, None] - alt_angles[None, :] + np.pi) % (2 * np.pi) - np.pi)
-    logit = lambda c: np.log(np.clip(c, 1e-6, 1 - 1e-6) / (1 - np.clip(c, 1e-6, 1 - 1e-6)))  # noqa: E731
     alt = np.where(gap >= np.radians(sep_deg) - 1e-9, logit(alt_conf), -np.inf)
-    return logit(np.asarray(conf, np.float64)) - alt.max(1)
+    return logit(conf) - alt.max(1)

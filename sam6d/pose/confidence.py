@@ -45,6 +45,12 @@ FEATURES = (
 MARGIN_CLIP = 3.0  # turn margins (logit) beyond this say no more
 
 
+def logit(p: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """log(p / (1 - p)) of probabilities clipped to [eps, 1 - eps] (float64)."""
+    c = np.clip(np.asarray(p, np.float64), eps, 1 - eps)
+    return np.log(c / (1 - c))
+
+
 @dataclass(frozen=True)
 class ConfidenceModel:
     """logit = bias + sum_k weight_k x (feature_k - mean_k) / scale_k; ``reported`` adds the source
@@ -88,8 +94,7 @@ class ConfidenceModel:
         conf = np.asarray(confidence, np.float64).ravel()
         if conf.size == 0:
             return conf.copy()
-        c = np.clip(conf, 1e-12, 1 - 1e-12)
-        return 1.0 / (1.0 + np.exp(-(np.log(c / (1 - c)) + self.report_shift(sources, margins, len(conf)))))
+        return 1.0 / (1.0 + np.exp(-(logit(conf, 1e-12) + self.report_shift(sources, margins, len(conf)))))
 
     def to_dict(self) -> dict:
         return {

@@ -322,8 +322,7 @@ class ScenePoseEstimator(PoseEstimator):
         )
         # ICP does not turn a body of revolution, so each picked turn is also tried fine_deg either side
         fine = np.radians([-sc.fine_deg, sc.fine_deg])
-        Rf, tf = zip(*(turned_poses(R[k][None], t[k][None], axis, fine) for k in pick))
-        Rf, tf = np.concatenate(Rf), np.concatenate(tf)
+        Rf, tf = turned_poses(R[pick], t[pick], axis, fine)  # (2m,): each pick's -fine, +fine
         rf, ff, conf_f = self.verify(tpl, Rf, tf, frame)
         R_all, t_all = np.concatenate([R[pick], Rf]), np.concatenate([t[pick], tf])
         r_all = r.select(pick).concat(rf)
