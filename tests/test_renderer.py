@@ -312,3 +312,33 @@ def test_verification_renders_a_clustered_mesh_that_looks_the_same():
     both = full.mask & lite.mask
     assert np.abs(full.depth[both] - lite.depth[both]).max() < 0.002  # m
     assert np.abs(full.rgb[both] - lite.rgb[both]).mean() < 0.05
+
+
+def test_crops_in_one_framebuffer_equal_one_view_at_a_time(monkeypatch):
+    """moderngl's render_crops (tiles of one framebuffer, each crop with its own intrinsics) draws
+    what the generic per-view loop draws, also over several atlas passes."""
+    import sam6d.render.moderngl_backend as mgl
+    from sam6d.render.base import render_crops
+
+    gl = _moderngl()
+    mesh = trimesh.creation.capsule(height=0.06, radius=0.03, count=[16, 16])
+    colours = np.tile([200, 90, 30], (len(mesh.vertices), 1))
+    obj = ObjectModel(mesh.vertices, mesh.faces, n_points=64, vertex_colors=colours)
+    rng = np.random.default_rng(1)
+    V, S = 11, 40
+    R = np.stack([rot_x(a) for a in rng.uniform(0, np.pi, V)])
+    t = np.c_[rng.uniform(-0.02, 0.02, (V, 2)), rng.uniform(0.25, 0.4, V)]
+    Ks = np.stack([K_of(f, cx, cy) for f, cx, cy in rng.uniform([60, 12, 12], [140, 28, 28], (V, 3))])
+    monkeypatch.setattr(mgl, "_ATLAS_PX", 3 * S)  # 9 tiles a pass: two passes
+    depth, rgb = render_crops(gl, obj, R, t, Ks, S)
+
+    class OneAtATime:  # the generic path: no render_crops of its own
+        render = gl.render
+
+    d1, c1 = render_crops(OneAtATime(), obj, R, t, Ks, S)
+    assert depth.shape == (V, S, S) and rgb.shape == (V, S, S, 3) and (depth > 0).mean() > 0.1
+    assert ((depth > 0) == (d1 > 0)).mean() > 0.999
+    both = (depth > 0) & (d1 > 0)
+    assert np.abs(depth - d1)[both].max() < 1e-4
+    assert np.mean(np.abs(rgb.astype(int) - c1)[both].max(-1) <= 2) > 0.999
+    assert not rgb[depth == 0].any()  # black outside the model

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..render.base import render_crops
 from ..segmentation.depth_ops import colour_edges, depth_jump_edges
 from ..types import ObjectModel, ObjectTemplates, Observation
 from .icp import color_agreement
@@ -183,13 +184,10 @@ def render_hypotheses(
     placed by ``model``."""
     R = np.asarray(R, np.float64).reshape(-1, 3, 3)
     t = np.asarray(t, np.float64).reshape(-1, 3)
-    S, n = config.crop_px, len(R)
+    S = config.crop_px
     origin, step, Kc = crop_geometry(model, R, t, frame.K, config)
-    depth = np.zeros((n, S, S), np.float32)
-    rgb = np.zeros((n, S, S, 3), np.float32)
-    for h in range(n):
-        out = renderer.render([render_model or model], R[h][None, None], t[h][None, None], Kc[h], S, S)
-        depth[h], rgb[h] = out.depth[0], out.rgb[0].astype(np.float32) / 255.0
+    depth, rgb_u8 = render_crops(renderer, render_model or model, R, t, Kc, S)
+    rgb = rgb_u8.astype(np.float32) / 255.0
     j = np.arange(S, dtype=np.float64)
     u = np.rint(origin[:, 0, None] + step[:, None] * j + (step[:, None] - 1) / 2).astype(np.int64)  # (H, S)
     v = np.rint(origin[:, 1, None] + step[:, None] * j + (step[:, None] - 1) / 2).astype(np.int64)

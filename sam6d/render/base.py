@@ -191,3 +191,24 @@ def render_views(
 
     R, t = pose_batch(R, t, "render_views poses")
     return renderer.render([model], R[:, None], t[:, None], K, width, height, **kw)
+
+
+def render_crops(
+    renderer: Renderer, model: ObjectModel, R: np.ndarray, t: np.ndarray, Ks: np.ndarray, size: int, **kw
+) -> tuple[np.ndarray, np.ndarray]:
+    """V square crops of one model, each with its own intrinsics: R (V, 3, 3), t (V, 3) m, Ks
+    (V, 3, 3) -> depth (V, S, S) float32 m (0 = empty), rgb (V, S, S, 3) uint8. A renderer with
+    its own ``render_crops`` (moderngl: all crops in one framebuffer) draws them; any other one
+    renders them one view at a time."""
+    own = getattr(renderer, "render_crops", None)
+    if own is not None:
+        return own(model, R, t, Ks, size, **kw)
+    R = np.asarray(R, np.float64).reshape(-1, 3, 3)
+    t = np.asarray(t, np.float64).reshape(-1, 3)
+    S = int(size)
+    depth = np.zeros((len(R), S, S), np.float32)
+    rgb = np.zeros((len(R), S, S, 3), np.uint8)
+    for v in range(len(R)):
+        out = renderer.render([model], R[v][None, None], t[v][None, None], Ks[v], S, S, **kw)
+        depth[v], rgb[v] = out.depth[0], out.rgb[0]
+    return depth, rgb

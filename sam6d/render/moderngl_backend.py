@@ -194,6 +194,76 @@ class ModernGLRenderer:
         instance -= 1
         return finish(rgb, depth, xyz, instance, background)
 
+    def render_crops(
+        self,
+        model: ObjectModel,
+        R: np.ndarray,
+        t: np.ndarray,
+        Ks: np.ndarray,
+        size: int,
+        *,
+        ambient: float = 0.45,
+        light_dir: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """V square crops of one model, each with its own intrinsics: R (V, 3, 3), t (V, 3) m,
+        Ks (V, 3, 3) -> depth (V, S, S) float32 m (0 = empty) and rgb (V, S, S, 3) uint8 (black
+        outside the model). Drawn as tiles of one framebuffer and read back once (the per-view
+        draw and read-back calls of ``render`` dominate for small crops)."""
+        import moderngl
+
+        R = np.asarray(R, np.float64).reshape(-1, 3, 3)
+        t = np.asarray(t, np.float64).reshape(-1, 3)
+        Ks = np.asarray(Ks, np.float64).reshape(-1, 3, 3)
+        V, S = len(R), int(size)
+        if V == 0:
+            return np.zeros((0, S, S), np.float32), np.zeros((0, S, S, 3), np.uint8)
+        R4, t4, _, light = check_inputs([model], R[:, None], t[:, None], Ks[0], S, S, ambient, light_dir)
+        ctx = self._context()
+        arrays = mesh_arrays(model)
+        planes = clip_planes([arrays], R4, t4)
+        cols = rows = max(1, _ATLAS_PX // S)  # one atlas size per crop size (framebuffers are cached by size)
+        per_pass = cols * rows
+        depth = np.zeros((V, S, S), np.float32)
+        rgb = np.zeros((V, S, S, 3), np.uint8)
+        with ctx:
+            vao, _, tex, n = self._mesh(arrays)
+            fbo, prog = self._fbo(cols * S, rows * S), self._prog
+            prog["light"].value = tuple(light)
+            prog["ambient"].value = float(ambient)
+            prog["tex"].value = 0
+            prog["inst"].value = 1.0
+            prog["use_tex"].value = tex is not None
+            (tex or self._white).use(0)
+            fbo.use()
+            ctx.enable(moderngl.DEPTH_TEST)
+            ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
+            for v0 in range(0, V, per_pass):
+                m = min(V - v0, per_pass)
+                used_c, used_r = min(m, cols), -(-m // cols)
+                used = (0, 0, used_c * S, used_r * S)  # only the tiles drawn are cleared and read back
+                fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=used)
+                for k in range(m):
+                    v = v0 + k
+                    ctx.viewport = ((k % cols) * S, (k // cols) * S, S, S)
+                    near, far = planes[v]
+                    prog["P"].write(gl_projection(Ks[v], S, S, near, far).T.astype("f4").tobytes())
+                    prog["clip"].value = (float(near), float(far))
+                    prog["R"].write(R4[v, 0].T.astype("f4").tobytes())
+                    prog["t"].write(t4[v, 0].astype("f4").tobytes())
+                    vao.render(moderngl.TRIANGLES, vertices=n)
+                atlas_rgb = np.empty((used_r * S, used_c * S, 3), np.uint8)
+                atlas_z = np.empty((used_r * S, used_c * S), np.float32)
+                fbo.read_into(atlas_rgb, viewport=used, components=3, attachment=0, dtype="f1")
+                fbo.read_into(atlas_z, viewport=used, components=1, attachment=2, dtype="f4")
+                tiles_z = atlas_z.reshape(used_r, S, used_c, S).transpose(0, 2, 1, 3).reshape(-1, S, S)
+                tiles_rgb = atlas_rgb.reshape(used_r, S, used_c, S, 3).transpose(0, 2, 1, 3, 4).reshape(-1, S, S, 3)
+                depth[v0 : v0 + m] = tiles_z[:m]
+                rgb[v0 : v0 + m] = tiles_rgb[:m]
+        return depth, rgb
+
+
+_ATLAS_PX = 1024  # side of the tile atlas render_crops draws into
+
 
 def _load_llvm_users_first() -> None:
     """Import triton (if installed) before Mesa's llvmpipe loads its LLVM into the process.
