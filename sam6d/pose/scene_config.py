@@ -47,7 +47,10 @@ class ScenePoseConfig:
     ppf_other_segments_per_object: int | None = 8
     segments: BuiltinPoseConfig = field(default_factory=lambda: SEGMENT_POSE)
     ppf: PpfConfig = PPF_CONFIG  # the PPF model (built at onboarding) and voting
-    ppf_hypotheses: int = 24  # PPF pose clusters verified per object
+    # PPF pose clusters verified per object (24 -> 36 with keep_per_object 8 -> 12, once verification
+    # drew its crops in one framebuffer: hard sets AR 0.692 -> 0.700 lmo-like, 0.447 -> 0.457 ycbv-like,
+    # tless-like equal at 0.522, which verifies lookalike_ppf_hypotheses)
+    ppf_hypotheses: int = 36
     # ... from each segment's own clustering, up to this many from each, every segment's best first
     # (None: one clustering of all): a small object's segment is no longer out-voted by large ones
     # (hard sets, with other_segments_per_object=1: AR 0.597 -> 0.609 lmo-like, 0.247 -> 0.273 tless-like
@@ -71,7 +74,7 @@ class ScenePoseConfig:
     # the best poses of an object with a near-symmetry axis (a mug's body) turned about it and verified
     # again (None: off), see axis_sweep.py
     axis_sweep: AxisSweepConfig | None = AxisSweepConfig()
-    keep_per_object: int = 8  # distinct hypotheses per object refined after the first check
+    keep_per_object: int = 12  # distinct hypotheses per object refined after the first check
     distinct_deg: float = 15.0  # ... that differ by this rotation ...
     distinct_trans: float = 0.1  # ... or this translation
     icp_points: int = 400  # observed points per hypothesis for ICP
