@@ -134,6 +134,21 @@ class ModernGLRenderer:
                     obj.release()
         return self._meshes[arrays.key]
 
+    def _start(self, width: int, height: int, light: np.ndarray, ambient: float):
+        """(framebuffer, program) of this image size, made current with the lighting set, the whole
+        framebuffer as viewport, depth test on, no culling or blending (inside ``with ctx``)."""
+        import moderngl
+
+        ctx, fbo, prog = self._ctx, self._fbo(width, height), self._prog
+        prog["light"].value = tuple(light)
+        prog["ambient"].value = float(ambient)
+        prog["tex"].value = 0
+        fbo.use()
+        ctx.viewport = (0, 0, width, height)
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
+        return fbo, prog
+
     def render(
         self,
         models: Sequence[ObjectModel],
@@ -168,14 +183,7 @@ class ModernGLRenderer:
         )
         with ctx:  # make this context current (several renderers may coexist)
             meshes = [self._mesh(a) for a in arrays]
-            fbo, prog = self._fbo(width, height), self._prog
-            prog["light"].value = tuple(light)
-            prog["ambient"].value = float(ambient)
-            prog["tex"].value = 0
-            fbo.use()
-            ctx.viewport = (0, 0, width, height)
-            ctx.enable(moderngl.DEPTH_TEST)
-            ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
+            fbo, prog = self._start(width, height, light, ambient)
             for v in range(V):
                 near, far = planes[v]
                 fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
@@ -227,16 +235,10 @@ class ModernGLRenderer:
         rgb = np.zeros((V, S, S, 3), np.uint8)
         with ctx:
             vao, _, tex, n = self._mesh(arrays)
-            fbo, prog = self._fbo(cols * S, rows * S), self._prog
-            prog["light"].value = tuple(light)
-            prog["ambient"].value = float(ambient)
-            prog["tex"].value = 0
+            fbo, prog = self._start(cols * S, rows * S, light, ambient)
             prog["inst"].value = 1.0
             prog["use_tex"].value = tex is not None
             (tex or self._white).use(0)
-            fbo.use()
-            ctx.enable(moderngl.DEPTH_TEST)
-            ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
             for v0 in range(0, V, per_pass):
                 m = min(V - v0, per_pass)
                 used_c, used_r = min(m, cols), -(-m // cols)
