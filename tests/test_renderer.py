@@ -342,3 +342,5 @@ def test_crops_in_one_framebuffer_equal_one_view_at_a_time(monkeypatch):
     assert np.abs(depth - d1)[both].max() < 1e-4
     assert np.mean(np.abs(rgb.astype(int) - c1)[both].max(-1) <= 2) > 0.999
     assert not rgb[depth == 0].any()  # black outside the model
+    with pytest.raises(InputError, match="per pose"):
+        gl.render_crops(obj, R, t, Ks[:3], S)  # fewer intrinsics than poses

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import RendererUnavailable
+from ..errors import InputError, RendererUnavailable
 from ..types import ObjectModel
 from .base import MeshArrays, RenderOutput, check_inputs, clip_planes, finish, mesh_arrays
 
@@ -213,10 +213,9 @@ class ModernGLRenderer:
         ambient: float = 0.45,
         light_dir: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """V square crops of one model, each with its own intrinsics: R (V, 3, 3), t (V, 3) m,
-        Ks (V, 3, 3) -> depth (V, S, S) float32 m (0 = empty) and rgb (V, S, S, 3) uint8 (black
-        outside the model). Drawn as tiles of one framebuffer and read back once (the per-view
-        draw and read-back calls of ``render`` dominate for small crops)."""
+        """``render.base.render_crops`` (shapes and units there), drawn as tiles of one framebuffer
+        and read back once: for small crops the per-view draw and read-back calls of ``render``
+        dominate."""
         import moderngl
 
         R = np.asarray(R, np.float64).reshape(-1, 3, 3)
@@ -225,6 +224,8 @@ class ModernGLRenderer:
         V, S = len(R), int(size)
         if V == 0:
             return np.zeros((0, S, S), np.float32), np.zeros((0, S, S, 3), np.uint8)
+        if Ks.shape[0] != V or not ((Ks[:, 0, 0] > 0) & (Ks[:, 1, 1] > 0)).all():
+            raise InputError(f"render_crops needs one (3, 3) pinhole K with fx, fy > 0 per pose; got Ks {Ks.shape}")
         R4, t4, _, light = check_inputs([model], R[:, None], t[:, None], Ks[0], S, S, ambient, light_dir)
         ctx = self._context()
         arrays = mesh_arrays(model)
