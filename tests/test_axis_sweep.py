@@ -8,7 +8,7 @@ from sam6d.data import procedural
 from sam6d.geometry.mesh_ops import mesh_diameter
 from sam6d.geometry.revolution import fit_revolution_axis
 from sam6d.geometry.transforms import rotation_about_axis, rotation_angle_deg
-from sam6d.pose.axis_sweep import AxisSweepConfig, sweep_angles, turn_margins, turned_poses
+from sam6d.pose.axis_sweep import AxisSweepConfig, sweep_angles, turned_poses
 
 
 def _fit(vertices, faces):
@@ -19,21 +19,6 @@ def _fit(vertices, faces):
 def mug_axis():
     m = procedural.mug(2)
     return fit_revolution_axis(m.vertices, m.faces, m.diameter)
-
-
-def test_turn_margin_is_the_logit_gap_to_the_best_turn_far_enough_away():
-    logit = lambda p: np.log(p / (1 - p))  # noqa: E731
-    alt_angles = np.radians([0.0, 20.0, 40.0, 180.0, 340.0])
-    alt = np.array([[0.9, 0.85, 0.3, 0.6, 0.88], [0.9, 0.85, 0.3, 0.6, 0.88]])
-    # the base (turn 0): its neighbours at 20 and 340 deg are too close, the best far one is 180 deg
-    # (0.6); the 40 deg turn, against its far alternatives 0 and 180 deg (340 is 60 deg away: 0.88)
-    m = turn_margins(np.array([0.9, 0.3]), np.radians([0.0, 40.0]), alt, alt_angles, 40.0)
-    np.testing.assert_allclose(m, [logit(0.9) - logit(0.6), logit(0.3) - logit(0.9)], atol=1e-9)
-    # a flip-only object: the base and its 180 deg turn are each other's only alternative
-    flip = turn_margins(np.array([0.7]), np.radians([180.0]), np.array([[0.8, 0.7]]), np.radians([0.0, 180.0]), 40.0)
-    np.testing.assert_allclose(flip, [logit(0.7) - logit(0.8)], atol=1e-9)
-    none_far = turn_margins(np.array([0.5]), np.zeros(1), np.array([[0.5, 0.4]]), np.radians([0.0, 20.0]), 40.0)
-    assert np.isposinf(none_far[0])
 
 
 def test_a_mug_is_a_body_of_revolution_its_handle_breaks(mug_axis):

@@ -15,7 +15,6 @@ import numpy as np
 
 from ..geometry.revolution import RevolutionAxis, fit_revolution_axis
 from ..types import ObjectTemplates
-from .confidence import logit
 
 AXIS_KEY = "revolution_axis"
 
@@ -38,8 +37,10 @@ class AxisSweepConfig:
     # worse on the lmo-like set (AR 0.664 against 0.683)
     rank_by: str = ""
     fine_rank_by: str = "agree"  # ... and a turn against its fine turns by this one
-    # a pose's turn margin is its confidence logit over the best one of its base turned at least
-    # this far from it (how clearly the turn stands out; about 0 when the handle is hidden)
+    # a pose's turn margin: how much better it explains the depth than the best-scoring turn of its
+    # base at least this far from it, on the pixels where the two differ (contest.py; about 0 when
+    # the handle is hidden). Against the logit gap of the two confidences it was: AUC 0.79 -> 0.89
+    # for telling correct accepted poses from wrong ones (129 poses of absent_object.py's scenes)
     margin_sep_deg: float = 40.0
 
 
@@ -90,14 +91,15 @@ def turned_poses(
     return R_out, t_out
 
 
-def turn_margins(
-    conf: np.ndarray, angle: np.ndarray, alt_conf: np.ndarray, alt_angles: np.ndarray, sep_deg: float
+def strongest_alternatives(
+    angle: np.ndarray, alt_conf: np.ndarray, alt_angles: np.ndarray, sep_deg: float
 ) -> np.ndarray:
-    """(P,) logit(conf) minus the best logit of the alternatives at least ``sep_deg`` away.
+    """(P,) index into ``alt_angles`` of the best-scoring alternative at least ``sep_deg`` from
+    each pose's turn (its rival in the turn margin, contest.py); -1 when none is that far.
 
-    conf (P,) confidences of poses at turns ``angle`` (P,) rad of their base; alt_conf (P, A) the
-    confidences of the same base at turns ``alt_angles`` (A,) rad (0: the base itself). +inf when no
-    alternative is that far."""
+    angle (P,) rad, the poses' turns of their base; alt_conf (P, A) the confidences of the same
+    base at turns ``alt_angles`` (A,) rad (0: the base itself)."""
     gap = np.abs((angle[:, None] - alt_angles[None, :] + np.pi) % (2 * np.pi) - np.pi)
-    alt = np.where(gap >= np.radians(sep_deg) - 1e-9, logit(alt_conf), -np.inf)
-    return logit(conf) - alt.max(1)
+    far = gap >= np.radians(sep_deg) - 1e-9
+    score = np.where(far, alt_conf, -np.inf)
+    return np.where(far.any(1), np.argmax(score, 1), -1)

@@ -10,10 +10,11 @@ The confidence a pose is *reported* with (``reported``) adds two terms to that l
 scene interpretation chose it by the plain one. A hypothesis source may carry an offset of its own
 (``source_offsets``): a source that keeps the best of many tries (the turns about a near-symmetry
 axis keep 2 of 18 or more per pose) scores higher than its share of correct poses (the winner's
-curse). And a pose of an object with a near-symmetry axis whose turn margin is known (how far its
-logit stands above the best of its base turned 40 deg or more away, ``axis_sweep.turn_margins``)
-gets ``margin_offset + margin_weight x margin`` (margin clipped to +-``MARGIN_CLIP``): a mug pose
-whose handle is hidden is no surer than its turns. Ranking by them in the interpretation as well
+curse). And a pose of an object with a near-symmetry axis whose turn margin is known (how much
+better it explains the depth than the best-scoring turn of its base 40 deg or more away, on the
+pixels where the two renders differ: ``contest.depth_contest``, about +1 for a clear win) gets
+``margin_offset + margin_weight x margin`` (margin clipped to +-``MARGIN_CLIP``): a mug pose whose
+handle is hidden is no surer than its turns. Ranking by them in the interpretation as well
 lost more correct poses than wrong ones (measured, see the README).
 """
 

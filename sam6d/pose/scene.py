@@ -19,9 +19,10 @@ import torch
 from ..geometry.camera import backproject_pixels
 from ..stages import PoseEstimator, StageContext, register_pose_estimator
 from ..types import Detections, ObjectModel, ObjectTemplates, Observation, PoseEstimates
-from .axis_sweep import prepare_axis, sweep_angles, turn_margins, turned_poses
+from .axis_sweep import prepare_axis, strongest_alternatives, sweep_angles, turned_poses
 from .builtin import BuiltinPoseEstimator, diverse_top, frame_tensors, prepare_pose_grid
 from .confidence import DEFAULT_CONFIDENCE, ConfidenceModel
+from .contest import depth_contest
 from .icp import icp_point_to_plane
 from .scene_config import Candidates, ScenePoseConfig
 from .silhouette import SilhouetteBank, segment_depth_fraction, silhouette_poses, verify_silhouettes
@@ -303,8 +304,8 @@ class ScenePoseEstimator(PoseEstimator):
     def turned_candidates(self, tpl: ObjectTemplates, best: Candidates, frame: FrameEvidence) -> Candidates | None:
         """The object's best poses turned about its near-symmetry axis (axis_sweep.py), the best
         turns of each refined and checked again; None for an object without one. The turns and the
-        turned bases (in ``best.features``) get a "turn_margin" (axis_sweep.turn_margins), which
-        the reported confidence uses."""
+        turned bases (in ``best.features``) get a "turn_margin": how much better they explain the
+        depth than their strongest rival turn (contest.py), which the reported confidence uses."""
         sc = self.config.axis_sweep
         if sc is None or not len(best.R):
             return None
@@ -333,14 +334,30 @@ class ScenePoseEstimator(PoseEstimator):
         choice = choice[np.argmax(rank_all[choice], axis=0), np.arange(m)]
         R1, t1 = self.refine(tpl, R_all[choice], t_all[choice], r_all.select(choice), frame)
         r1, f1, conf1 = self.verify(tpl, R1, t1, frame)
-        # how clearly each turn (and each base, at turn 0) stands out from its base's other turns
+        # how clearly each turn (and each base, at turn 0) beats the best-scoring turn of its base at
+        # least margin_sep_deg away, judged on the pixels where the two renders differ (contest.py)
         alt_angles = np.concatenate([[0.0], angles])
-        alt = np.concatenate([best.confidence[bases][:, None], conf.reshape(len(bases), n)], 1)  # (B, 1 + A)
-        f1["turn_margin"] = turn_margins(conf1, angles[pick % n], alt[pick // n], alt_angles, sc.margin_sep_deg)
+        B = len(bases)
+        alt = np.concatenate([best.confidence[bases][:, None], conf.reshape(B, n)], 1)  # (B, 1 + A)
+        # alternative k of base b among rivals: k == 0 -> the base (refined), else its turn unrefined.
+        # (Refined poses against refined rivals, the picked turns standing in for their unrefined
+        # selves, told correct accepted poses from wrong ones less well: AUC 0.86 against 0.89.)
+        rivals = best.renders.select(bases).concat(r)
+        rival_index = np.concatenate([np.arange(B)[:, None], B + np.arange(B * n).reshape(B, n)], 1)
+
+        def margins(poses: HypothesisRenders, at: np.ndarray, base: np.ndarray) -> np.ndarray:
+            ks = strongest_alternatives(at, alt[base], alt_angles, sc.margin_sep_deg)
+            d, vcfg = tpl.object.diameter, self.config.verify
+            return np.array(
+                [
+                    depth_contest(poses, i, rivals, int(rival_index[b, k]), frame, d, vcfg) if k >= 0 else np.nan
+                    for i, (b, k) in enumerate(zip(base, ks))
+                ]
+            )
+
+        f1["turn_margin"] = margins(r1, angles[pick % n], pick // n)
         base_margin = np.full(len(best.R), np.nan)
-        base_margin[bases] = turn_margins(
-            best.confidence[bases], np.zeros(len(bases)), alt, alt_angles, sc.margin_sep_deg
-        )
+        base_margin[bases] = margins(best.renders.select(bases), np.zeros(len(bases)), np.arange(B))
         best.features["turn_margin"] = base_margin
         dets = best.detection[bases][pick // n]
         return Candidates(tpl.object_id, R1, t1, f1, conf1, r1, np.full(len(R1), "turn"), dets)
