@@ -70,3 +70,30 @@ def test_the_strongest_alternative_is_the_best_scoring_turn_far_enough_away():
     alt_near = np.radians([0.0, 20.0])
     assert strongest_alternatives(np.zeros(1), np.array([[0.5, 0.4]]), alt_near, 40.0)[0] == -1
     assert k[2] in (2, 3)  # every far one scores 0: still one of them, not "none"
+
+
+def test_the_interpretation_takes_the_turn_that_wins_the_contest_first(renderer, mug_view):
+    from types import SimpleNamespace
+
+    from sam6d.pose.confidence import DEFAULT_CONFIDENCE
+    from sam6d.pose.interpret import interpret_scene
+    from sam6d.pose.scene_config import Candidates, ScenePoseConfig
+
+    mug, depth, rgb, Rs, ts = mug_view
+    frame = _frame(depth, rgb)
+    r = render_hypotheses(renderer, mug, Rs, ts, frame)
+    margin = np.array([depth_contest(r, 0, r, 1, frame, mug.diameter), depth_contest(r, 1, r, 0, frame, mug.diameter)])
+    # the wrong turn (1) scores a little higher on the whole-silhouette features
+    cands = [
+        Candidates(
+            2, Rs, ts, {"turn_margin": margin}, np.array([0.80, 0.82]), r, np.array(["turn", "turn"]), np.full(2, -1)
+        )
+    ]
+    templates = {2: SimpleNamespace(object=mug)}
+    by_confidence = interpret_scene(
+        cands, templates, frame, ScenePoseConfig(margin_rank_weight=0.0), DEFAULT_CONFIDENCE
+    )
+    by_contest = interpret_scene(cands, templates, frame, ScenePoseConfig(margin_rank_weight=2.0), DEFAULT_CONFIDENCE)
+    assert len(by_confidence) == 1 and len(by_contest) == 1  # one mug: the other turn explains the same pixels
+    np.testing.assert_allclose(by_confidence.R[0], Rs[1], atol=1e-5)
+    np.testing.assert_allclose(by_contest.R[0], Rs[0], atol=1e-5)

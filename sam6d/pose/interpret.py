@@ -1,6 +1,8 @@
 """Scene interpretation: hypotheses of all objects compete for the same pixels.
 
-Greedily by confidence, a hypothesis is accepted unless more than ``max_overlap`` of the pixels
+Greedily by confidence (its logit, plus ``margin_rank_weight`` x the turn margin where one is
+known: of two turns that score alike, the one that explains the pixels where they differ first),
+a hypothesis is accepted unless more than ``max_overlap`` of the pixels
 it explains (its depth inliers; for an RGB-only pose, its silhouette within its segment) are
 explained by an instance accepted before it. Occlusion between accepted instances is reasoned
 about: pixels of a candidate where the observed surface is in front of it *and* belongs to an
@@ -14,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..types import ObjectTemplates, PoseEstimates
-from .confidence import ConfidenceModel
+from .confidence import ConfidenceModel, logit
 from .verify import FrameEvidence, depth_tolerance, hypothesis_features, inlier_masks
 
 
@@ -24,7 +26,13 @@ def interpret_scene(
     """Accepted poses (all objects), sorted by confidence; masks are their visible full-image masks."""
     H, W = frame.shape
     items = [(ci, h) for ci, c in enumerate(cands) for h in range(len(c.R))]
-    items.sort(key=lambda ih: -float(cands[ih[0]].confidence[ih[1]]))
+    rank = [logit(c.confidence) for c in cands]
+    if config.margin_rank_weight:
+        for c, z in zip(cands, rank):
+            margin = c.features.get("turn_margin")
+            if margin is not None:
+                z += config.margin_rank_weight * np.nan_to_num(margin)
+    items.sort(key=lambda ih: -float(rank[ih[0]][ih[1]]))
     claimed = np.zeros((H, W), bool)
     per_object: dict[int, int] = {}
     rows = []

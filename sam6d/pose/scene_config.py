@@ -84,6 +84,11 @@ class ScenePoseConfig:
     # poses whose plain (ranking) confidence is below this are not returned at all; BOP scoring counts
     # the low ones too (0.05 -> 0.02: hard sets AR tless-like 0.516 -> 0.522, the others equal; 0.01 the same)
     keep_threshold: float = 0.02
+    # the interpretation takes hypotheses by logit(plain confidence) + this x their turn margin (where
+    # known): of a turn and its rival that score alike, the one that explains the pixels where they
+    # differ goes first. 2 (was 0): absent_object.py found 137 -> 146 of 262 half-visible instances,
+    # torus 1 -> 0 of 42; hard sets AR 0.700 / 0.522 / 0.454 -> 0.692 / 0.534 / 0.449 (lmo / tless / ycbv)
+    margin_rank_weight: float = 2.0
     max_overlap: float = 0.35  # a pose whose inliers are this much explained already is rejected
     max_instances_per_object: int = 8
     seed: int = 0
