@@ -13,7 +13,6 @@ pose whose distinguishing part is hidden or has no depth gets about 0, not a con
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from .verify import FrameEvidence, HypothesisRenders, VerifyConfig, depth_tolerance
@@ -21,16 +20,8 @@ from .verify import FrameEvidence, HypothesisRenders, VerifyConfig, depth_tolera
 
 def paste_depth(r: HypothesisRenders, h: int, shape: tuple[int, int]) -> np.ndarray:
     """The rendered depth crop of hypothesis h painted into a full-image (H, W) float32 array
-    (0 = not covered), nearest-neighbour: the placement of ``HypothesisRenders.full_image_pixels``."""
-    H, W = shape
-    out = np.zeros(shape, np.float32)
-    x1, y1 = (int(round(v)) for v in r.origin[h])
-    size = max(1, int(round(float(r.step[h]) * r.depth.shape[-1])))
-    z = cv2.resize(r.depth[h].astype(np.float32), (size, size), interpolation=cv2.INTER_NEAREST)
-    xa, ya, xb, yb = max(x1, 0), max(y1, 0), min(x1 + size, W), min(y1 + size, H)
-    if xa < xb and ya < yb:
-        out[ya:yb, xa:xb] = z[ya - y1 : yb - y1, xa - x1 : xb - x1]
-    return out
+    (0 = not covered)."""
+    return r.full_image(h, r.depth[h].astype(np.float32), shape)
 
 
 def depth_contest(

@@ -86,8 +86,9 @@ class ScenePoseConfig:
     keep_threshold: float = 0.02
     # the interpretation takes hypotheses by logit(plain confidence) + this x their turn margin (where
     # known): of a turn and its rival that score alike, the one that explains the pixels where they
-    # differ goes first. 2 (was 0): absent_object.py found 137 -> 146 of 262 half-visible instances,
-    # torus 1 -> 0 of 42; hard sets AR 0.700 / 0.522 / 0.454 -> 0.692 / 0.534 / 0.449 (lmo / tless / ycbv)
+    # differ goes first. 2 (was 0): absent_object.py found 137 -> 144 of 262 half-visible instances
+    # (after refitting the reported terms), torus 1 -> 0 of 42; hard sets AR 0.700 / 0.522 / 0.454
+    # -> 0.692 / 0.534 / 0.449 (lmo / tless / ycbv-like)
     margin_rank_weight: float = 2.0
     max_overlap: float = 0.35  # a pose whose inliers are this much explained already is rejected
     max_instances_per_object: int = 8

@@ -137,14 +137,16 @@ class HypothesisRenders:
 
     def full_image_pixels(self, h: int, crop_mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         """A crop mask (S, S) of hypothesis h painted into a full-image (H, W) bool mask."""
+        return self.full_image(h, crop_mask.astype(np.uint8), shape) > 0
+
+    def full_image(self, h: int, crop: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """A crop array (S, S) of hypothesis h (uint8 or float32) painted, nearest-neighbour, into a
+        full-image (H, W) array of its dtype, 0 outside the crop."""
         H, W = shape
-        out = np.zeros(shape, bool)
-        x0, y0 = self.origin[h]
-        s = float(self.step[h])
-        side = crop_mask.shape[0]
-        x1, y1 = int(round(x0)), int(round(y0))
-        size = max(1, int(round(s * side)))
-        m = cv2.resize(crop_mask.astype(np.uint8), (size, size), interpolation=cv2.INTER_NEAREST) > 0
+        out = np.zeros(shape, crop.dtype)
+        x1, y1 = (int(round(v)) for v in self.origin[h])
+        size = max(1, int(round(float(self.step[h]) * crop.shape[0])))
+        m = cv2.resize(crop, (size, size), interpolation=cv2.INTER_NEAREST)
         xa, ya, xb, yb = max(x1, 0), max(y1, 0), min(x1 + size, W), min(y1 + size, H)
         if xa < xb and ya < yb:
             out[ya:yb, xa:xb] = m[ya - y1 : yb - y1, xa - x1 : xb - x1]
