@@ -149,6 +149,24 @@ class ModernGLRenderer:
         ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
         return fbo, prog
 
+    @staticmethod
+    def _project(prog, K: np.ndarray, width: int, height: int, near: float, far: float) -> None:
+        """Set the projection of one view (intrinsics K of a width x height image) and its clip range."""
+        prog["P"].write(gl_projection(K, width, height, near, far).T.astype("f4").tobytes())
+        prog["clip"].value = (float(near), float(far))
+
+    def _draw(self, prog, mesh, R: np.ndarray, t: np.ndarray, instance: int) -> None:
+        """Draw one uploaded mesh (``_mesh``'s tuple) at pose R (3, 3), t (3,) as instance ``instance``."""
+        import moderngl
+
+        vao, _, tex, n = mesh
+        prog["R"].write(R.T.astype("f4").tobytes())
+        prog["t"].write(t.astype("f4").tobytes())
+        prog["inst"].value = float(instance)
+        prog["use_tex"].value = tex is not None
+        (tex or self._white).use(0)
+        vao.render(moderngl.TRIANGLES, vertices=n)
+
     def render(
         self,
         models: Sequence[ObjectModel],
@@ -163,7 +181,6 @@ class ModernGLRenderer:
         background: tuple[int, int, int] = (0, 0, 0),
     ) -> RenderOutput:
         """Render V views of M models (R (V, M, 3, 3), t (V, M, 3)); see the module docstring."""
-        import moderngl
 
         R, t, K, light = check_inputs(models, R, t, K, width, height, ambient, light_dir)
         width, height = int(width), int(height)
@@ -187,15 +204,9 @@ class ModernGLRenderer:
             for v in range(V):
                 near, far = planes[v]
                 fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-                prog["P"].write(gl_projection(K, width, height, near, far).T.astype("f4").tobytes())
-                prog["clip"].value = (float(near), float(far))
-                for m, (vao, _, tex, n) in enumerate(meshes):
-                    prog["R"].write(R[v, m].T.astype("f4").tobytes())
-                    prog["t"].write(t[v, m].astype("f4").tobytes())
-                    prog["inst"].value = float(m + 1)
-                    prog["use_tex"].value = tex is not None
-                    (tex or self._white).use(0)
-                    vao.render(moderngl.TRIANGLES, vertices=n)
+                self._project(prog, K, width, height, near, far)
+                for m, mesh in enumerate(meshes):
+                    self._draw(prog, mesh, R[v, m], t[v, m], m + 1)
                 for k, (arr, comp, dt) in enumerate(targets):
                     fbo.read_into(arr[v], components=comp, attachment=k, dtype=dt)
         instance = inst.astype(np.int32)
@@ -216,7 +227,6 @@ class ModernGLRenderer:
         """``render.base.render_crops`` (shapes and units there), drawn as tiles of one framebuffer
         and read back once: for small crops the per-view draw and read-back calls of ``render``
         dominate."""
-        import moderngl
 
         R = np.asarray(R, np.float64).reshape(-1, 3, 3)
         t = np.asarray(t, np.float64).reshape(-1, 3)
@@ -235,11 +245,8 @@ class ModernGLRenderer:
         depth = np.zeros((V, S, S), np.float32)
         rgb = np.zeros((V, S, S, 3), np.uint8)
         with ctx:
-            vao, _, tex, n = self._mesh(arrays)
+            mesh = self._mesh(arrays)
             fbo, prog = self._start(cols * S, rows * S, light, ambient)
-            prog["inst"].value = 1.0
-            prog["use_tex"].value = tex is not None
-            (tex or self._white).use(0)
             for v0 in range(0, V, per_pass):
                 m = min(V - v0, per_pass)
                 used_c, used_r = min(m, cols), -(-m // cols)
@@ -248,12 +255,8 @@ class ModernGLRenderer:
                 for k in range(m):
                     v = v0 + k
                     ctx.viewport = ((k % cols) * S, (k // cols) * S, S, S)
-                    near, far = planes[v]
-                    prog["P"].write(gl_projection(Ks[v], S, S, near, far).T.astype("f4").tobytes())
-                    prog["clip"].value = (float(near), float(far))
-                    prog["R"].write(R4[v, 0].T.astype("f4").tobytes())
-                    prog["t"].write(t4[v, 0].astype("f4").tobytes())
-                    vao.render(moderngl.TRIANGLES, vertices=n)
+                    self._project(prog, Ks[v], S, S, *planes[v])
+                    self._draw(prog, mesh, R4[v, 0], t4[v, 0], 1)
                 atlas_rgb = np.empty((used_r * S, used_c * S, 3), np.uint8)
                 atlas_z = np.empty((used_r * S, used_c * S), np.float32)
                 fbo.read_into(atlas_rgb, viewport=used, components=3, attachment=0, dtype="f1")
