@@ -171,6 +171,13 @@ def test_scene_preset_finds_present_objects_and_not_an_absent_one(tiny_scene, ti
     assert len(res.instance_detections) == len(res.poses)
     assert np.all(res.poses.scores >= model.config.pose_threshold)
     assert all(m.sum() > 50 for m in res.poses.masks)
+    # the raw hypotheses of every object are kept for debugging (benchmarks/miss_breakdown.py)
+    raw = model.pose_estimator.last_hypotheses
+    assert sorted(raw) == sorted([o.object_id for o in objects] + [9])
+    for g in image.gt:
+        R, t, src = raw[g.obj_id]
+        assert R.shape == (len(t), 3, 3) and len(src) == len(t) > 0
+        assert min(np.linalg.norm(t - g.t, axis=1)) < 0.15 * by_id[g.obj_id].diameter
 
 
 def test_object_without_depth_is_posed_from_its_silhouette_under_the_threshold(tiny_scene, tiny_templates):

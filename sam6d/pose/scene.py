@@ -83,6 +83,9 @@ class ScenePoseEstimator(PoseEstimator):
         self._renderer = renderer
         self._renderer_provider = renderer_provider
         self.last_candidates: list[Candidates] = []  # of the last call, for calibration and debugging
+        # the raw hypotheses of the last call before verification: object id -> (R (H,3,3), t (H,3) m,
+        # source (H,)), for debugging (benchmarks/miss_breakdown.py)
+        self.last_hypotheses: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._ppf_models: dict = {}  # object content hash -> PpfModel (lookup tables)
         self._render_meshes: dict = {}  # object content hash -> the mesh verification draws
         self._silhouette_banks: dict = {}  # object content hash -> its SilhouetteBank
@@ -285,6 +288,7 @@ class ScenePoseEstimator(PoseEstimator):
         """Hypotheses of one object, checked, the best distinct ones refined and checked again."""
         cfg = self.config
         R, t, src, dets = self.hypotheses(obs, det, tpl, scene_cache, depth, K)
+        self.last_hypotheses[tpl.object_id] = (R, t, src)
         if len(R) == 0:
             return None
         r, f, conf = self.verify(tpl, R, t, frame)
@@ -401,6 +405,7 @@ class ScenePoseEstimator(PoseEstimator):
         depth, K = frame_tensors(obs, self.device)
         scene_cache: dict = {"ppf_models": self._ppf_models, "label_margins": self.label_margins(templates)}
         cands = []
+        self.last_hypotheses = {}
         for oid in sorted(templates):
             c = self.object_candidates(obs, detections, templates[oid], frame, scene_cache, depth, K)
             if c is not None:
