@@ -29,6 +29,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 STAGES = ("raw", "verified", "returned", "shown")
+TOLERANCE = {"raw": 0.15, "verified": 0.1, "returned": 0.1, "shown": 0.1}  # MSSD / diameter
 
 
 def _nearest(R: np.ndarray, t: np.ndarray, gt, sym, diameter: float) -> float:
@@ -81,10 +82,9 @@ def breakdown(root: Path, preset: str, settings: list[str], min_visib: float) ->
                 "returned": _nearest(poses.R[mine], poses.t[mine], g, sym[g.obj_id], d),
                 "shown": _nearest(poses.R[shown], poses.t[shown], g, sym[g.obj_id], d),
             }
-            limit = {"raw": 0.15, "verified": 0.1, "returned": 0.1, "shown": 0.1}
             row = {"scene": int(sid), "image": int(iid), "gt": gi, "object": names[g.obj_id]}
             row["visib"] = round(float(g.visib_fract), 3)
-            row.update({k: bool(v < limit[k]) for k, v in errors.items()})
+            row.update({k: bool(v < TOLERANCE[k]) for k, v in errors.items()})
             row.update({f"{k}_error": round(v, 3) if np.isfinite(v) else None for k, v in errors.items()})
             rows.append(row)
     return rows
